@@ -1,0 +1,207 @@
+"""Reactor campaigns: simulate many runs in worker processes and record each to its own MCAP file.
+
+Run ``i`` of a campaign is written to ``run-{i:05d}.mcap``. Runs are simulated in chunks (vectorised), chunks are
+spread over worker processes, and ``shard=(i, n)`` keeps only the runs whose index is i modulo n, so a cluster job
+array of n tasks writes disjoint files into one folder. Every run depends only on (seed, index): the files'
+arrays are identical whatever the worker count, chunking or sharding.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, sensors
+from .recording import ChannelSpec, FieldSpec, RecordingWriter
+from .simulate import ReactorCampaign, RunResult, measure, simulate
+
+PLANT = "cstr"
+
+_SENSOR_DOCS = {
+    "T_K": "reactor temperature",
+    "Tj_K": "jacket temperature",
+    "P_kPa": "headspace pressure (inert gas + water vapour, Antoine)",
+    "coolant_flow_L_per_min": "coolant flow delivered",
+    "coolant_inlet_K": "coolant temperature at the jacket inlet",
+}
+_STATE_FIELDS = (
+    ("Ca_mol_per_L", "mol/L", "concentration of A"),
+    ("Cb_mol_per_L", "mol/L", "concentration of B"),
+    ("T_K", "K", "reactor temperature"),
+    ("Tj_K", "K", "jacket temperature"),
+    ("Tf_K", "K", "feed temperature (disturbance)"),
+    ("Caf_mol_per_L", "mol/L", "feed concentration of A (disturbance)"),
+    ("k_factor", "1", "k0 multiplier: deactivation spikes and catalyst decay"),
+    ("UA_factor", "1", "UA multiplier: mixing events and fouling"),
+    ("coolant_inlet_K", "K", "coolant inlet temperature actually applied"),
+    ("coolant_flow_L_per_min", "L/min", "coolant flow actually applied"),
+)
+_UNITS = {"K": "K", "kPa": "kPa", "L_per_min": "L/min", "mol_per_L": "mol/L"}
+
+
+def _unit(name: str) -> str:
+    return next((u for suffix, u in _UNITS.items() if name.endswith("_" + suffix)), "")
+
+
+def channels(cfg: ReactorCampaign) -> dict[str, ChannelSpec]:
+    """The reactor's channels: action, sensors, spectrum, state, events (topic -> spec)."""
+    manipulated = "coolant_inlet_K" if cfg.plant.manipulated == "coolant_inlet" else "coolant_flow_L_per_min"
+    s = cfg.sensors
+    return {
+        "action": ChannelSpec("/cstr/action", "cstr.Action", "action", (
+            FieldSpec(manipulated, _unit(manipulated), doc="coolant input commanded by the policy"),),
+            doc="manipulated input, held from this sample to the next"),
+        "sensors": ChannelSpec("/cstr/sensors", "cstr.Sensors", "observation", tuple(
+            FieldSpec(n, _unit(n), doc=f"{_SENSOR_DOCS[n]}; noise sigma {s.sigma(n)} {_unit(n)}")
+            for n in sensors.SCALARS), doc="scalar instrument readings"),
+        "spectrum": ChannelSpec("/cstr/spectrum", "cstr.Spectrum", "observation", (
+            FieldSpec("absorbance", "AU", (s.n_wavelengths,), "float32",
+                      doc=f"Beer-Lambert absorbance; noise sigma {s.spectrum_sigma_AU} AU"),),
+            doc="absorbance spectrum", extra=(("wavelengths_nm", json.dumps(s.wavelengths_nm.round(4).tolist())),)),
+        "state": ChannelSpec("/cstr/state", "cstr.State", "state", tuple(
+            FieldSpec(n, u, doc=d) for n, u, d in _STATE_FIELDS), doc="true hidden state, for evaluation only"),
+        "events": ChannelSpec("/events", "worldmodel.Event", "event", (
+            FieldSpec("kind", dtype="string", doc="'fault' or 'runaway'"),
+            FieldSpec("name", dtype="string", doc="fault kind, or 'runaway'"),
+            FieldSpec("magnitude", doc="fault magnitude, or the temperature at the crossing"),
+            FieldSpec("unit", dtype="string", doc="unit of magnitude"),
+            FieldSpec("target", dtype="string", doc="sensor field that a sensor fault corrupts")),
+            doc="ground truth: fault onsets and runaway crossings"),
+    }
+
+
+def _versions() -> dict[str, str]:
+    import google.protobuf
+    import mcap
+    import scipy
+
+    return {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "mcap": getattr(mcap, "__version__", "?"), "protobuf": google.protobuf.__version__,
+            "plants": __version__}
+
+
+def config_dict(cfg: ReactorCampaign) -> dict:
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> dict:
+    chans = channels(cfg)
+    pl = run.plan
+    return {
+        "plant": PLANT,
+        "run_index": pl.index,
+        "campaign_runs": runs,
+        "seed": seed,
+        "steps": cfg.steps,
+        "sample_period_s": cfg.sample_period_min * 60.0,
+        "policy": pl.policy,
+        "faults": [asdict(f) for f in pl.faults],
+        "initial_state": dict(zip(("Ca_mol_per_L", "Cb_mol_per_L", "T_K", "Tj_K"), pl.x0.tolist())),
+        "config": config_dict(cfg),
+        "observation_channels": [c.topic for c in chans.values() if c.role == "observation"],
+        "action_channels": [c.topic for c in chans.values() if c.role == "action"],
+        "state_channels": [c.topic for c in chans.values() if c.role == "state"],
+        "versions": _versions(),
+        "writer": f"plants {__version__}",
+    }
+
+
+def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs: int) -> None:
+    """Record one simulated run to ``path`` (atomically)."""
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+
+    chans = channels(cfg)
+    readings, spectrum = measure(cfg, run)
+    t_ns = np.round(run.t_min * 60e9).astype(np.int64)
+    with RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w:
+        action = chans["action"]
+        w.write_columns(action, t_ns, {action.fields[0].name: run.action})
+        w.write_columns(chans["sensors"], t_ns, readings)
+        w.write_columns(chans["spectrum"], t_ns, {"absorbance": spectrum})
+        w.write_columns(chans["state"], t_ns, run.state)
+        events = chans["events"]
+        w.channel(events)
+        w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
+        for e in run.events:
+            t = int(round(e["t_min"] * 60e9))
+            w.write_message(events, t, events.message_class(
+                kind=e["kind"], name=e["name"], magnitude=e["magnitude"], unit=e["unit"], target=e["target"]))
+            log = Log(level=Log.WARNING if e["kind"] == "fault" else Log.ERROR, name=PLANT,
+                      message=f"{e['kind']}: {e['name']} magnitude {e['magnitude']:.4g} {e['unit']}".rstrip())
+            log.timestamp.FromNanoseconds(t)
+            w.write_message("/log", t, log)
+
+
+def run_path(out_dir: Path, index: int) -> Path:
+    return Path(out_dir) / f"run-{index:05d}.mcap"
+
+
+def shard_indices(runs: int, shard: tuple[int, int] = (0, 1)) -> list[int]:
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    return list(range(i, runs, n))
+
+
+def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: list[int], out_dir: str) -> list[dict]:
+    summaries = []
+    for run in simulate(cfg, seed, indices):
+        write_run(cfg, run, run_path(Path(out_dir), run.plan.index), seed, runs)
+        summaries.append({"index": run.plan.index, "policy": run.plan.policy,
+                          "faults": [f.kind for f in run.plan.faults],
+                          "runaway": any(e["kind"] == "runaway" for e in run.events),
+                          "T_max_K": float(run.state["T_K"].max())})
+    return summaries
+
+
+def _chunks(indices: list[int], workers: int, chunk: int | None) -> list[list[int]]:
+    if chunk is None:
+        chunk = max(1, min(100, math.ceil(len(indices) / max(1, 4 * workers))))
+    return [indices[i:i + chunk] for i in range(0, len(indices), chunk)]
+
+
+def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, seed: int, workers: int = 1,
+                 shard: tuple[int, int] = (0, 1), overwrite: bool = False, progress=None,
+                 chunk: int | None = None) -> list[dict]:
+    """Simulate and record runs ``shard_indices(runs, shard)`` into ``out_dir``; returns one summary per run.
+
+    progress: optional callable(n_runs_done). Refuses to replace existing recordings unless ``overwrite``.
+    """
+    out = Path(out_dir)
+    indices = shard_indices(runs, shard)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder")
+    existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
+                              f"choose another --out or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    summaries: list[dict] = []
+    tasks = _chunks(indices, workers, chunk)
+    if workers <= 1:
+        for task in tasks:
+            summaries += _simulate_and_write(cfg, seed, runs, task, str(out))
+            if progress:
+                progress(len(task))
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_simulate_and_write, cfg, seed, runs, task, str(out)) for task in tasks]
+            try:
+                for fut in as_completed(futures):
+                    result = fut.result()
+                    summaries += result
+                    if progress:
+                        progress(len(result))
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    return sorted(summaries, key=lambda s: s["index"])

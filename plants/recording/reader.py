@@ -1,0 +1,278 @@
+"""Read recordings into numpy arrays, one column per field (columnar), with a cache of decoded arrays.
+
+``read(path)`` loads one file; ``read_many(paths)`` loads files and folders (searched recursively for ``*.mcap``)
+and keeps the decoded arrays in a cache keyed by every file's path, size and modification time, so a second load
+of the same data is a single file read. Problems raise :class:`RecordingError` with a one-line message that names
+the file and says what to do; a truncated file is read up to its last complete chunk and flagged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.records import Channel as McapChannel
+from mcap.records import Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from . import codec
+from .schema import ChannelSpec, message_class_from_schema
+from .writer import FORMAT_VERSION, METADATA_NAME
+
+MAGIC = b"\x89MCAP0\r\n"
+CACHE_VERSION = 1
+"""Bump when the decoded layout changes, so that old cache entries are not used."""
+
+
+class RecordingError(Exception):
+    """A recording cannot be used; the message is one line meant for the user."""
+
+
+@dataclass
+class Channel:
+    """One channel's messages as columns: t_ns (n,) int64 and data[field] (n, *shape)."""
+
+    spec: ChannelSpec
+    t_ns: np.ndarray
+    data: dict[str, np.ndarray]
+
+    @property
+    def topic(self) -> str:
+        return self.spec.topic
+
+    @property
+    def role(self) -> str:
+        return self.spec.role
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self.t_ns / 1e9
+
+    @property
+    def units(self) -> dict[str, str]:
+        return {f.name: f.unit for f in self.spec.fields}
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def matrix(self, fields: list[str] | None = None) -> np.ndarray:
+        """Fields side by side as (n, total size) float64, arrays flattened, in spec order by default."""
+        names = fields or [f.name for f in self.spec.fields]
+        return np.concatenate([self.data[n].reshape(len(self), -1).astype(np.float64) for n in names], axis=1)
+
+
+@dataclass
+class Recording:
+    """One run: metadata (JSON values decoded), numeric channels, events, and what went wrong while reading."""
+
+    path: str
+    metadata: dict
+    channels: dict[str, Channel]
+    events: list[dict] = field(default_factory=list)
+    message_counts: dict[str, int] = field(default_factory=dict)
+    schemas: dict[str, str] = field(default_factory=dict)
+    truncated: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+    def channel(self, topic: str) -> Channel:
+        if topic not in self.channels:
+            raise RecordingError(f"{self.path}: no channel {topic}; it has {', '.join(sorted(self.channels))}")
+        return self.channels[topic]
+
+    @property
+    def duration_s(self) -> float:
+        ends = [c.t_ns[-1] for c in self.channels.values() if len(c)]
+        starts = [c.t_ns[0] for c in self.channels.values() if len(c)]
+        return (max(ends) - min(starts)) / 1e9 if ends else 0.0
+
+    def topics(self, role: str) -> list[str]:
+        return [t for t, c in self.channels.items() if c.role == role]
+
+
+def _decode_metadata(data: dict[str, str]) -> dict:
+    out = {}
+    for k, v in data.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def _check_version(path: Path, metadata: dict) -> None:
+    version = str(metadata.get("format_version", ""))
+    if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
+        raise RecordingError(f"{path}: recording format version {version or '(none)'} is not supported "
+                             f"(this reader reads {FORMAT_VERSION.split('.')[0]}.x); re-record it or upgrade")
+
+
+def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite: bool = True) -> Recording:
+    """Read one recording. topics: the numeric channels to require and decode (default: all of them).
+
+    Raises RecordingError for a missing or non-MCAP file, an unknown format version, missing channels, or
+    (with check_finite) NaN/inf values in a numeric channel.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such file")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+        f.seek(max(0, size - len(MAGIC)))
+        tail = f.read(len(MAGIC))
+    if head != MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    truncated = size < 2 * len(MAGIC) or tail != MAGIC
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, McapChannel] = {}
+    messages: dict[int, list[Message]] = {}
+    metadata_raw: dict[str, str] | None = None
+    error = None
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Message):
+                    messages.setdefault(record.channel_id, []).append(record)
+                elif isinstance(record, McapChannel):
+                    channels[record.id] = record
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+                    metadata_raw = dict(record.metadata)
+        except Exception as exc:  # noqa: BLE001 - any damage ends the read: keep what came before
+            error = exc
+            truncated = True
+    if metadata_raw is None:
+        if error is not None:
+            raise RecordingError(f"{path}: damaged MCAP file with nothing readable ({type(error).__name__})")
+        raise RecordingError(f"{path}: MCAP file without a '{METADATA_NAME}' metadata record: not a worldmodel "
+                             f"recording (see docs/recording-format.md)")
+    metadata = _decode_metadata(metadata_raw)
+    _check_version(path, metadata)
+
+    rec = Recording(str(path), metadata, {}, truncated=truncated)
+    by_topic = {c.topic: c for c in channels.values()}
+    for c in channels.values():
+        rec.message_counts[c.topic] = len(messages.get(c.id, []))
+        rec.schemas[c.topic] = schemas[c.schema_id].name if c.schema_id in schemas else ""
+    wanted = list(by_topic) if topics is None else list(topics)
+    missing = [t for t in wanted if t not in by_topic]
+    if missing:
+        raise RecordingError(f"{path}: missing channel(s) {', '.join(missing)}; it has "
+                             f"{', '.join(sorted(by_topic)) or 'none'}")
+
+    for topic in wanted:
+        c = by_topic[topic]
+        spec = ChannelSpec.from_metadata(topic, schemas[c.schema_id].name if c.schema_id in schemas else "",
+                                         dict(c.metadata))
+        if spec is None:
+            if topics is not None:
+                raise RecordingError(f"{path}: channel {topic} carries no worldmodel field list")
+            continue
+        msgs = messages.get(c.id, [])
+        t_ns = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
+        if len(t_ns) > 1 and np.any(np.diff(t_ns) < 0):
+            order = np.argsort(t_ns, kind="stable")
+            msgs, t_ns = [msgs[i] for i in order], t_ns[order]
+        if spec.role == "event" or not spec.numeric:
+            cls = message_class_from_schema(spec.message, schemas[c.schema_id].data)
+            for m in msgs:
+                msg = cls.FromString(m.data)
+                rec.events.append({"topic": topic, "t_s": m.log_time / 1e9,
+                                   **{f.name: getattr(msg, f.name) for f in spec.fields}})
+            continue
+        try:
+            data = codec.decode(spec, [m.data for m in msgs])
+        except Exception as exc:  # noqa: BLE001 - foreign or damaged payloads
+            raise RecordingError(f"{path}: channel {topic} does not decode as {spec.message}: {exc}") from None
+        rec.channels[topic] = Channel(spec, t_ns, data)
+        if check_finite and spec.role in ("observation", "action", "state"):
+            for name, values in data.items():
+                bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+                if bad.any():
+                    first = t_ns[np.argmax(bad)] / 1e9
+                    raise RecordingError(f"{path}: channel {topic} field {name} has non-finite (NaN/inf) values "
+                                         f"in {int(bad.sum())} messages, first at t = {first:.1f} s")
+    rec.events.sort(key=lambda e: e["t_s"])
+    if truncated:
+        n = min((len(c) for c in rec.channels.values()), default=0)
+        rec.warnings.append(f"{path} is truncated (incomplete write); recovered {n} complete messages per channel")
+    return rec
+
+
+def find(paths: list[str | os.PathLike] | str | os.PathLike) -> list[Path]:
+    """The recordings named by files and folders (folders searched recursively), sorted, without duplicates."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*.mcap") if q.is_file())
+            if not found:
+                raise RecordingError(f"{p}: folder holds no .mcap recordings")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise RecordingError(f"{p}: no such file or folder")
+    seen, unique = set(), []
+    for p in out:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(p)
+    return unique
+
+
+def cache_dir() -> Path:
+    """Where decoded arrays are cached: $WORLDMODEL_CACHE, else $XDG_CACHE_HOME/worldmodel, else ~/.cache."""
+    if os.environ.get("WORLDMODEL_CACHE"):
+        return Path(os.environ["WORLDMODEL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "worldmodel" / "recordings"
+
+
+def _cache_key(files: list[Path], topics, check_finite: bool) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps([CACHE_VERSION, FORMAT_VERSION, topics, check_finite]).encode())
+    for p in files:
+        st = p.stat()
+        h.update(f"{p.resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:32]
+
+
+def read_many(paths, topics: list[str] | None = None, check_finite: bool = True, cache: bool = True,
+              progress=None) -> list[Recording]:
+    """Read every recording under ``paths`` (files or folders). With ``cache``, decoded arrays are stored in
+    :func:`cache_dir` and reused while no file changed. progress: optional callable(n_done) for a progress bar.
+    """
+    files = find(paths)
+    key = _cache_key(files, topics, check_finite) if cache else None
+    entry = cache_dir() / f"{key}.pkl" if cache else None
+    if entry is not None and entry.is_file():
+        try:
+            with open(entry, "rb") as f:
+                return pickle.load(f)
+        except Exception:  # noqa: BLE001 - a damaged cache entry is rebuilt
+            pass
+    runs = []
+    for p in files:
+        runs.append(read(p, topics, check_finite))
+        if progress is not None:
+            progress(1)
+    if entry is not None:
+        try:
+            entry.parent.mkdir(parents=True, exist_ok=True)
+            tmp = entry.with_name(f"{entry.name}.tmp-{os.getpid()}")
+            with open(tmp, "wb") as f:
+                pickle.dump(runs, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, entry)
+        except OSError:
+            pass  # a read-only cache folder costs speed, not correctness
+    return runs

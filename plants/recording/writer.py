@@ -1,0 +1,121 @@
+"""Write one run to one MCAP file, atomically.
+
+The file is written under a temporary name in the target folder and renamed when complete, so an interrupted
+simulation leaves either a whole recording or nothing (a stray ``*.tmp-*`` file at worst, which readers ignore).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from . import codec
+from .schema import ChannelSpec
+
+FORMAT_VERSION = "1.0"
+"""Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
+METADATA_NAME = "worldmodel"
+"""Name of the MCAP metadata record that holds the run's description."""
+CHUNK_BYTES = 256 * 1024
+"""Chunk size: small enough that a truncated file loses little, large enough to compress well."""
+
+
+def _descriptor_set(file_descriptor) -> bytes:
+    """FileDescriptorSet bytes of a compiled protobuf file and all its dependencies (dependencies first)."""
+    from google.protobuf import descriptor_pb2
+
+    seen, files = set(), []
+
+    def visit(fd):
+        if fd.name in seen:
+            return
+        seen.add(fd.name)
+        for dep in fd.dependencies:
+            visit(dep)
+        proto = descriptor_pb2.FileDescriptorProto()
+        fd.CopyToProto(proto)
+        files.append(proto)
+
+    visit(file_descriptor)
+    return descriptor_pb2.FileDescriptorSet(file=files).SerializeToString()
+
+
+class RecordingWriter:
+    """Context manager writing one recording. Use ``channel`` to declare channels, then ``write_columns``.
+
+    metadata: the run's description; values that are not strings are stored as JSON. ``format_version`` is added.
+    """
+
+    def __init__(self, path: str | os.PathLike, metadata: dict, library: str = "worldmodel"):
+        self.path = Path(path)
+        self.metadata = {"format_version": FORMAT_VERSION,
+                         **{k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in metadata.items()}}
+        self.library = library
+        self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self._file = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+
+    def __enter__(self) -> "RecordingWriter":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self._tmp, "wb")
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=self.library)
+        self._writer.add_metadata(METADATA_NAME, self.metadata)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+            if exc_type is None:
+                os.replace(self._tmp, self.path)
+            else:
+                self._tmp.unlink(missing_ok=True)
+
+    def channel(self, spec: ChannelSpec) -> int:
+        """Register a channel (and its schema) once; returns its id."""
+        if spec.topic not in self._channels:
+            schema_id = self._writer.register_schema(spec.message, "protobuf", spec.schema_data)
+            self._channels[spec.topic] = self._writer.register_channel(spec.topic, "protobuf", schema_id,
+                                                                       spec.metadata())
+        return self._channels[spec.topic]
+
+    def foreign_channel(self, topic: str, message_class, role: str, doc: str = "") -> int:
+        """Register a channel with a compiled protobuf type (e.g. a Foxglove schema)."""
+        if topic not in self._channels:
+            desc = message_class.DESCRIPTOR
+            schema_id = self._writer.register_schema(desc.full_name, "protobuf", _descriptor_set(desc.file))
+            self._channels[topic] = self._writer.register_channel(topic, "protobuf", schema_id,
+                                                                  {"role": role, "doc": doc})
+        return self._channels[topic]
+
+    def _add(self, channel_id: int, t_ns: int, data: bytes) -> None:
+        seq = self._sequence.get(channel_id, 0)
+        self._writer.add_message(channel_id, t_ns, data, t_ns, seq)
+        self._sequence[channel_id] = seq + 1
+
+    def write_columns(self, spec: ChannelSpec, t_ns: np.ndarray, columns: dict[str, np.ndarray]) -> None:
+        """Write n messages: t_ns (n,) log times in ns, columns[field] (n, *shape)."""
+        cid = self.channel(spec)
+        encoded = codec.encode(spec, columns)
+        size = encoded.shape[1]
+        blob = encoded.tobytes()
+        for i, t in enumerate(np.asarray(t_ns, dtype=np.int64).tolist()):
+            self._add(cid, t, blob[i * size:(i + 1) * size])
+
+    def write_message(self, topic_or_spec, t_ns: int, message) -> None:
+        """Write one protobuf message (an instance of the channel's message class) at t_ns."""
+        topic = topic_or_spec.topic if isinstance(topic_or_spec, ChannelSpec) else topic_or_spec
+        if isinstance(topic_or_spec, ChannelSpec):
+            self.channel(topic_or_spec)
+        self._add(self._channels[topic], int(t_ns), message.SerializeToString())
