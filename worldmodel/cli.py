@@ -1,0 +1,329 @@
+"""The ``worldmodel`` command: one subcommand per user task.
+
+Usage errors exit 2 with one line on stderr; data errors (bad files, existing outputs) exit 1 with one line;
+Ctrl-C exits 130 and keeps every recording that was complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+
+
+class UsageError(Exception):
+    """Bad command-line usage: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not argparse's usage block
+        raise UsageError(f"{self.prog}: error: {message} (see '{self.prog} --help')")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number within 0-1, got {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number within 0-1, got {text}")
+    return value
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"expected i/n with 0 <= i < n, got {text}")
+    return i, n
+
+
+def _fault(text: str) -> str:
+    from plants import faults
+
+    if text in ("random", "none"):
+        return text
+    try:
+        faults.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+PLANTS = ("cstr",)
+
+
+def _add_simulate(sub) -> None:
+    from plants import faults, policies
+
+    p = sub.add_parser("simulate", help="simulate plant runs and record each to an MCAP file",
+                       description="Simulate a campaign of plant runs; each run is written to DIR/run-NNNNN.mcap.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("plant", choices=PLANTS, help="which plant: the stirred-tank reactor")
+    p.add_argument("--runs", type=_positive_int, default=16, help="runs in the campaign")
+    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign seed; run i depends on (seed, i) only")
+    p.add_argument("--out", type=Path, default=Path("recordings/cstr"), help="output folder")
+    p.add_argument("--policy", choices=policies.KINDS + ("mixed",), default="mixed",
+                   help="coolant policy; 'mixed' draws one per run")
+    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="SPEC",
+                   help="fault for every run: 'random', or KIND[:MAGNITUDE][@ONSET_MIN] with KIND one of "
+                        f"{', '.join(faults.KINDS)}; repeatable")
+    p.add_argument("--fault-probability", type=_fraction, default=0.5, help="share of runs faulted under 'random'")
+    p.add_argument("--sample-period-min", type=_positive_float, default=0.1, help="sample period, minutes")
+    p.add_argument("--manipulated", choices=("coolant_inlet", "coolant_flow"), default="coolant_inlet",
+                   help="the coolant variable the policy moves")
+    p.add_argument("--wavelengths", type=int, default=128, help="spectrometer channels (64-256)")
+    p.add_argument("--no-disturbances", action="store_true", help="hold the feed at nominal, no events")
+    p.add_argument("--no-jacket", action="store_true", help="ideal jacket: the classic two-state reactor")
+    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes")
+    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="i/n",
+                   help="simulate only runs with index = i mod n (cluster job arrays)")
+    p.add_argument("--overwrite", action="store_true", help="replace recordings that already exist")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _campaign_config(args):
+    import dataclasses
+
+    from plants import cstr, disturbances, policies, sensors
+    from plants.simulate import ReactorCampaign
+
+    if not 64 <= args.wavelengths <= 256:
+        raise UsageError(f"worldmodel simulate: error: --wavelengths must be within 64-256, got {args.wavelengths}")
+    plant = cstr.CSTRParams(jacket_dynamics=not args.no_jacket, manipulated=args.manipulated)
+    return ReactorCampaign(
+        steps=args.steps, sample_period_min=args.sample_period_min, plant=plant,
+        policy=policies.PolicyConfig(kind=args.policy),
+        disturbances=dataclasses.replace(disturbances.DisturbanceConfig(), enabled=not args.no_disturbances),
+        sensors=sensors.SensorConfig(n_wavelengths=args.wavelengths),
+        faults=tuple(args.fault), fault_probability=args.fault_probability)
+
+
+def _progress(total: int, desc: str, quiet: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True)
+
+
+def cmd_simulate(args) -> int:
+    from plants import campaign
+
+    cfg = _campaign_config(args)
+    indices = campaign.shard_indices(args.runs, args.shard)
+    start = time.perf_counter()
+    bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
+    try:
+        summaries = campaign.run_campaign(cfg, args.out, args.runs, args.seed, workers=args.workers,
+                                          shard=args.shard, overwrite=args.overwrite, progress=bar.update)
+    finally:
+        bar.close()
+    faulted = sum(bool(s["faults"]) for s in summaries)
+    runaways = sum(s["runaway"] for s in summaries)
+    print(f"wrote {len(summaries)} runs x {args.steps} steps to {args.out} in {time.perf_counter() - start:.1f} s "
+          f"({faulted} with faults, {runaways} with a runaway above {cfg.safety_limit_K:g} K)")
+    return 0
+
+
+def _add_info(sub) -> None:
+    p = sub.add_parser("info", help="describe recordings: channels, counts, duration, metadata, faults",
+                       description="Describe one recording, or every recording in a folder.")
+    p.add_argument("path", type=Path, help="an .mcap file or a folder of them")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--all", action="store_true", help="for a folder, list every run (default: the first 20)")
+
+
+def _describe(rec) -> dict:
+    meta = rec.metadata
+    return {
+        "path": rec.path, "format_version": meta.get("format_version"), "plant": meta.get("plant"),
+        "run_index": meta.get("run_index"), "seed": meta.get("seed"), "steps": meta.get("steps"),
+        "sample_period_s": meta.get("sample_period_s"), "duration_s": rec.duration_s, "policy": meta.get("policy"),
+        "faults": meta.get("faults", []), "truncated": rec.truncated, "warnings": rec.warnings,
+        "channels": [{"topic": t, "schema": rec.schemas.get(t, ""), "messages": n,
+                      "role": rec.channels[t].role if t in rec.channels else None,
+                      "fields": ({f.name: {"unit": f.unit, "shape": list(f.shape)} for f in rec.channels[t].spec.fields}
+                                 if t in rec.channels else None)} for t, n in sorted(rec.message_counts.items())],
+        "events": [{k: v for k, v in e.items() if k != "topic"} for e in rec.events],
+        "versions": meta.get("versions", {}),
+    }
+
+
+def _print_run(d: dict) -> None:
+    print(f"{d['path']}")
+    print(f"  plant {d['plant']}  run {d['run_index']}  seed {d['seed']}  policy {d['policy']}  "
+          f"format {d['format_version']}")
+    period = d["sample_period_s"] or 0
+    print(f"  {d['steps']} steps every {period:g} s, duration {d['duration_s']:.1f} s"
+          + ("  (TRUNCATED)" if d["truncated"] else ""))
+    print("  channels:")
+    for c in d["channels"]:
+        fields = ", ".join(f"{n}{'[' + 'x'.join(map(str, f['shape'])) + ']' if f['shape'] else ''}"
+                           f"{' ' + f['unit'] if f['unit'] else ''}" for n, f in (c["fields"] or {}).items())
+        print(f"    {c['topic']:<16} {c['schema']:<18} {c['role'] or '':<12} {c['messages']:>6} msgs  {fields}")
+    if d["faults"]:
+        print("  faults:")
+        for f in d["faults"]:
+            target = f" on {f['sensor']}" if f["kind"].startswith("sensor") else ""
+            print(f"    {f['kind']}{target} from t = {f['onset_min']:.2f} min, magnitude {f['magnitude']:.4g}")
+    else:
+        print("  faults: none")
+    runaway = [e for e in d["events"] if e.get("kind") == "runaway"]
+    if runaway:
+        print(f"  runaway: T = {runaway[0]['magnitude']:.1f} K at t = {runaway[0]['t_s'] / 60:.2f} min")
+    for w in d["warnings"]:
+        print(f"  warning: {w}")
+
+
+def cmd_info(args) -> int:
+    from plants.recording import RecordingError, find, read
+
+    files = find(args.path)
+    runs, errors = [], []
+    for f in files:
+        try:
+            runs.append(_describe(read(f, check_finite=True)))
+        except RecordingError as exc:
+            if len(files) == 1:
+                raise
+            errors.append(str(exc))
+    if args.json:
+        print(json.dumps({"runs": runs, "errors": errors} if args.path.is_dir() else runs[0], indent=1, default=str))
+    elif not args.path.is_dir():
+        _print_run(runs[0])
+    else:
+        _print_folder(args.path, runs, errors, args.all)
+    for w in (w for r in runs for w in r["warnings"]):
+        print(f"worldmodel info: warning: {w}", file=sys.stderr)
+    if errors:
+        print(f"worldmodel info: error: {len(errors)} unreadable file(s), first: {errors[0]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_folder(path, runs, errors, show_all) -> None:
+    from collections import Counter
+
+    print(f"{path}: {len(runs)} recordings" + (f", {len(errors)} unreadable" if errors else ""))
+    if not runs:
+        return
+    first = runs[0]
+    total = sum(c["messages"] for r in runs for c in r["channels"])
+    print(f"  plant {first['plant']}, format {first['format_version']}, {total} messages, "
+          f"{sum(r['duration_s'] for r in runs) / 3600:.2f} h simulated")
+    print("  channels: " + ", ".join(f"{c['topic']} ({c['schema']})" for c in first["channels"]))
+    policies = Counter(r["policy"] for r in runs)
+    print("  policies: " + ", ".join(f"{k} {v}" for k, v in sorted(policies.items())))
+    fault_kinds = Counter(f["kind"] for r in runs for f in r["faults"])
+    print("  faults: " + (", ".join(f"{k} {v}" for k, v in sorted(fault_kinds.items())) or "none")
+          + f"; runs without a fault {sum(not r['faults'] for r in runs)}")
+    print(f"  runaways: {sum(any(e.get('kind') == 'runaway' for e in r['events']) for r in runs)}")
+    shown = runs if show_all else runs[:20]
+    for r in shown:
+        faults = ",".join(f["kind"] for f in r["faults"]) or "-"
+        runaway = "runaway" if any(e.get("kind") == "runaway" for e in r["events"]) else ""
+        print(f"    {Path(r['path']).name}  {r['steps']} steps  {r['policy']:<8} faults {faults:<16} {runaway}"
+              + (" TRUNCATED" if r["truncated"] else ""))
+    if len(runs) > len(shown):
+        print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
+                       description="The pipeline as far as it exists: simulate a small reactor campaign with "
+                                   "faults into recordings/demo and describe it.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="output folder (replaced)")
+    p.add_argument("--runs", type=_positive_int, default=24, help="runs to simulate")
+    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
+    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cmd_demo(args) -> int:
+    ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
+                            policy="mixed", fault=["random"], fault_probability=0.5, sample_period_min=0.1,
+                            manipulated="coolant_inlet", wavelengths=128, no_disturbances=False, no_jacket=False,
+                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
+    print(f"[1/2] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
+    cmd_simulate(ns)
+    print("[2/2] what was recorded:")
+    cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
+    print(f"next: 'worldmodel info {args.out}/run-00000.mcap' for one run; "
+          f"'rerun mcap convert {args.out}/run-00000.mcap -o run.rrd' to view it in Rerun")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="worldmodel", description="World models for scientific monitoring: simulate plants, "
+                                                    "record MCAP logs, inspect them.")
+    parser.add_argument("--version", action="version", version=f"worldmodel {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _add_simulate(sub)
+    _add_info(sub)
+    _add_demo(sub)
+    return parser
+
+
+COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "demo": cmd_demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from plants.recording import RecordingError
+
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command is None:
+            raise UsageError("worldmodel: error: a command is needed: " + ", ".join(COMMANDS)
+                             + " (see 'worldmodel --help')")
+        return COMMANDS[args.command](args)
+    except UsageError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    except (RecordingError, FileExistsError, ValueError, OSError) as exc:
+        print(f"worldmodel: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("worldmodel: interrupted; recordings that were complete are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
