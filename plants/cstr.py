@@ -74,6 +74,9 @@ class CSTRParams:
     def __post_init__(self) -> None:
         if self.manipulated not in ("coolant_inlet", "coolant_flow"):
             raise ValueError(f"manipulated must be 'coolant_inlet' or 'coolant_flow', got {self.manipulated!r}")
+        if not self.jacket_dynamics and self.manipulated == "coolant_flow":
+            raise ValueError("an ideal jacket (jacket_dynamics=False) sits at the coolant temperature: "
+                             "coolant flow has no effect, manipulate 'coolant_inlet'")
         for name, value in asdict(self).items():
             if isinstance(value, float) and not value > 0:
                 raise ValueError(f"CSTR parameter {name} must be positive, got {value}")

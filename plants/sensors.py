@@ -64,6 +64,9 @@ class SensorConfig:
     def __post_init__(self) -> None:
         if not 64 <= self.n_wavelengths <= 256:
             raise ValueError(f"n_wavelengths must be within 64-256, got {self.n_wavelengths}")
+        for name, value in vars(self).items():
+            if "sigma" in name and not value >= 0:
+                raise ValueError(f"sensor noise {name} must be >= 0, got {value}")
         if not self.wavelength_min_nm < self.wavelength_max_nm:
             raise ValueError("wavelength_min_nm must be below wavelength_max_nm")
 

@@ -199,6 +199,7 @@ def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch"
         U_cmd[idx, kk], Tc_act[idx, kk], qc_act[idx, kk] = u, Tc, qc
         inputs[:, idx] = [Tc, qc, dist["Tf_K"][idx, kk], dist["Caf_mol_per_L"][idx, kk],
                           dist["k_factor"][idx, kk], dist["UA_factor"][idx, kk]]
+        cache["idx"] = None
 
     cache = {"idx": None, "u": None}
 

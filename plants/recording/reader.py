@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 import pickle
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -247,20 +248,61 @@ def _cache_key(files: list[Path], topics, check_finite: bool) -> str:
     return h.hexdigest()[:32]
 
 
+def _save_cache(entry: Path, runs: list[Recording]) -> None:
+    """Store decoded runs as one .npy file per (topic, field) column, concatenated over runs, plus an index."""
+    groups: dict[tuple, list[np.ndarray]] = {}
+    skeletons = []
+    for rec in runs:
+        layout = {}
+        for topic, ch in rec.channels.items():
+            cols = {"__t_ns__": ch.t_ns, **ch.data}
+            refs = {}
+            for name, arr in cols.items():
+                gkey = (topic, name, arr.dtype.str, arr.shape[1:])
+                parts = groups.setdefault(gkey, [])
+                start = sum(len(a) for a in parts)
+                parts.append(arr)
+                refs[name] = (gkey, start, start + len(arr))
+            layout[topic] = (ch.spec, refs)
+        skeletons.append((Recording(rec.path, rec.metadata, {}, rec.events, rec.message_counts, rec.schemas,
+                                    rec.truncated, rec.warnings), layout))
+    tmp = entry.with_name(f"{entry.name}.tmp-{os.getpid()}")
+    tmp.mkdir(parents=True)
+    names = {}
+    for i, (gkey, parts) in enumerate(groups.items()):
+        names[gkey] = f"c{i}.npy"
+        np.save(tmp / names[gkey], np.concatenate(parts) if parts else np.zeros(0))
+    with open(tmp / "index.pkl", "wb") as f:
+        pickle.dump((names, skeletons), f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, entry)
+
+
+def _load_cache(entry: Path) -> list[Recording]:
+    """Inverse of _save_cache; columns are read-only memory maps, so loading costs almost nothing."""
+    with open(entry / "index.pkl", "rb") as f:
+        names, skeletons = pickle.load(f)
+    columns = {gkey: np.load(entry / name, mmap_mode="r") for gkey, name in names.items()}
+    runs = []
+    for rec, layout in skeletons:
+        for topic, (spec, refs) in layout.items():
+            cols = {name: columns[gkey][a:b] for name, (gkey, a, b) in refs.items()}
+            rec.channels[topic] = Channel(spec, cols.pop("__t_ns__"), cols)
+        runs.append(rec)
+    return runs
+
+
 def read_many(paths, topics: list[str] | None = None, check_finite: bool = True, cache: bool = True,
               progress=None) -> list[Recording]:
-    """Read every recording under ``paths`` (files or folders). With ``cache``, decoded arrays are stored in
-    :func:`cache_dir` and reused while no file changed. progress: optional callable(n_done) for a progress bar.
+    """Read every recording under ``paths`` (files or folders). With ``cache``, decoded columns are stored under
+    :func:`cache_dir` and memory-mapped on the next call while no file changed. progress: callable(n_done).
     """
     files = find(paths)
-    key = _cache_key(files, topics, check_finite) if cache else None
-    entry = cache_dir() / f"{key}.pkl" if cache else None
-    if entry is not None and entry.is_file():
+    entry = cache_dir() / _cache_key(files, topics, check_finite) if cache else None
+    if entry is not None and (entry / "index.pkl").is_file():
         try:
-            with open(entry, "rb") as f:
-                return pickle.load(f)
+            return _load_cache(entry)
         except Exception:  # noqa: BLE001 - a damaged cache entry is rebuilt
-            pass
+            shutil.rmtree(entry, ignore_errors=True)
     runs = []
     for p in files:
         runs.append(read(p, topics, check_finite))
@@ -269,10 +311,7 @@ def read_many(paths, topics: list[str] | None = None, check_finite: bool = True,
     if entry is not None:
         try:
             entry.parent.mkdir(parents=True, exist_ok=True)
-            tmp = entry.with_name(f"{entry.name}.tmp-{os.getpid()}")
-            with open(tmp, "wb") as f:
-                pickle.dump(runs, f, protocol=pickle.HIGHEST_PROTOCOL)
-            os.replace(tmp, entry)
+            _save_cache(entry, runs)
         except OSError:
-            pass  # a read-only cache folder costs speed, not correctness
+            pass  # a read-only or full cache folder costs speed, not correctness
     return runs

@@ -20,7 +20,7 @@ FORMAT_VERSION = "1.0"
 """Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
 METADATA_NAME = "worldmodel"
 """Name of the MCAP metadata record that holds the run's description."""
-CHUNK_BYTES = 256 * 1024
+CHUNK_BYTES = 64 * 1024
 """Chunk size: small enough that a truncated file loses little, large enough to compress well."""
 
 
@@ -47,13 +47,14 @@ def _descriptor_set(file_descriptor) -> bytes:
 class RecordingWriter:
     """Context manager writing one recording. Use ``channel`` to declare channels, then ``write_columns``.
 
-    metadata: the run's description; values that are not strings are stored as JSON. ``format_version`` is added.
+    metadata: the run's description; every value is stored as JSON text (strings too, so "1.0" stays a string).
+    ``format_version`` is added.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: dict, library: str = "worldmodel"):
         self.path = Path(path)
-        self.metadata = {"format_version": FORMAT_VERSION,
-                         **{k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in metadata.items()}}
+        self.metadata = {k: json.dumps(v, sort_keys=True)
+                         for k, v in {"format_version": FORMAT_VERSION, **metadata}.items()}
         self.library = library
         self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
         self._file = None

@@ -1,0 +1,35 @@
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path, monkeypatch):
+    """Each test gets its own decoded-array cache folder."""
+    monkeypatch.setenv("WORLDMODEL_CACHE", str(tmp_path / "cache"))
+
+
+def rerun_cli() -> str:
+    exe = BIN / "rerun"
+    if exe.exists():
+        return str(exe)
+    found = shutil.which("rerun")
+    if not found:
+        pytest.fail("the rerun CLI (from rerun-sdk) is not installed")
+    return found
+
+
+def worldmodel(*args, cwd=None, env=None, timeout=300):
+    """Run the installed console script; returns CompletedProcess with text output."""
+    exe = BIN / "worldmodel"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "worldmodel.cli"]
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run(cmd + [str(a) for a in args], cwd=cwd, env=full_env, capture_output=True, text=True,
+                          timeout=timeout)

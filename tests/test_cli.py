@@ -1,0 +1,125 @@
+"""The worldmodel command as a user runs it: simulate, info, demo, and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import worldmodel
+from plants.recording import read
+
+
+def _arrays(path):
+    rec = read(path)
+    return {(t, f): v for t, c in rec.channels.items() for f, v in c.data.items()}
+
+
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory):
+    out = tmp_path_factory.mktemp("w1")
+    res = worldmodel("simulate", "cstr", "--runs", 6, "--steps", 80, "--seed", 5, "--fault", "random",
+                     "--out", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    return out, res
+
+
+def test_simulate_writes_one_file_per_run(one_worker):
+    out, res = one_worker
+    assert sorted(p.name for p in out.iterdir()) == [f"run-{i:05d}.mcap" for i in range(6)]
+    assert "wrote 6 runs x 80 steps" in res.stdout
+
+
+def test_same_seed_same_arrays_whatever_the_worker_count_or_shard(one_worker, tmp_path):
+    out, _ = one_worker
+    res = worldmodel("simulate", "cstr", "--runs", 6, "--steps", 80, "--seed", 5, "--fault", "random",
+                     "--out", tmp_path / "w2", "--workers", 2, "--quiet")
+    assert res.returncode == 0, res.stderr
+    for shard in ("0/2", "1/2"):
+        res = worldmodel("simulate", "cstr", "--runs", 6, "--steps", 80, "--seed", 5, "--fault", "random",
+                         "--out", tmp_path / "sharded", "--shard", shard, "--quiet")
+        assert res.returncode == 0, res.stderr
+    for i in range(6):
+        name = f"run-{i:05d}.mcap"
+        a = _arrays(out / name)
+        for other in (tmp_path / "w2" / name, tmp_path / "sharded" / name):
+            b = _arrays(other)
+            assert a.keys() == b.keys()
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{other} {k}")
+
+
+def test_different_seed_different_runs(one_worker, tmp_path):
+    out, _ = one_worker
+    res = worldmodel("simulate", "cstr", "--runs", 1, "--steps", 80, "--seed", 6, "--out", tmp_path, "--quiet")
+    assert res.returncode == 0
+    a, b = _arrays(out / "run-00000.mcap"), _arrays(tmp_path / "run-00000.mcap")
+    assert not np.array_equal(a[("/cstr/sensors", "T_K")], b[("/cstr/sensors", "T_K")])
+
+
+def test_info_on_a_file_and_a_folder(one_worker):
+    out, _ = one_worker
+    res = worldmodel("info", out / "run-00000.mcap")
+    assert res.returncode == 0, res.stderr
+    for text in ("/cstr/sensors", "/cstr/spectrum", "80 msgs", "absorbance[128] AU", "seed 5", "faults"):
+        assert text in res.stdout
+    res = worldmodel("info", out)
+    assert res.returncode == 0 and "6 recordings" in res.stdout and "policies:" in res.stdout
+    data = json.loads(worldmodel("info", out / "run-00001.mcap", "--json").stdout)
+    assert data["steps"] == 80 and data["run_index"] == 1
+    assert {c["topic"]: c["messages"] for c in data["channels"]}["/cstr/state"] == 80
+
+
+def test_existing_output_is_kept(one_worker):
+    out, _ = one_worker
+    before = (out / "run-00000.mcap").read_bytes()
+    res = worldmodel("simulate", "cstr", "--runs", 2, "--steps", 10, "--seed", 1, "--out", out, "--quiet")
+    assert res.returncode == 1
+    assert "already exists" in res.stderr and "--overwrite" in res.stderr
+    assert (out / "run-00000.mcap").read_bytes() == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (["simulate", "cstr", "--runs", "0"], "--runs"),
+    (["simulate", "cstr", "--steps", "-5"], "--steps"),
+    (["simulate", "cstr", "--seed", "x"], "--seed"),
+    (["simulate", "cstr", "--shard", "3/2"], "--shard"),
+    (["simulate", "cstr", "--fault", "meltdown"], "unknown fault"),
+    (["simulate", "cstr", "--fault", "fouling:abc"], "MAGNITUDE"),
+    (["simulate", "cstr", "--wavelengths", "12"], "64-256"),
+    (["simulate", "reactor9"], "invalid choice"),
+    (["simulate", "cstr", "--sample-period-min", "nan"], "positive"),
+    (["frobnicate"], "invalid choice"),
+    ([], "a command is needed"),
+])
+def test_bad_usage_is_one_line_and_exit_2(args, message, tmp_path):
+    res = worldmodel(*args, "--out", tmp_path) if args[:1] == ["simulate"] else worldmodel(*args)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_bad_files_are_one_line_and_nonzero(one_worker, tmp_path):
+    out, _ = one_worker
+    (tmp_path / "junk.mcap").write_bytes(b"\x00" * 100)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((out / "run-00000.mcap").read_bytes()[:200])
+    for path, message in ((tmp_path / "absent.mcap", "no such file"), (tmp_path / "junk.mcap", "not an MCAP"),
+                          (cut, "damaged")):
+        res = worldmodel("info", path)
+        assert res.returncode == 1, res.stdout
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr
+
+
+def test_demo_runs_small(tmp_path):
+    res = worldmodel("demo", "--runs", 3, "--steps", 50, "--workers", 1, "--out", tmp_path / "demo", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert len(list((tmp_path / "demo").glob("run-*.mcap"))) == 3
+    assert "3 recordings" in res.stdout and "rerun" in res.stdout
+
+
+def test_help_for_every_command():
+    for cmd in ("simulate", "info", "demo"):
+        res = worldmodel(cmd, "--help")
+        assert res.returncode == 0 and "usage: worldmodel " + cmd in res.stdout
