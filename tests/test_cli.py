@@ -112,6 +112,45 @@ def test_bad_files_are_one_line_and_nonzero(one_worker, tmp_path):
         assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr
 
 
+def test_truncated_file_shows_what_was_recovered_and_exits_1(tmp_path):
+    res = worldmodel("simulate", "cstr", "--runs", 1, "--steps", 600, "--out", tmp_path, "--quiet")
+    assert res.returncode == 0
+    data = (tmp_path / "run-00000.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 3 // 4])
+    res = worldmodel("info", cut)
+    assert res.returncode == 1
+    assert "TRUNCATED" in res.stdout and "/cstr/spectrum" in res.stdout
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "truncated" in lines[0] and "recovered" in lines[0]
+
+
+def test_ctrl_c_keeps_complete_recordings_only(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / "worldmodel"
+    proc = subprocess.Popen([str(exe), "simulate", "cstr", "--runs", "300", "--workers", "2", "--out", str(tmp_path),
+                             "--quiet"], start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("run-*.mcap")) and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    files = sorted(tmp_path.iterdir())
+    assert files and all(f.name.endswith(".mcap") for f in files), [f.name for f in files]
+    assert len(files) < 300
+    for f in files:
+        assert not read(f).truncated
+
+
 def test_demo_runs_small(tmp_path):
     res = worldmodel("demo", "--runs", 3, "--steps", 50, "--workers", 1, "--out", tmp_path / "demo", "--quiet")
     assert res.returncode == 0, res.stderr

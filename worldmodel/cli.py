@@ -229,12 +229,13 @@ def cmd_info(args) -> int:
         _print_run(runs[0])
     else:
         _print_folder(args.path, runs, errors, args.all)
-    for w in (w for r in runs for w in r["warnings"]):
-        print(f"worldmodel info: warning: {w}", file=sys.stderr)
+    warnings = [w for r in runs for w in r["warnings"]]
     if errors:
         print(f"worldmodel info: error: {len(errors)} unreadable file(s), first: {errors[0]}", file=sys.stderr)
-        return 1
-    return 0
+    elif warnings:
+        more = f" (and {len(warnings) - 1} more)" if len(warnings) > 1 else ""
+        print(f"worldmodel info: warning: {warnings[0]}{more}", file=sys.stderr)
+    return 1 if errors or warnings else 0
 
 
 def _print_folder(path, runs, errors, show_all) -> None:
