@@ -132,6 +132,51 @@ def rhs(x, p: CSTRParams, Tc_in_K, qc_L_per_min, Tf_K=None, Caf_mol_per_L=None, 
     return np.stack([dCa, dCb, dT, dTj])
 
 
+class FoldedRhs:
+    """:func:`rhs` for runs whose inputs hold over a sample interval, the inputs folded into per-run coefficients.
+
+    The same equations, rearranged so that each evaluation (seven per Dormand-Prince step) costs fewer operations::
+
+        r = g exp(-E/R / T) Ca                 g   = k0 k_factor
+        dCa = D Caf - D Ca - r                 c_r = UA UA_factor / (V rho Cp)
+        dCb = r - D Cb                         c_j = UA UA_factor / (Vj rho_c Cp_c)
+        dT  = D Tf - D T + J r - c_r (T - Tw)  e   = qc / Vj,  J = (-dH) / (rho Cp)
+        dTj = e (Tc_in - Tj) + c_j (T - Tj)    Tw  = Tj, or Tc_in for an ideal jacket (then dTj = 0)
+
+    Inputs are (m,) arrays for the m runs evaluated; x is (4, m).
+    """
+
+    def __init__(self, p: CSTRParams, Tc_in_K, qc_L_per_min, Tf_K, Caf_mol_per_L, k_factor, UA_factor):
+        self.p = p
+        D = p.dilution_per_min
+        self.D, self.J = D, p.adiabatic_rise_K_L_per_mol
+        self.DCaf, self.DTf = D * Caf_mol_per_L, D * Tf_K
+        self.g = p.k0_per_min * k_factor
+        UA = p.UA_J_per_min_K * UA_factor
+        self.c_r = UA / (p.V_L * p.rho_g_per_L * p.Cp_J_per_g_K)
+        self.c_j = UA / (p.Vj_L * p.rho_c_g_per_L * p.Cp_c_J_per_g_K)
+        self.e = qc_L_per_min / p.Vj_L
+        self.Tc = Tc_in_K
+
+    def __call__(self, x, k_scale=None, UA_scale=None):
+        """dx/dt (4, m); k_scale, UA_scale (m,) multiply k0 and UA further (continuous-time faults)."""
+        Ca, Cb, T, Tj = x
+        g = self.g if k_scale is None else self.g * k_scale
+        c_r, c_j = (self.c_r, self.c_j) if UA_scale is None else (self.c_r * UA_scale, self.c_j * UA_scale)
+        r = g * np.exp(-self.p.E_over_R_K / T) * Ca
+        out = np.empty_like(x)
+        out[0] = self.DCaf - self.D * Ca - r
+        out[1] = r - self.D * Cb
+        if self.p.jacket_dynamics:
+            dTw = T - Tj
+            out[2] = self.DTf - self.D * T + self.J * r - c_r * dTw
+            out[3] = self.e * (self.Tc - Tj) + c_j * dTw
+        else:
+            out[2] = self.DTf - self.D * T + self.J * r - c_r * (T - self.Tc)
+            out[3] = 0.0
+        return out
+
+
 def classic_rhs(x, Tc_K, p: CSTRParams = CLASSIC):
     """Classic two-state model: x = (Ca mol/L, T K), coolant temperature Tc K. Returns (dCa, dT) per minute."""
     Ca, T = x

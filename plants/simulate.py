@@ -163,6 +163,7 @@ def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch"
     t0_cool, dT_cool = fault_arrays["cooling_failure"]
     t0_stuck, _ = fault_arrays["stuck_valve"]
     decays = bool(np.any(lam_cat) or np.any(lam_foul))
+    has_stuck, has_cooling_failure = bool(np.isfinite(t0_stuck).any()), bool(np.isfinite(t0_cool).any())
     noise_T = _stack(plans, lambda pl: pl.noise["T_K"])
     t_grid = np.arange(K) * dt
     offset_T = _stack(plans, lambda pl: faults.sensor_offset(pl.faults, "T_K", t_grid))
@@ -172,6 +173,7 @@ def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch"
     X = np.empty((N, K + 1, 4))
     U_cmd, Tc_act, qc_act = np.empty((N, K)), np.empty((N, K)), np.empty((N, K))
     inputs = np.empty((6, N))  # Tc_in, qc, Tf, Caf, k_factor, UA_factor over each run's current interval
+    feed = np.stack([dist["Tf_K"], dist["Caf_mol_per_L"], dist["k_factor"], dist["UA_factor"]], axis=2)  # (N, K, 4)
     stuck = np.full(N, np.nan)
 
     def on_sample(idx, kk, xs):
@@ -188,29 +190,28 @@ def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch"
             T_meas = xs[2, pi_runs] + noise_T[idx[pi_runs], kk[pi_runs]] + offset_T[idx[pi_runs], kk[pi_runs]]
             u = u.copy()
             u[pi_runs] = pi(idx[pi_runs], T_meas, u_open[idx[pi_runs], kk[pi_runs]])
-        onset_now = (t >= t0_stuck[idx]) & np.isnan(stuck[idx])
-        stuck[idx[onset_now]] = u[onset_now]
-        u_act = np.where(np.isnan(stuck[idx]), u, stuck[idx])
-        if p.manipulated == "coolant_inlet":
-            Tc, qc = u_act, np.full(idx.size, p.qc_L_per_min)
-        else:
-            Tc, qc = np.full(idx.size, p.Tc_in_K), u_act
-        Tc = Tc + np.where(t >= t0_cool[idx], dT_cool[idx], 0.0)
+        u_act = u
+        if has_stuck:
+            onset_now = (t >= t0_stuck[idx]) & np.isnan(stuck[idx])
+            stuck[idx[onset_now]] = u[onset_now]
+            u_act = np.where(np.isnan(stuck[idx]), u, stuck[idx])
+        Tc, qc = (u_act, p.qc_L_per_min) if p.manipulated == "coolant_inlet" else (p.Tc_in_K, u_act)
+        if has_cooling_failure:
+            Tc = Tc + np.where(t >= t0_cool[idx], dT_cool[idx], 0.0)
         U_cmd[idx, kk], Tc_act[idx, kk], qc_act[idx, kk] = u, Tc, qc
-        inputs[:, idx] = [Tc, qc, dist["Tf_K"][idx, kk], dist["Caf_mol_per_L"][idx, kk],
-                          dist["k_factor"][idx, kk], dist["UA_factor"][idx, kk]]
+        inputs[0, idx], inputs[1, idx] = Tc, qc
+        inputs[2:, idx] = feed[idx, kk].T
         cache["idx"] = None
 
-    cache = {"idx": None, "u": None}
+    cache = {"idx": None, "rhs": None}
 
     def f(tt, xs, idx):
-        if cache["idx"] is not idx:  # gather each run's inputs once per solver iteration, not once per stage
-            cache["idx"], cache["u"] = idx, inputs[:, idx]
-        Tc_i, qc_i, Tf_i, Caf_i, kf, uf = cache["u"]
+        if cache["idx"] is not idx:  # fold each run's inputs once per solver iteration, not once per stage
+            cache["idx"], cache["rhs"] = idx, cstr.FoldedRhs(p, *inputs[:, idx])
         if decays:
-            kf = kf * np.exp(-lam_cat[idx] * np.maximum(tt - t0_cat[idx], 0.0))
-            uf = uf * np.exp(-lam_foul[idx] * np.maximum(tt - t0_foul[idx], 0.0))
-        return cstr.rhs(xs, p, Tc_i, qc_i, Tf_i, Caf_i, kf, uf)
+            return cache["rhs"](xs, np.exp(-lam_cat[idx] * np.maximum(tt - t0_cat[idx], 0.0)),
+                                np.exp(-lam_foul[idx] * np.maximum(tt - t0_foul[idx], 0.0)))
+        return cache["rhs"](xs)
 
     x0 = np.stack([pl.x0 for pl in plans], axis=1)
     if integrator == "batch":

@@ -86,3 +86,16 @@ def test_bad_arguments_raise():
         cstr.steady_states(300.0, cstr.CSTRParams())  # jacketed params are not the classic model
     with pytest.raises(ValueError):
         cstr.CSTRParams(V_L=-1.0)
+
+
+@pytest.mark.parametrize("jacket", [True, False])
+def test_folded_rhs_is_the_same_model(jacket):
+    rng = np.random.default_rng(1)
+    m = 40
+    p = cstr.CSTRParams(jacket_dynamics=jacket)
+    x = np.stack([rng.uniform(0.01, 1, m), rng.uniform(0, 1, m), rng.uniform(300, 500, m), rng.uniform(280, 330, m)])
+    inputs = (rng.uniform(280, 310, m), rng.uniform(20, 200, m), rng.uniform(340, 360, m), rng.uniform(0.9, 1.1, m),
+              rng.uniform(0.5, 1, m), rng.uniform(0.5, 1.5, m))
+    ks, us = rng.uniform(0.3, 1, m), rng.uniform(0.3, 1, m)
+    ref = cstr.rhs(x, p, inputs[0], inputs[1], inputs[2], inputs[3], inputs[4] * ks, inputs[5] * us)
+    np.testing.assert_allclose(cstr.FoldedRhs(p, *inputs)(x, ks, us), ref, rtol=1e-10, atol=1e-9)
