@@ -78,8 +78,8 @@ def parse(spec: str) -> tuple[str, float | None, float | None]:
     return kind, magnitude, onset
 
 
-def draw(kind: str, duration_min: float, rng: np.random.Generator, magnitude: float | None = None,
-         onset_min: float | None = None) -> Fault:
+def draw(kind: str, magnitude: float | None = None, onset_min: float | None = None, *, duration_min: float,
+         rng: np.random.Generator) -> Fault:
     """A fault of ``kind``; a magnitude or onset left as None is drawn at random (onset in 20-70 % of the run)."""
     lo, hi = KINDS[kind][1]
     m = rng.uniform(lo, hi) if magnitude is None else magnitude

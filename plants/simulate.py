@@ -64,9 +64,9 @@ class ReactorCampaign:
             raise ValueError(f"sample period must be positive, got {self.sample_period_min} min")
         if not 0 <= self.fault_probability <= 1:
             raise ValueError(f"fault_probability must be within 0-1, got {self.fault_probability}")
-        for spec in self.faults:
-            if spec not in ("random", "none"):
-                faults.parse(spec)
+        kinds = [faults.parse(spec)[0] for spec in self.faults if spec not in ("random", "none")]
+        if len(set(kinds)) != len(kinds):
+            raise ValueError("a run holds at most one fault of each kind: " + ", ".join(kinds))
 
     @property
     def duration_min(self) -> float:
@@ -118,20 +118,15 @@ def plan(cfg: ReactorCampaign, seed: int, index: int) -> RunPlan:
     Tj0 = T0 - rng.uniform(*cfg.initial.Tj_below_T_K)
     x0 = np.array([Ca0, max(p.Caf_mol_per_L - Ca0, 0.0), T0, Tj0])
     dist = disturbances.sample(cfg.disturbances, p.Tf_K, p.Caf_mol_per_L, steps, dt, rng)
-    schedule = []
+    schedule = [faults.draw(*faults.parse(spec), duration_min=cfg.duration_min, rng=fault_rng)
+                for spec in cfg.faults if spec not in ("random", "none")]
     for spec in cfg.faults:
-        if spec == "none":
-            continue
-        if spec == "random":
-            if fault_rng.uniform() < cfg.fault_probability:
-                kind_f = list(faults.KINDS)[fault_rng.integers(len(faults.KINDS))]
-                schedule.append(faults.draw(kind_f, cfg.duration_min, fault_rng))
-            continue
-        kind_f, magnitude, onset = faults.parse(spec)
-        schedule.append(faults.draw(kind_f, cfg.duration_min, fault_rng, magnitude, onset))
-    kinds = [f.kind for f in schedule]
-    if len(set(kinds)) != len(kinds):
-        raise ValueError("a run holds at most one fault of each kind")
+        if spec == "random" and fault_rng.uniform() < cfg.fault_probability:
+            # a random fault of a kind the run does not have yet
+            free = [k for k in faults.KINDS if k not in {f.kind for f in schedule}]
+            if free:
+                schedule.append(faults.draw(free[fault_rng.integers(len(free))], duration_min=cfg.duration_min,
+                                             rng=fault_rng))
     noise = {name: cfg.sensors.sigma(name) * noise_rng.standard_normal(steps) for name in sensors.SCALARS}
     return RunPlan(index, seed, kind, u_open, tuple(schedule), x0, dist, noise, _seeds(seed, index)[3])
 

@@ -99,20 +99,22 @@ def _add_simulate(sub) -> None:
 
 
 def _campaign_config(args):
+    """The campaign configuration the flags describe; flags that are fine alone but not together are usage errors."""
     import dataclasses
 
     from plants import cstr, disturbances, policies, sensors
     from plants.simulate import ReactorCampaign
 
-    if not 64 <= args.wavelengths <= 256:
-        raise UsageError(f"worldmodel simulate: error: --wavelengths must be within 64-256, got {args.wavelengths}")
-    plant = cstr.CSTRParams(jacket_dynamics=not args.no_jacket, manipulated=args.manipulated)
-    return ReactorCampaign(
-        steps=args.steps, sample_period_min=args.sample_period_min, plant=plant,
-        policy=policies.PolicyConfig(kind=args.policy),
-        disturbances=dataclasses.replace(disturbances.DisturbanceConfig(), enabled=not args.no_disturbances),
-        sensors=sensors.SensorConfig(n_wavelengths=args.wavelengths),
-        faults=tuple(args.fault), fault_probability=args.fault_probability)
+    try:
+        return ReactorCampaign(
+            steps=args.steps, sample_period_min=args.sample_period_min,
+            plant=cstr.CSTRParams(jacket_dynamics=not args.no_jacket, manipulated=args.manipulated),
+            policy=policies.PolicyConfig(kind=args.policy),
+            disturbances=dataclasses.replace(disturbances.DisturbanceConfig(), enabled=not args.no_disturbances),
+            sensors=sensors.SensorConfig(n_wavelengths=args.wavelengths),
+            faults=tuple(args.fault), fault_probability=args.fault_probability)
+    except ValueError as exc:
+        raise UsageError(f"worldmodel simulate: error: {exc} (see 'worldmodel simulate --help')") from None
 
 
 def _progress(total: int, desc: str, quiet: bool):
