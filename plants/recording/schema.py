@@ -14,9 +14,10 @@ from functools import cached_property
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-ROLES = ("observation", "action", "state", "event", "log", "static")
+ROLES = ("observation", "action", "state", "event", "log", "static", "reward")
 """What a channel holds: sensor readings, manipulated inputs, the true hidden state, ground-truth events,
-human-readable log lines, or data written once (geometry)."""
+human-readable log lines, data written once (geometry), or the task's reward signal (reward and discount of a
+reinforcement-learning environment, one message per sample)."""
 
 _PROTO_TYPE = {
     "float64": descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE,
