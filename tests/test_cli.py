@@ -86,7 +86,9 @@ def test_existing_output_is_kept(one_worker):
     (["simulate", "cstr", "--fault", "meltdown"], "unknown fault"),
     (["simulate", "cstr", "--fault", "fouling:abc"], "MAGNITUDE"),
     (["simulate", "cstr", "--wavelengths", "12"], "64-256"),
-    (["simulate", "reactor9"], "invalid choice"),
+    (["simulate", "reactor9"], "unknown plant"),
+    (["simulate", "cstr", "--policy", "ou"], "not a reactor policy"),
+    (["simulate", "dmc:cartpole-swingup", "--fault", "random"], "only apply to the reactor"),
     (["simulate", "cstr", "--sample-period-min", "nan"], "positive"),
     (["frobnicate"], "invalid choice"),
     ([], "a command is needed"),
@@ -162,3 +164,27 @@ def test_help_for_every_command():
     for cmd in ("simulate", "info", "demo"):
         res = worldmodel(cmd, "--help")
         assert res.returncode == 0 and "usage: worldmodel " + cmd in res.stdout
+
+
+def test_simulate_dm_control_and_gym_episodes(tmp_path):
+    for plant in ("dmc:cartpole-swingup", "gym:Pendulum-v1"):
+        out = tmp_path / plant.replace(":", "-")
+        res = worldmodel("simulate", plant, "--runs", 2, "--steps", 20, "--policy", "ou", "--out", out, "--quiet")
+        assert res.returncode == 0, res.stderr
+        assert "wrote 2 episodes" in res.stdout
+        res = worldmodel("info", out / "run-00001.mcap")
+        assert res.returncode == 0, res.stderr
+        assert "/obs" in res.stdout and "/action" in res.stdout and plant in res.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["simulate", "dmc:cartpole-fly"], "cartpole-swingup"),
+    (["simulate", "gym:NoSuchEnv-v0"], "Pendulum-v1"),
+    (["simulate", "gym:CartPole-v1", "--policy", "ou"], "ou"),
+    (["simulate", "dmc:cartpole-swingup", "--policy", "prbs"], "not an exploration policy"),
+])
+def test_bad_mujoco_usage_is_one_line_and_exit_2(args, message, tmp_path):
+    res = worldmodel(*args, "--out", tmp_path, "--steps", 5, "--runs", 1)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], res.stderr

@@ -65,41 +65,52 @@ def _fault(text: str) -> str:
     return text
 
 
-PLANTS = ("cstr",)
+REACTOR_DEFAULTS = {"fault": [], "fault_probability": 0.5, "sample_period_min": 0.1, "manipulated": "coolant_inlet",
+                    "wavelengths": 128, "no_disturbances": False, "no_jacket": False}
+"""Flags that only the reactor takes, with their defaults."""
 
 
 def _add_simulate(sub) -> None:
     from plants import faults, policies
 
-    p = sub.add_parser("simulate", help="simulate plant runs and record each to an MCAP file",
-                       description="Simulate a campaign of plant runs; each run is written to DIR/run-NNNNN.mcap.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("plant", choices=PLANTS, help="which plant: the stirred-tank reactor")
-    p.add_argument("--runs", type=_positive_int, default=16, help="runs in the campaign")
-    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign seed; run i depends on (seed, i) only")
-    p.add_argument("--out", type=Path, default=Path("recordings/cstr"), help="output folder")
-    p.add_argument("--policy", choices=policies.KINDS + ("mixed",), default="mixed",
-                   help="coolant policy; 'mixed' draws one per run")
-    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="SPEC",
-                   help="fault for every run: 'random', or KIND[:MAGNITUDE][@ONSET_MIN] with KIND one of "
-                        f"{', '.join(faults.KINDS)}; repeatable")
-    p.add_argument("--fault-probability", type=_fraction, default=0.5, help="share of runs faulted under 'random'")
-    p.add_argument("--sample-period-min", type=_positive_float, default=0.1, help="sample period, minutes")
-    p.add_argument("--manipulated", choices=("coolant_inlet", "coolant_flow"), default="coolant_inlet",
-                   help="the coolant variable the policy moves")
-    p.add_argument("--wavelengths", type=int, default=128, help="spectrometer channels (64-256)")
-    p.add_argument("--no-disturbances", action="store_true", help="hold the feed at nominal, no events")
-    p.add_argument("--no-jacket", action="store_true", help="ideal jacket: the classic two-state reactor")
-    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes")
+    p = sub.add_parser(
+        "simulate", help="simulate plant runs and record each to an MCAP file",
+        description="Simulate a campaign of plant runs (episodes); each is written to DIR/run-NNNNN.mcap. "
+                    "PLANT is 'cstr' (the stirred-tank reactor), 'dmc:DOMAIN-TASK' (dm_control, e.g. "
+                    "dmc:cartpole-swingup) or 'gym:ENV_ID' (Gymnasium, e.g. gym:Pendulum-v1).")
+    p.add_argument("plant", metavar="PLANT", help="cstr, dmc:DOMAIN-TASK or gym:ENV_ID")
+    p.add_argument("--runs", type=_positive_int, default=16, help="runs (episodes) in the campaign (default 16)")
+    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (default 600)")
+    p.add_argument("--seed", type=_nonneg_int, default=0,
+                   help="campaign seed; run i depends on (seed, i) only (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default recordings/PLANT)")
+    p.add_argument("--policy", default=None,
+                   help=f"cstr: {', '.join(policies.KINDS + ('mixed',))} (default mixed: one per run); "
+                        "dmc/gym: uniform, repeat, ou (default uniform)")
+    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--shard", type=_shard, default=(0, 1), metavar="i/n",
-                   help="simulate only runs with index = i mod n (cluster job arrays)")
+                   help="simulate only runs with index = i mod n, for cluster job arrays (default 0/1)")
     p.add_argument("--overwrite", action="store_true", help="replace recordings that already exist")
+    p.add_argument("--pixels", action="store_true", help="dmc: also record camera frames (needs EGL or OSMesa)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    r = p.add_argument_group("reactor only")
+    r.add_argument("--fault", type=_fault, action="append", default=None, metavar="SPEC",
+                   help="fault for every run: 'random', or KIND[:MAGNITUDE][@ONSET_MIN] with KIND one of "
+                        f"{', '.join(faults.KINDS)}; repeatable (default none)")
+    r.add_argument("--fault-probability", type=_fraction, default=None,
+                   help="share of runs faulted under 'random' (default 0.5)")
+    r.add_argument("--sample-period-min", type=_positive_float, default=None,
+                   help="sample period, minutes (default 0.1)")
+    r.add_argument("--manipulated", choices=("coolant_inlet", "coolant_flow"), default=None,
+                   help="the coolant variable the policy moves (default coolant_inlet)")
+    r.add_argument("--wavelengths", type=int, default=None, help="spectrometer channels, 64-256 (default 128)")
+    r.add_argument("--no-disturbances", action="store_true", default=None, help="hold the feed at nominal")
+    r.add_argument("--no-jacket", action="store_true", default=None,
+                   help="ideal jacket: the classic two-state reactor")
 
 
 def _campaign_config(args):
-    """The campaign configuration the flags describe; flags that are fine alone but not together are usage errors."""
+    """The reactor campaign the flags describe; flags that are fine alone but not together are usage errors."""
     import dataclasses
 
     from plants import cstr, disturbances, policies, sensors
@@ -120,12 +131,37 @@ def _campaign_config(args):
 def _progress(total: int, desc: str, quiet: bool):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True)
+    # delay: no bar at all for a command that fails its checks or finishes at once
+    return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True, delay=1.0)
+
+
+def _usage(message: str) -> UsageError:
+    return UsageError(f"worldmodel simulate: error: {message} (see 'worldmodel simulate --help')")
 
 
 def cmd_simulate(args) -> int:
-    from plants import campaign
+    if args.out is None:
+        args.out = Path("recordings") / args.plant.replace(":", "-").replace("/", "-")
+    if args.plant == "cstr":
+        return _simulate_reactor(args)
+    if args.plant.startswith(("dmc:", "gym:")):
+        return _simulate_mujoco(args)
+    raise _usage(f"unknown plant {args.plant!r}: use cstr, dmc:DOMAIN-TASK (e.g. dmc:cartpole-swingup) "
+                 "or gym:ENV_ID (e.g. gym:Pendulum-v1)")
 
+
+def _simulate_reactor(args) -> int:
+    from plants import campaign, policies
+
+    for name, default in REACTOR_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+    args.policy = args.policy or "mixed"
+    if args.policy not in policies.KINDS + ("mixed",):
+        raise _usage(f"policy {args.policy!r} is not a reactor policy; choose from "
+                     f"{', '.join(policies.KINDS + ('mixed',))}")
+    if args.pixels:
+        raise _usage("--pixels is for dm_control plants")
     cfg = _campaign_config(args)
     indices = campaign.shard_indices(args.runs, args.shard)
     start = time.perf_counter()
@@ -139,6 +175,38 @@ def cmd_simulate(args) -> int:
     runaways = sum(s["runaway"] for s in summaries)
     print(f"wrote {len(summaries)} runs x {args.steps} steps to {args.out} in {time.perf_counter() - start:.1f} s "
           f"({faulted} with faults, {runaways} with a runaway above {cfg.safety_limit_K:g} K)")
+    return 0
+
+
+def _simulate_mujoco(args) -> int:
+    reactor_flags = [f"--{n.replace('_', '-')}" for n in REACTOR_DEFAULTS if getattr(args, n) is not None]
+    if reactor_flags:
+        raise _usage(f"{', '.join(reactor_flags)} only apply to the reactor (cstr)")
+    from plants import campaign, mujoco_plants
+
+    policy = args.policy or "uniform"
+    try:
+        mujoco_plants.parse_plant(args.plant)
+        if policy not in mujoco_plants.POLICIES:
+            raise ValueError(f"policy {policy!r} is not an exploration policy; choose from "
+                             f"{', '.join(mujoco_plants.POLICIES)}")
+    except ValueError as exc:
+        raise _usage(str(exc)) from None
+    indices = campaign.shard_indices(args.runs, args.shard)
+    start = time.perf_counter()
+    bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
+    try:
+        summaries = mujoco_plants.run_campaign(args.plant, args.out, args.runs, args.steps, args.seed, policy=policy,
+                                               workers=args.workers, shard=args.shard, overwrite=args.overwrite,
+                                               progress=bar.update, pixels=args.pixels)
+    except ValueError as exc:  # run_campaign checks its arguments against the plant before writing anything
+        raise _usage(str(exc)) from None
+    finally:
+        bar.close()
+    steps = sum(s["steps"] for s in summaries)
+    mean_return = sum(s["return"] for s in summaries) / max(1, len(summaries))
+    print(f"wrote {len(summaries)} episodes ({steps} steps) to {args.out} in {time.perf_counter() - start:.1f} s "
+          f"(mean return {mean_return:.3g})")
     return 0
 
 
@@ -261,8 +329,7 @@ def _add_demo(sub) -> None:
 
 def cmd_demo(args) -> int:
     ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
-                            policy="mixed", fault=["random"], fault_probability=0.5, sample_period_min=0.1,
-                            manipulated="coolant_inlet", wavelengths=128, no_disturbances=False, no_jacket=False,
+                            policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
                             workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
     print(f"[1/2] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
     cmd_simulate(ns)
@@ -299,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
-    except (RecordingError, FileExistsError, ValueError, OSError) as exc:
+    except (RecordingError, FileExistsError, ValueError, OSError, RuntimeError) as exc:
         print(f"worldmodel: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -193,7 +193,7 @@ def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite:
         except Exception as exc:  # noqa: BLE001 - foreign or damaged payloads
             raise RecordingError(f"{path}: channel {topic} does not decode as {spec.message}: {exc}") from None
         rec.channels[topic] = Channel(spec, t_ns, data)
-        if check_finite and spec.role in ("observation", "action", "state"):
+        if check_finite and spec.role in ("observation", "action", "state", "reward"):
             for name, values in data.items():
                 bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
                 if bad.any():
