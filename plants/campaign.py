@@ -14,6 +14,7 @@ import os
 import platform
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -168,32 +169,34 @@ def _chunks(indices: list[int], workers: int, chunk: int | None) -> list[list[in
     return [indices[i:i + chunk] for i in range(0, len(indices), chunk)]
 
 
-def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, seed: int, workers: int = 1,
-                 shard: tuple[int, int] = (0, 1), overwrite: bool = False, progress=None,
-                 chunk: int | None = None) -> list[dict]:
-    """Simulate and record runs ``shard_indices(runs, shard)`` into ``out_dir``; returns one summary per run.
-
-    progress: optional callable(n_runs_done). Refuses to replace existing recordings unless ``overwrite``.
-    """
+def check_output(out_dir: str | os.PathLike, indices: list[int], overwrite: bool) -> Path:
+    """The output folder, after making sure no existing recording would be replaced (unless ``overwrite``)."""
     out = Path(out_dir)
-    indices = shard_indices(runs, shard)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out} exists and is not a folder")
     existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
     if existing and not overwrite:
         raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
                               f"choose another --out or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def run_chunks(work, tasks: list[list[int]], workers: int, progress=None) -> list[dict]:
+    """Run ``work(task) -> summaries`` for every task, here or in spawned worker processes; sorted summaries.
+
+    work must be picklable (a module-level function, or a functools.partial of one). On any error or Ctrl-C the
+    pending tasks are cancelled; files the finished tasks wrote stay (each one is written atomically).
+    """
     summaries: list[dict] = []
-    tasks = _chunks(indices, workers, chunk)
     if workers <= 1:
         for task in tasks:
-            summaries += _simulate_and_write(cfg, seed, runs, task, str(out))
+            result = work(task)
+            summaries += result
             if progress:
-                progress(len(task))
+                progress(len(result))
     else:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = [pool.submit(_simulate_and_write, cfg, seed, runs, task, str(out)) for task in tasks]
+            futures = [pool.submit(work, task) for task in tasks]
             try:
                 for fut in as_completed(futures):
                     result = fut.result()
@@ -205,3 +208,17 @@ def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, se
                     fut.cancel()
                 raise
     return sorted(summaries, key=lambda s: s["index"])
+
+
+def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, seed: int, workers: int = 1,
+                 shard: tuple[int, int] = (0, 1), overwrite: bool = False, progress=None,
+                 chunk: int | None = None) -> list[dict]:
+    """Simulate and record runs ``shard_indices(runs, shard)`` into ``out_dir``; returns one summary per run.
+
+    progress: optional callable(n_runs_done). Refuses to replace existing recordings unless ``overwrite``.
+    """
+    indices = shard_indices(runs, shard)
+    out = check_output(out_dir, indices, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    work = partial(_simulate_and_write, cfg, seed, runs, out_dir=str(out))
+    return run_chunks(work, _chunks(indices, workers, chunk), workers, progress)

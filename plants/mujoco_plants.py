@@ -23,10 +23,9 @@ import math
 import os
 import platform
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from functools import partial
 from importlib import metadata as _metadata
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,7 @@ if _USER_GL is None and "dm_control" not in sys.modules and "mujoco" not in sys.
     os.environ["MUJOCO_GL"] = "disable"
 
 from . import __version__, mujoco_scene  # noqa: E402
-from .campaign import run_path, shard_indices  # noqa: E402
+from .campaign import check_output, run_chunks, run_path, shard_indices  # noqa: E402
 from .exploration import POLICIES, ActionSpace, PolicyConfig  # noqa: E402
 from .exploration import actions as policy_actions  # noqa: E402
 from .exploration import check as check_policy  # noqa: E402
@@ -402,14 +401,8 @@ def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: 
     cfg = EpisodeConfig(int(steps), PolicyConfig(policy, repeat, theta, sigma), bool(pixels), int(image_size),
                         image_format)
     backend = _pixel_backend() if pixels and p.family == "dmc" else None
-    out = Path(out_dir)
     indices = shard_indices(int(runs), shard)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder")
-    existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
-                              f"choose another --out or pass --overwrite")
+    out = check_output(out_dir, indices, overwrite)
     sim = _preflight(p, cfg, backend)
     check_policy(cfg.policy, sim.action_space, p.name)
     out.mkdir(parents=True, exist_ok=True)
@@ -417,18 +410,6 @@ def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: 
         return _simulate_and_write(p.name, cfg, seed, runs, indices, str(out), sim, progress)
     chunk = max(1, min(20, math.ceil(len(indices) / (4 * workers))))
     tasks = [indices[i:i + chunk] for i in range(0, len(indices), chunk)]
-    summaries: list[dict] = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_simulate_and_write, p.name, cfg, seed, runs, task, str(out)) for task in tasks]
-        try:
-            for fut in as_completed(futures):
-                result = fut.result()
-                summaries += result
-                if progress:
-                    progress(len(result))
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
-    return sorted(summaries, key=lambda s: s["index"])
+    work = partial(_simulate_and_write, p.name, cfg, seed, runs, out_dir=str(out))
+    return run_chunks(work, tasks, workers, progress)
 
