@@ -25,22 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, mujoco_scene
-from .recording import ChannelSpec, FieldSpec, RecordingWriter
+from .recording import ChannelSpec, FieldSpec, RecordingWriter, foxglove
 
 RESTORE = ("physics.data.qpos[:] = qpos; physics.data.qvel[:] = qvel; physics.data.act[:] = act (if any); "
            "physics.data.time = time; physics.forward()")
-
-
-class _Encoded:
-    """Already-serialized protobuf bytes, accepted by RecordingWriter.write_message like a message object."""
-
-    __slots__ = ("data",)
-
-    def __init__(self, data: bytes):
-        self.data = data
-
-    def SerializeToString(self) -> bytes:  # noqa: N802 - protobuf's name
-        return self.data
 
 
 def _events_spec() -> ChannelSpec:
@@ -171,9 +159,7 @@ def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict) -> 
                                                      for f in chans["physics"].fields})
         if fam == "dmc":
             w.foreign_channel("/tf", FrameTransforms, "state", doc="body poses: parent 'world', child = body name")
-            for t, data in zip(t_ns.tolist(), mujoco_scene.frame_transforms(t_ns, sim.bodies[1:], b["xpos"],
-                                                                             b["xquat"])):
-                w.write_message("/tf", t, _Encoded(data))
+            w.write_encoded("/tf", t_ns, foxglove.frame_transforms(t_ns, sim.bodies[1:], b["xpos"], b["xquat"]))
         if sim.cfg.pixels:
             from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 

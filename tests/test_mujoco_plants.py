@@ -13,6 +13,7 @@ import pytest
 
 from conftest import ROOT, rerun_cli
 from plants import exploration, mujoco_plants as mp, mujoco_scene
+from plants.recording import foxglove
 from plants.recording import read
 
 from dm_control import suite  # noqa: E402  (after plants.mujoco_plants, which picks MUJOCO_GL)
@@ -239,7 +240,7 @@ def test_frame_transforms_bytes_parse_for_every_timestamp_length():
     xpos, xquat = rng.normal(size=(len(t), 3, 3)), rng.normal(size=(len(t), 3, 4))
     xpos[0, 0] = 0.0  # explicit zeros are valid protobuf
     names = ["a", "body_7", "x" * 200]
-    for k, data in enumerate(mujoco_scene.frame_transforms(t, names, xpos, xquat)):
+    for k, data in enumerate(foxglove.frame_transforms(t, names, xpos, xquat)):
         msg = FrameTransforms.FromString(data)
         assert [m.child_frame_id for m in msg.transforms] == names
         for b, m in enumerate(msg.transforms):

@@ -16,7 +16,7 @@ from mcap.writer import CompressionType, Writer
 from . import codec
 from .schema import ChannelSpec
 
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 """Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
 METADATA_NAME = "worldmodel"
 """Name of the MCAP metadata record that holds the run's description."""
@@ -113,6 +113,12 @@ class RecordingWriter:
         blob = encoded.tobytes()
         for i, t in enumerate(np.asarray(t_ns, dtype=np.int64).tolist()):
             self._add(cid, t, blob[i * size:(i + 1) * size])
+
+    def write_encoded(self, topic: str, t_ns, datas: list[bytes]) -> None:
+        """Write already-serialized messages (e.g. from :mod:`plants.recording.foxglove`) at times t_ns (n,)."""
+        cid = self._channels[topic]
+        for t, data in zip(np.asarray(t_ns, dtype=np.int64).tolist(), datas):
+            self._add(cid, t, data)
 
     def write_message(self, topic_or_spec, t_ns: int, message) -> None:
         """Write one protobuf message (an instance of the channel's message class) at t_ns."""
