@@ -364,15 +364,30 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_simulate(sub)
     _add_info(sub)
+    from .cli_train import add_bench, add_train
+
+    add_train(sub)
     _add_demo(sub)
+    add_bench(sub)
     return parser
 
 
-COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "demo": cmd_demo}
+def _model_command(name: str):
+    def run(args) -> int:
+        from . import cli_train
+
+        return getattr(cli_train, f"cmd_{name}")(args)
+    return run
+
+
+COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "train": _model_command("train"), "demo": cmd_demo,
+            "bench": _model_command("bench")}
 
 
 def main(argv: list[str] | None = None) -> int:
     from plants.recording import RecordingError
+
+    from .errors import CheckpointError, DataError, TrainError
 
     try:
         args = build_parser().parse_args(argv)
@@ -383,7 +398,8 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
-    except (RecordingError, FileExistsError, ValueError, OSError, RuntimeError) as exc:
+    except (RecordingError, DataError, TrainError, CheckpointError, FileExistsError, ValueError, OSError,
+            RuntimeError) as exc:
         print(f"worldmodel: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

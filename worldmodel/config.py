@@ -1,0 +1,129 @@
+"""Typed configuration of the world model, its data and its training; saved whole into every checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
+MODEL_KINDS = ("rssm", "transformer")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and loss weights. Defaults follow DreamerV3 scaled to small vector observations."""
+
+    kind: str = "rssm"
+    """'rssm' (recurrent state-space model) or 'transformer' (causal transformer over the same latents)."""
+    stochastic: str = "categorical"
+    """Stochastic state z: 'categorical' (stoch x classes one-hots), 'gaussian' (stoch dims), 'none' (deterministic)."""
+    deter: int = 256
+    """Size of the deterministic state h (GRU), or the transformer's model width."""
+    hidden: int = 256
+    """Hidden units of the input layer and of the prior / posterior heads."""
+    stoch: int = 32
+    """Number of categorical variables (or Gaussian dimensions) in z."""
+    classes: int = 32
+    """Classes per categorical variable."""
+    unimix: float = 0.01
+    """Share of the uniform distribution mixed into every categorical (DreamerV3: 1 %)."""
+    embed: int = 256
+    """Size of the encoder output e_t."""
+    encoder_layers: int = 2
+    encoder_units: int = 256
+    decoder_layers: int = 2
+    decoder_units: int = 256
+    obs_loss: str = "symlog_mse"
+    """Reconstruction loss: 'symlog_mse' or 'gaussian_nll' (learned per-dimension scale)."""
+    kl_dyn: float = 0.5
+    """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
+    kl_rep: float = 0.1
+    """Weight of the representation term KL(posterior || sg(prior)), which regularises the posterior."""
+    free_nats: float = 1.0
+    """Free bits: each KL term, summed over the latent variables, is clipped from below at this many nats."""
+    transformer_layers: int = 2
+    transformer_heads: int = 4
+    transformer_context: int = 64
+    """Longest history the transformer attends to, steps."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+        if self.stochastic not in STOCHASTIC_KINDS:
+            raise ValueError(f"stochastic must be one of {STOCHASTIC_KINDS}, got {self.stochastic!r}")
+        if self.obs_loss not in ("symlog_mse", "gaussian_nll"):
+            raise ValueError(f"obs_loss must be 'symlog_mse' or 'gaussian_nll', got {self.obs_loss!r}")
+        for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if not 0 <= self.unimix < 1:
+            raise ValueError("unimix must be within [0, 1)")
+        if self.kind == "transformer" and self.deter % self.transformer_heads:
+            raise ValueError("the transformer's width (deter) must be divisible by transformer_heads")
+
+    @property
+    def z_size(self) -> int:
+        """Flattened size of z."""
+        if self.stochastic == "categorical":
+            return self.stoch * self.classes
+        return self.stoch
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which channels are observations and actions, and how the runs are split."""
+
+    obs: tuple[str, ...] = ()
+    """Observation channels (topics); empty: the recordings' observation_channels metadata."""
+    action: tuple[str, ...] = ()
+    """Action channels; empty: the recordings' action_channels metadata."""
+    validation_fraction: float = 0.1
+    """Share of runs held out for validation (at least one run). Split by run, never by time."""
+    split_seed: int = 0
+    """Seed of the run permutation that decides the split."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000
+    batch: int = 16
+    seq: int = 64
+    lr: float = 3e-4
+    """Peak learning rate of AdamW."""
+    warmup: int = 200
+    """Linear learning-rate warm-up, optimiser steps."""
+    weight_decay: float = 0.0
+    grad_clip: float = 100.0
+    """Global gradient-norm clip."""
+    seed: int = 0
+    validate_every: int = 250
+    """Optimiser steps between validations (and the last step)."""
+    horizons: tuple[int, ...] = (1, 5, 10, 20)
+    """Open-loop horizons (steps after the context) at which validation reports normalised MSE."""
+    context: int = 16
+    """Observed steps before open-loop prediction in validation."""
+    checkpoint_every: int = 500
+    """Optimiser steps between checkpoints (one is also written at the end and on Ctrl-C)."""
+    checkpoint_minutes: float = 10.0
+    """Also checkpoint when this much wall time passed since the last one."""
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def to_dict(cfg) -> dict:
+    return asdict(cfg)
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def run_config_from_dict(d: dict) -> RunConfig:
+    """Inverse of ``to_dict(RunConfig)``; raises TypeError / ValueError on unknown or invalid fields."""
+    return RunConfig(model=ModelConfig(**_tuples(d["model"])), data=DataConfig(**_tuples(d["data"])),
+                     train=TrainConfig(**_tuples(d["train"])))

@@ -1,0 +1,223 @@
+"""The trainer: one visible loop. Sample a batch, compute the loss, step AdamW, log, validate, checkpoint.
+
+Under ``torchrun --nproc_per_node=K`` the same loop runs with DistributedDataParallel (gloo on CPU, NCCL on CUDA):
+every rank draws its own sequences, gradients are averaged, rank 0 writes metrics and checkpoints.
+
+Outputs in the run folder: ``checkpoint.pt`` (latest; atomically replaced), ``metrics.jsonl`` (one JSON object per
+logged step or validation), ``config.json`` (the full configuration, for reading without torch).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from . import __version__, checkpoint
+from .config import RunConfig, run_config_from_dict, to_dict
+from .data import Dataset, SequenceSampler
+from .loss import world_model_loss
+from .model import DataSpec, WorldModel
+from .openloop import horizon_nmse
+from .errors import TrainError  # noqa: F401 - raised here, importable from here
+
+
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("WM_DEVICE") == "cuda"
+                                else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
+    torch.manual_seed(cfg.train.seed)
+    model = WorldModel(cfg.model, data.spec)
+    model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
+    return model.to(device)
+
+
+def _versions() -> dict:
+    return {"worldmodel": __version__, "torch": torch.__version__, "numpy": np.__version__,
+            "python": platform.python_version()}
+
+
+def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
+          log=print, stop_after: int | None = None) -> dict:
+    """Train on ``data`` into the folder ``out``; returns the last validation figures.
+
+    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``). stop_after: end after this
+    many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
+    """
+    out = Path(out)
+    rank, world = _distributed()
+    device = cfg.train.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainError("--device cuda asked for, but torch sees no CUDA device")
+    model = build_model(cfg, data, device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, eps=1e-6)
+    warm = max(1, cfg.train.warmup)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm))
+    sampler = SequenceSampler(data.train, cfg.train.seq, cfg.train.batch, cfg.train.seed, rank)
+    step = 0
+    ckpt_path = out / "checkpoint.pt"
+    if resume:
+        state = checkpoint.load(ckpt_path)
+        try:
+            saved = run_config_from_dict(state["config"])
+        except (TypeError, ValueError, KeyError):
+            raise TrainError(f"{ckpt_path}: its configuration is not one this version understands") from None
+        if saved != cfg:
+            diff = _config_diff(to_dict(saved), to_dict(cfg))
+            raise TrainError(f"--resume with a changed configuration ({diff}); use a new --out or the same flags")
+        if state["data"] != data.describe():
+            raise TrainError(f"{ckpt_path}: the data's channels differ from the checkpoint's")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sampler.load_state_dict(state["sampler"][rank] if rank < len(state["sampler"]) else state["sampler"][0])
+        torch.set_rng_state(state["torch_rng"])
+        step = int(state["step"])
+    elif ckpt_path.exists():
+        raise TrainError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions()})
+
+    def save() -> None:
+        samplers = [sampler.state_dict()]
+        if world > 1:
+            gathered = [None] * world
+            dist.all_gather_object(gathered, sampler.state_dict())
+            samplers = gathered
+        if rank == 0:
+            checkpoint.save(ckpt_path, {
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "sampler": samplers, "torch_rng": torch.get_rng_state(), "step": step, "config": to_dict(cfg),
+                "data": data.describe(), "versions": _versions(),
+                "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
+                                                                          "act_std")}})
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.train.steps, initial=step, desc="train", unit="step", disable=not progress or rank != 0,
+               dynamic_ncols=True)
+    last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
+    result: dict = {}
+    try:
+        while step < cfg.train.steps:
+            t0 = time.perf_counter()
+            batch = {k: torch.as_tensor(v, device=device) for k, v in sampler.sample().items()}
+            t1 = time.perf_counter()
+            model.train()
+            loss, metrics = world_model_loss(net, batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip))
+            if not math.isfinite(loss.item()):
+                raise TrainError(f"the loss became {loss.item()} at step {step}; lower --lr")
+            opt.step()
+            sched.step()
+            step += 1
+            done_here += 1
+            wait, busy = wait + (t1 - t0), busy + (time.perf_counter() - t0)
+            bar.update(1)
+            bar.set_postfix(loss=f"{metrics['loss']:.3f}", recon=f"{_recon(metrics):.3f}",
+                            kl=f"{metrics['kl']:.2f}", refresh=False)
+            if rank == 0 and (step % 10 == 0 or step == 1):
+                _append(out / "metrics.jsonl", {"step": step, **metrics, "grad_norm": grad_norm,
+                                                "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+            if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
+                result = validate(model, data, cfg, step)
+                result["data_wait_fraction"] = wait / busy
+                if rank == 0:
+                    _append(out / "metrics.jsonl", result)
+                    log(_format_validation(result))
+            minutes = (time.monotonic() - last_ckpt) / 60
+            if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or \
+                    minutes >= cfg.train.checkpoint_minutes:
+                save()
+                last_ckpt = time.monotonic()
+            if stop_after is not None and done_here >= stop_after:
+                save()
+                break
+    except KeyboardInterrupt:
+        save()
+        bar.close()
+        raise
+    bar.close()
+    return result
+
+
+def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dict:
+    """Validation loss on held-out runs and open-loop normalised MSE at the configured horizons."""
+    model.eval()
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(cfg.train.seed + 7919)
+        val_sampler = SequenceSampler(data.val, cfg.train.seq, cfg.train.batch, cfg.train.seed + 1)
+        batch = {k: torch.as_tensor(v, device=cfg.train.device) for k, v in val_sampler.sample().items()}
+        _, metrics = world_model_loss(model, batch)
+        longest = max(len(ep) for ep in data.val)
+        context = min(cfg.train.context, max(1, longest - max(cfg.train.horizons)))
+        horizons = [h for h in cfg.train.horizons if context + h <= longest]
+        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, cfg.train.device) if horizons else {}
+    model.train()
+    return {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
+            "val_kl": metrics["kl"], "context": context, **{f"nmse_h{h}": v for h, v in nmse.items()}}
+
+
+def _recon(metrics: dict) -> float:
+    return sum(v for k, v in metrics.items() if k.startswith("recon/"))
+
+
+def _format_validation(r: dict) -> str:
+    nmse = "  ".join(f"h{k[6:]} {v:.3f}" for k, v in r.items() if k.startswith("nmse_h"))
+    return (f"step {r['step']}: val loss {r['val_loss']:.3f} (recon {r['val_recon']:.3f}, kl {r['val_kl']:.2f}); "
+            f"open-loop normalised MSE after {r['context']} context steps: {nmse}; "
+            f"data wait {100 * r.get('data_wait_fraction', 0):.1f} % of step time")
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    for key in a:
+        if isinstance(a[key], dict):
+            d = _config_diff(a[key], b.get(key, {}), f"{prefix}{key}.")
+            if d:
+                return d
+        elif a[key] != b.get(key):
+            return f"{prefix}{key} was {a[key]!r}, now {b.get(key)!r}"
+    return "differs"
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
+    """A trained model and its checkpoint dict (config, data description, normalisation)."""
+    state = checkpoint.load(path, map_location=device)
+    try:
+        cfg = run_config_from_dict(state["config"])
+        spec = DataSpec.from_dict(state["data"]["spec"])
+        model = WorldModel(cfg.model, spec)
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "
+                                         f"({type(exc).__name__})") from None
+    return model.to(device).eval(), state
