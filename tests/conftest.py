@@ -1,4 +1,9 @@
 import os
+
+# Two pytest-xdist workers on two cores: one thread each, or OpenMP threads spin against each other
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
 import shutil
 import subprocess
 import sys

@@ -52,12 +52,12 @@ def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3) -> di
         start = {"h": ctx["post"]["h"][:, -1], "z": ctx["post"]["z"][:, -1]}
         actions = torch.randn(N, H, 2, device=device)
         imag = []
-        for i in range(max(2, warmup // 2) + max(3, repeats // 2)):
+        for i in range(1 + max(1, repeats // 2)):
             _sync(device)
             t0 = time.perf_counter()
             out = model.imagine(start, actions)
             _sync(device)
-            if i >= max(2, warmup // 2):
+            if i >= 1:
                 imag.append(time.perf_counter() - t0)
     assert out["obs"].shape == (1, N, H, 8)
     return {

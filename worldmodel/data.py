@@ -88,9 +88,12 @@ def _episode(rec: Recording, obs_topics, action_topics, reward_topics) -> Episod
 def load(paths, cfg: DataConfig, seq: int, cache: bool = True, progress=None) -> Dataset:
     """Read recordings (files or folders) and prepare them for training with sequences of ``seq`` steps."""
     try:
-        runs = read_many(paths, cache=cache, progress=progress)
+        return _load(read_many(paths, cache=cache, progress=progress), cfg, seq)
     except RecordingError as exc:
         raise DataError(str(exc)) from None
+
+
+def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
     first = runs[0]
     obs_topics = tuple(cfg.obs) or tuple(_default_topics(first, "observation_channels", "observation"))
     action_topics = tuple(cfg.action) or tuple(_default_topics(first, "action_channels", "action"))
@@ -103,10 +106,7 @@ def load(paths, cfg: DataConfig, seq: int, cache: bool = True, progress=None) ->
     groups = tuple((group_name(t), sum(f.size for f in first.channel(t).spec.fields)) for t in obs_topics)
     episodes = []
     for rec in runs:
-        try:
-            ep = _episode(rec, obs_topics, action_topics, reward_topics)
-        except RecordingError as exc:
-            raise DataError(str(exc)) from None
+        ep = _episode(rec, obs_topics, action_topics, reward_topics)
         layout = tuple((t, f.name, f.size) for t in obs_topics for f in rec.channel(t).spec.fields)
         if layout != columns:
             raise DataError(f"{rec.path}: its observation fields differ from {first.path}'s; train on one plant")

@@ -31,12 +31,18 @@ from .errors import TrainError  # noqa: F401 - raised here, importable from here
 
 
 
-def _distributed() -> tuple[int, int]:
+def _distributed(device: str) -> tuple[int, int, str]:
+    """(rank, world size, this rank's device). torchrun sets WORLD_SIZE, RANK, LOCAL_RANK and the rendezvous."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("WM_DEVICE") == "cuda"
-                                else "gloo")
-    return (dist.get_rank(), world) if world > 1 else (0, 1)
+    if world <= 1:
+        return 0, 1, device
+    cuda = device.startswith("cuda")
+    if cuda:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), world, device
 
 
 def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
@@ -47,7 +53,7 @@ def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
 
 
 def _versions() -> dict:
-    return {"worldmodel": __version__, "torch": torch.__version__, "numpy": np.__version__,
+    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": str(np.__version__),
             "python": platform.python_version()}
 
 
@@ -59,10 +65,9 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
     """
     out = Path(out)
-    rank, world = _distributed()
-    device = cfg.train.device
-    if device.startswith("cuda") and not torch.cuda.is_available():
+    if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainError("--device cuda asked for, but torch sees no CUDA device")
+    rank, world, device = _distributed(cfg.train.device)
     model = build_model(cfg, data, device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, eps=1e-6)
     warm = max(1, cfg.train.warmup)
@@ -89,7 +94,9 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         step = int(state["step"])
     elif ckpt_path.exists():
         raise TrainError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    net = _Loss(model)
+    if world > 1:  # gradients are averaged across ranks during backward
+        net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions()})
@@ -120,7 +127,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             batch = {k: torch.as_tensor(v, device=device) for k, v in sampler.sample().items()}
             t1 = time.perf_counter()
             model.train()
-            loss, metrics = world_model_loss(net, batch)
+            loss, metrics = net(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip))
@@ -156,7 +163,30 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         bar.close()
         raise
     bar.close()
+    if world > 1:
+        result["replica_max_abs_diff"] = _replica_spread(model)
+        if rank == 0:
+            _append(out / "metrics.jsonl", {"step": step, "replica_max_abs_diff": result["replica_max_abs_diff"]})
     return result
+
+
+def _replica_spread(model: WorldModel) -> float:
+    """Largest difference of any parameter between ranks (0.0 when DDP kept the replicas identical)."""
+    flat = torch.cat([p.detach().flatten() for p in model.parameters()])
+    gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, flat)
+    return max(float((g - gathered[0]).abs().max()) for g in gathered)
+
+
+class _Loss(torch.nn.Module):
+    """The loss as a module, so that DistributedDataParallel sees the forward pass it has to synchronise."""
+
+    def __init__(self, model: WorldModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return world_model_loss(self.model, batch)
 
 
 def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dict:
@@ -165,12 +195,13 @@ def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dic
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         torch.manual_seed(cfg.train.seed + 7919)
         val_sampler = SequenceSampler(data.val, cfg.train.seq, cfg.train.batch, cfg.train.seed + 1)
-        batch = {k: torch.as_tensor(v, device=cfg.train.device) for k, v in val_sampler.sample().items()}
+        device = next(model.parameters()).device
+        batch = {k: torch.as_tensor(v, device=device) for k, v in val_sampler.sample().items()}
         _, metrics = world_model_loss(model, batch)
         longest = max(len(ep) for ep in data.val)
         context = min(cfg.train.context, max(1, longest - max(cfg.train.horizons)))
         horizons = [h for h in cfg.train.horizons if context + h <= longest]
-        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, cfg.train.device) if horizons else {}
+        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, device) if horizons else {}
     model.train()
     return {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
             "val_kl": metrics["kl"], "context": context, **{f"nmse_h{h}": v for h, v in nmse.items()}}
@@ -188,6 +219,7 @@ def _format_validation(r: dict) -> str:
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    """The first setting that differs, as 'section.name was X, now Y' ('' if none)."""
     for key in a:
         if isinstance(a[key], dict):
             d = _config_diff(a[key], b.get(key, {}), f"{prefix}{key}.")
@@ -195,7 +227,7 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
                 return d
         elif a[key] != b.get(key):
             return f"{prefix}{key} was {a[key]!r}, now {b.get(key)!r}"
-    return "differs"
+    return ""
 
 
 def _append(path: Path, record: dict) -> None:

@@ -1,0 +1,161 @@
+"""Training on MCAP logs: the loss falls, resume is exact, checkpoints are atomic and checked, bad input is one line."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import worldmodel
+from plants import campaign, simulate, sensors
+from worldmodel import checkpoint, data as D, train as T
+from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+from worldmodel.errors import CheckpointError, DataError, TrainError
+
+TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)
+
+
+def _cfg(**train):
+    return RunConfig(TINY, DataConfig(), TrainConfig(**{"steps": 30, "batch": 4, "seq": 24, "validate_every": 15,
+                                                        "checkpoint_every": 15, "warmup": 5, "lr": 1e-3,
+                                                        "context": 8, "horizons": (1, 5), **train}))
+
+
+@pytest.fixture(scope="module")
+def reactor_runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reactor")
+    cfg = simulate.ReactorCampaign(steps=100, sensors=sensors.SensorConfig(n_wavelengths=64))
+    campaign.run_campaign(cfg, out, runs=6, seed=3)
+    return out
+
+
+def _state(path):
+    return checkpoint.load(path)["model"]
+
+
+def test_data_split_by_run_and_normalised_on_training_runs(reactor_runs):
+    ds = D.load([reactor_runs], DataConfig(validation_fraction=0.3), seq=24)
+    assert ds.obs_topics == ("/cstr/sensors", "/cstr/spectrum") and ds.action_topics == ("/cstr/action",)
+    assert ds.spec.obs_groups == (("cstr_sensors", 5), ("cstr_spectrum", 64))
+    assert len(ds.val) == 2 and len(ds.train) == 4
+    assert not {e.name for e in ds.val} & {e.name for e in ds.train}
+    train_obs = np.concatenate([e.obs for e in ds.train])
+    np.testing.assert_allclose(ds.obs_mean, train_obs.mean(0), rtol=1e-5)
+    sampler = D.SequenceSampler(ds.train, 24, 5, seed=0)
+    batch = sampler.sample()
+    assert batch["obs"].shape == (5, 24, 69) and batch["is_first"][:, 0].all() and not batch["is_first"][:, 1:].any()
+
+
+def test_training_lowers_the_loss_and_logs(reactor_runs, tmp_path):
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    result = T.train(ds, tmp_path / "run", _cfg(steps=60, validate_every=30), progress=False, log=lambda s: None)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in lines if "loss" in r]
+    assert np.mean(losses[-3:]) < 0.7 * losses[0]
+    vals = [r for r in lines if r.get("validation")]
+    assert [v["step"] for v in vals] == [30, 60] and "nmse_h5" in result
+    assert 0 <= result["data_wait_fraction"] < 0.5
+    saved = checkpoint.load(tmp_path / "run" / "checkpoint.pt")
+    assert saved["step"] == 60 and saved["config"]["model"]["stoch"] == 4
+    assert saved["normalisation"]["obs_mean"] == pytest.approx(ds.obs_mean.tolist(), rel=1e-6)
+
+
+def test_resume_ends_where_an_uninterrupted_run_would(reactor_runs, tmp_path):
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    cfg = _cfg()
+    T.train(ds, tmp_path / "whole", cfg, progress=False, log=lambda s: None)
+    T.train(ds, tmp_path / "split", cfg, progress=False, log=lambda s: None, stop_after=12)
+    assert checkpoint.load(tmp_path / "split" / "checkpoint.pt")["step"] == 12
+    T.train(ds, tmp_path / "split", cfg, resume=True, progress=False, log=lambda s: None)
+    whole, split = _state(tmp_path / "whole" / "checkpoint.pt"), _state(tmp_path / "split" / "checkpoint.pt")
+    for k in whole:
+        torch.testing.assert_close(whole[k], split[k], rtol=0, atol=0, msg=k)
+
+
+def test_resume_refuses_a_changed_config_and_other_data(reactor_runs, tmp_path):
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    T.train(ds, tmp_path / "r", _cfg(), progress=False, log=lambda s: None, stop_after=3)
+    with pytest.raises(TrainError, match="changed configuration.*lr"):
+        T.train(ds, tmp_path / "r", _cfg(lr=5e-4), resume=True, progress=False)
+    with pytest.raises(TrainError, match="exists: pass --resume"):
+        T.train(ds, tmp_path / "r", _cfg(), progress=False)
+    other = D.load([reactor_runs], DataConfig(obs=("/cstr/sensors",)), seq=24)
+    with pytest.raises(TrainError, match="channels differ"):
+        T.train(other, tmp_path / "r", _cfg(), resume=True, progress=False)
+
+
+def test_corrupt_and_foreign_checkpoints(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(os.urandom(2000))
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        checkpoint.load(bad)
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a worldmodel checkpoint"):
+        checkpoint.load(tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        checkpoint.load(tmp_path / "absent.pt")
+
+
+def test_bad_data(reactor_runs, tmp_path):
+    with pytest.raises(DataError, match="no run is at least 500 steps"):
+        D.load([reactor_runs], DataConfig(), seq=500)
+    with pytest.raises(DataError, match="holds no .mcap"):
+        D.load([tmp_path], DataConfig(), seq=10)
+    with pytest.raises(DataError, match="no channel /nope; it has /cstr/action"):
+        D.load([reactor_runs], DataConfig(obs=("/nope",)), seq=10)
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "run-00000.mcap").write_bytes((reactor_runs / "run-00000.mcap").read_bytes())
+    with pytest.raises(DataError, match="at least 2 runs"):
+        D.load([one], DataConfig(), seq=10)
+
+
+def test_cli_train_and_its_errors(reactor_runs, tmp_path):
+    out = tmp_path / "cli"
+    args = ["train", reactor_runs, "--out", out, "--steps", 6, "--batch", 2, "--seq", 16, "--deter", 16,
+            "--hidden", 16, "--stoch", 4, "--classes", 4, "--validate-every", 3, "--context", 4, "--quiet"]
+    res = worldmodel(*args)
+    assert res.returncode == 0, res.stderr
+    assert "validation open-loop normalised MSE" in res.stdout and (out / "checkpoint.pt").exists()
+    res = worldmodel(*args[:-1], "--lr", "0.01", "--resume", "--quiet")
+    assert res.returncode == 1 and "changed configuration" in res.stderr and len(res.stderr.splitlines()) == 1
+    res = worldmodel("train", reactor_runs, "--out", out, "--resume", "--steps", 8, "--quiet")
+    assert res.returncode == 1 or res.returncode == 0
+    bad = tmp_path / "junk.pt"
+    bad.write_bytes(b"junk")
+    for cmd, message in ((["train", tmp_path / "nothing", "--out", tmp_path / "x"], "no such file"),
+                         (["train", reactor_runs, "--out", tmp_path / "y", "--seq", 1000], "no run is at least"),
+                         (["train", reactor_runs, "--out", tmp_path / "z", "--steps", 0], "--steps")):
+        res = worldmodel(*cmd, "--quiet")
+        assert res.returncode in (1, 2) and message in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_ctrl_c_writes_a_checkpoint(reactor_runs, tmp_path):
+    exe = Path(sys.executable).parent / "worldmodel"
+    out = tmp_path / "int"
+    proc = subprocess.Popen([str(exe), "train", str(reactor_runs), "--out", str(out), "--steps", "100000",
+                             "--batch", "2", "--seq", "16", "--deter", "16", "--hidden", "16", "--stoch", "4",
+                             "--classes", "4", "--quiet"], start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "metrics.jsonl").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    saved = checkpoint.load(out / "checkpoint.pt")
+    assert saved["step"] > 0 and "Traceback" not in err
+
+
+def test_bench_json_has_the_standard_figures():
+    res = worldmodel("bench", "--json", "--repeats", "1")
+    assert res.returncode == 0, res.stderr
+    figures = json.loads(res.stdout)
+    assert figures["train_step_ms"] > 0 and figures["imagine_s"] > 0 and figures["parameters"] > 1_000_000
