@@ -154,10 +154,12 @@ def test_ctrl_c_keeps_complete_recordings_only(tmp_path):
 
 
 def test_demo_runs_small(tmp_path):
-    res = worldmodel("demo", "--runs", 3, "--steps", 50, "--workers", 1, "--out", tmp_path / "demo", "--quiet")
+    res = worldmodel("demo", "--runs", 3, "--steps", 50, "--workers", 1, "--train-steps", 4, "--out",
+                     tmp_path / "demo", "--model-out", tmp_path / "model", "--quiet")
     assert res.returncode == 0, res.stderr
     assert len(list((tmp_path / "demo").glob("run-*.mcap"))) == 3
     assert "3 recordings" in res.stdout and "rerun" in res.stdout
+    assert "open-loop normalised MSE h1" in res.stdout and (tmp_path / "model" / "checkpoint.pt").exists()
 
 
 def test_help_for_every_command():

@@ -49,7 +49,7 @@ def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3) -> di
     with torch.no_grad():
         ctx = model.observe(torch.randn(N, 5, 8, device=device), torch.randn(N, 5, 2, device=device),
                             torch.zeros(N, 5, dtype=torch.bool, device=device))
-        start = {"h": ctx["post"]["h"][:, -1], "z": ctx["post"]["z"][:, -1]}
+        start = ctx["state"]
         actions = torch.randn(N, H, 2, device=device)
         imag = []
         for i in range(1 + max(1, repeats // 2)):

@@ -331,32 +331,6 @@ def _print_folder(path, runs, errors, show_all) -> None:
         print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
 
 
-def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
-                       description="The pipeline as far as it exists: simulate a small reactor campaign with "
-                                   "faults into recordings/demo and describe it.",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="output folder (replaced)")
-    p.add_argument("--runs", type=_positive_int, default=24, help="runs to simulate")
-    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
-    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign seed")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def cmd_demo(args) -> int:
-    ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
-                            policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
-                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
-    print(f"[1/2] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
-    cmd_simulate(ns)
-    print("[2/2] what was recorded:")
-    cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
-    print(f"next: 'worldmodel info {args.out}/run-00000.mcap' for one run; "
-          f"'rerun mcap convert {args.out}/run-00000.mcap -o run.rrd' to view it in Rerun")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="worldmodel", description="World models for scientific monitoring: simulate plants, "
                                                     "record MCAP logs, inspect them.")
@@ -365,9 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_info(sub)
     from .cli_train import add_bench, add_train
+    from .demo import add_demo
 
     add_train(sub)
-    _add_demo(sub)
+    add_demo(sub)
     add_bench(sub)
     return parser
 
@@ -378,6 +353,12 @@ def _model_command(name: str):
 
         return getattr(cli_train, f"cmd_{name}")(args)
     return run
+
+
+def cmd_demo(args) -> int:
+    from .demo import cmd_demo as run
+
+    return run(args)
 
 
 COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "train": _model_command("train"), "demo": cmd_demo,

@@ -37,7 +37,7 @@ def predict(model: WorldModel, episodes: list[Episode], context: int, horizon: i
     first = torch.zeros(obs.shape[:2], dtype=torch.bool, device=device)
     first[:, 0] = True
     out = model.observe(obs[:, :context], act[:, :context], first[:, :context], mode=mode)
-    start = {"h": out["post"]["h"][:, -1], "z": out["post"]["z"][:, -1]}
+    start = out["state"]  # what the dynamics needs to go on (the transformer: its attention history too)
     # the state at t = C-1 saw a_{C-2}; imagining steps C .. C+H-1 needs a_{C-1} .. a_{C+H-2}
     imagined = model.imagine(start, act[:, context - 1:context + horizon - 1], samples=samples, mode=mode)
     return imagined["obs"].cpu().numpy(), obs[:, context:].cpu().numpy()

@@ -1,0 +1,70 @@
+"""``worldmodel demo``: the whole pipeline as far as it exists, on small defaults, in a few minutes on 2 cores.
+
+Simulate a reactor campaign with faults, describe it, train a small world model on it and print its validation
+figures. Everything goes under ``recordings/`` (the demo replaces its own earlier output).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+from .cli import REACTOR_DEFAULTS, _nonneg_int, _positive_int, cmd_info, cmd_simulate
+
+
+def add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
+                       description="Simulate a small reactor campaign with faults into recordings/demo, describe "
+                                   "it, and train a small world model on it (recordings/demo-model).",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
+    p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
+                   help="training run folder (replaced)")
+    p.add_argument("--runs", type=_positive_int, default=24, help="runs to simulate")
+    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
+    p.add_argument("--train-steps", type=_positive_int, default=600, help="optimiser steps of the small model")
+    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign and training seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def demo_config(train_steps: int, seed: int):
+    """A small model that learns the reactor in minutes on a laptop CPU."""
+    from .config import DataConfig, ModelConfig, RunConfig, TrainConfig
+
+    model = ModelConfig(deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
+                        decoder_units=128)
+    train = TrainConfig(steps=train_steps, batch=16, seq=48, lr=1e-3, warmup=50, seed=seed,
+                        validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
+                        horizons=(1, 5, 10, 20))
+    return RunConfig(model, DataConfig(validation_fraction=0.15), train)
+
+
+def cmd_demo(args) -> int:
+    from .data import load
+    from .train import train
+
+    started = time.perf_counter()
+    ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
+                            policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
+                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
+    print(f"[1/3] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
+    cmd_simulate(ns)
+    print("[2/3] what was recorded:")
+    cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
+    cfg = demo_config(args.train_steps, args.seed)
+    print(f"[3/3] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
+          f"categorical) for {args.train_steps} steps into {args.model_out}")
+    data = load([args.out], cfg.data, cfg.train.seq)
+    if args.model_out.exists():
+        shutil.rmtree(args.model_out)
+    result = train(data, args.model_out, cfg, progress=not args.quiet)
+    nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
+    print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE {nmse} "
+          f"(1.0 = no better than the training mean)")
+    print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'worldmodel info {args.out}/run-00000.mcap'; "
+          f"'rerun mcap convert {args.out}/run-00000.mcap -o run.rrd' then 'rerun run.rrd'; "
+          f"the model is {args.model_out}/checkpoint.pt, its metrics {args.model_out}/metrics.jsonl")
+    return 0
