@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from .model import WorldModel, symlog
-from .rssm import sg
+from .rssm import categorical_kl_terms, sg
 
 
 def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -43,9 +43,14 @@ def world_model_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> tuple
     cfg = model.cfg
     out = model.observe(batch["obs"], batch["action"], batch["is_first"])
     post, prior = out["post"]["post"], out["prior"]
-    kl = model.dynamics.kl
-    kl_dyn = kl(sg(post), prior)
-    kl_rep = kl(post, sg(prior))
+    if "kl_terms" in out:  # categorical: both terms from one pass over the distributions (same values, gradients)
+        kl_dyn, kl_rep = out["kl_terms"]
+    elif cfg.stochastic == "categorical":
+        kl_dyn, kl_rep = categorical_kl_terms(post, prior, cfg)
+    else:
+        kl = model.dynamics.kl
+        kl_dyn = kl(sg(post), prior)
+        kl_rep = kl(post, sg(prior))
     free = cfg.free_nats if cfg.stochastic != "none" else 0.0
     terms = {f"recon/{k}": v for k, v in recon_loss(model, out["raw"], batch["obs"]).items()}
     terms["kl_dyn"] = torch.clamp(kl_dyn, min=free).mean()
@@ -53,7 +58,7 @@ def world_model_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> tuple
     loss = sum(v for k, v in terms.items() if k.startswith("recon/")) \
         + cfg.kl_dyn * terms["kl_dyn"] + cfg.kl_rep * terms["kl_rep"]
     if "reward" in batch and model.reward_head is not None:
-        terms["reward"] = ((model.reward_head(out["feat"]).squeeze(-1) - symlog(batch["reward"])) ** 2).mean()
+        terms["reward"] = ((out["reward_raw"] - symlog(batch["reward"])) ** 2).mean()
         loss = loss + terms["reward"]
     if "cont" in batch and model.cont_head is not None:
         terms["cont"] = F.binary_cross_entropy_with_logits(out["cont_logit"], batch["cont"])

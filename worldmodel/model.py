@@ -13,9 +13,10 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from .config import ModelConfig
-from .rssm import RSSM, LinearNormAct
+from .rssm import RSSM, LinearNormAct, _bag, categorical_kl_terms, one_hot_index, sg
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -33,6 +34,75 @@ def mlp(n_in: int, n_out: int, layers: int, units: int) -> nn.Sequential:
         n = units
     mods.append(nn.Linear(n, n_out))
     return nn.Sequential(*mods)
+
+
+class _LatentLinear(torch.autograd.Function):
+    """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
+    ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
+
+    Backward: the gradient to z is the dense dy @ W_z (the straight-through estimator needs all of it), the weight's
+    [dy^T h, dy^T z] is written into one tensor (no zero-filled slice gradients to add up).
+    """
+
+    @staticmethod
+    def forward(ctx, h, z, index, weight):
+        ctx.save_for_backward(h, z, weight)
+        D = h.shape[-1]
+        return _bag(index, weight[:, D:].t().contiguous()).addmm_(h, weight[:, :D].t())
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        h, z, weight = ctx.saved_tensors
+        D = h.shape[-1]
+        dh = dy @ weight[:, :D] if ctx.needs_input_grad[0] else None
+        dz = dy @ weight[:, D:] if ctx.needs_input_grad[1] else None
+        dw = None
+        if ctx.needs_input_grad[3]:
+            dyt = dy.t()
+            dw = torch.cat([dyt @ h, dyt @ z], 1)
+        return dh, dz, None, dw
+
+
+_CHUNK = 4096
+"""Rows per chunk when decoding without gradients: the intermediates stay small and in cache."""
+
+
+def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
+    """``net(cat([h, z], -1))`` for an mlp whose first layer is a LinearNormAct.
+
+    With ``index`` (..., S), the hot rows of a one-hot z, the first matmul is h @ W_h^T plus a sum of rows of W_z^T
+    (no concatenation, no dense matmul over the one-hot part). Without gradients the rows go through in chunks.
+    """
+    lead, D = h.shape[:-1], h.shape[-1]
+    h2, z2 = h.reshape(-1, D), z.reshape(-1, z.shape[-1])
+    i2 = None if index is None else index.reshape(-1, index.shape[-1])
+    W = net[0][0].weight if i2 is not None else None
+    if torch.is_grad_enabled():
+        if i2 is None:
+            return net(torch.cat([h, z], -1))
+        x = _LatentLinear.apply(h2, z2, i2, W)
+        x = net[0][2](net[0][1](x))
+        for layer in net[1:]:
+            x = layer(x)
+        return x.unflatten(0, lead)
+    if i2 is not None:
+        table, W_h = W[:, D:].t().contiguous(), W[:, :D].t()
+    out = None
+    for start in range(0, h2.shape[0], _CHUNK):
+        rows = slice(start, start + _CHUNK)
+        if i2 is None:
+            x = net(torch.cat([h2[rows], z2[rows]], -1))
+        else:
+            x = net[0][2](net[0][1](_bag(i2[rows], table).addmm_(h2[rows], W_h)))
+            for layer in net[1:]:
+                x = layer(x)
+        if out is None:
+            out = x.new_empty(h2.shape[0], x.shape[-1])
+        out[rows] = x
+    if out is None:  # no rows
+        return net(torch.cat([h, z], -1))
+    return out.unflatten(0, lead)
 
 
 @dataclass(frozen=True)
@@ -100,6 +170,18 @@ class WorldModel(nn.Module):
         """Raw decoder outputs per group (..., size or 2 * size), in symlog-normalised space."""
         return {name: dec(feat) for name, dec in self.decoders.items()}
 
+    def _latent_index(self, traj: dict) -> torch.Tensor | None:
+        """The hot rows (..., stoch) of a categorical z (one-hot samples), else None; takes "z_index" out of
+        ``traj`` where the dynamics left it there."""
+        index = traj.pop("z_index", None)
+        if self.cfg.stochastic != "categorical" or self.cfg.decoder_layers < 1:
+            return None
+        return one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
+
+    def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
+        """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
+        return {name: _on_latent(dec, h, z, index) for name, dec in self.decoders.items()}
+
     def to_physical(self, raw: dict[str, torch.Tensor]) -> torch.Tensor:
         """Decoder outputs -> predicted observations (..., O) in physical units (the mean for gaussian_nll)."""
         means = [raw[name][..., :size] for name, size in self.spec.obs_groups]
@@ -110,28 +192,40 @@ class WorldModel(nn.Module):
         """Filter sequences: obs (B, T, O), action (B, T, A), is_first (B, T).
 
         Returns {"post": {"h", "z", "post"}, "prior": (B, T, P), "kl": (B, T) KL(posterior || prior) summed over
-        the latent variables, "raw": decoder outputs, "pred": (B, T, O) reconstructions, "state": final state}.
+        the latent variables, "raw": decoder outputs, "pred": (B, T, O) reconstructions, "state": final state,
+        with a reward head "reward" (physical) and "reward_raw" (symlog space), with a continue head "cont_logit"};
+        categorical latents: also "kl_terms", the KL balancing terms (KL(sg(q) || p), KL(q || sg(p))) that the
+        loss uses (the same values as "kl", computed with it).
         """
         post, prior, last = self.dynamics.observe(self.embed(obs), self.norm_action(action), is_first, state, mode)
-        feat = self.features(post["h"], post["z"])
-        raw = self.decode(feat)
-        out = {"post": post, "prior": prior, "kl": self.dynamics.kl(post["post"], prior), "raw": raw,
-               "pred": self.to_physical(raw), "state": last, "feat": feat}
+        h, z = post["h"], post["z"]
+        index = self._latent_index(post)
+        post_probs = post.pop("post_probs", None)  # the posterior's (softmax, unimix) where the dynamics made them
+        raw = self._decode_latent(h, z, index)
+        out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last}
+        if self.cfg.stochastic == "categorical":
+            to_prior, to_post = out["kl_terms"] = categorical_kl_terms(post["post"], prior, self.cfg, post_probs)
+            out["kl"] = to_prior + (to_post - sg(to_post))  # the value once, the gradient to both sides
+        else:
+            out["kl"] = self.dynamics.kl(post["post"], prior)
         if self.reward_head is not None:
-            out["reward"] = symexp(self.reward_head(feat).squeeze(-1))
+            out["reward_raw"] = _on_latent(self.reward_head, h, z, index).squeeze(-1)  # symlog space
+            out["reward"] = symexp(out["reward_raw"])
         if self.cont_head is not None:
-            out["cont_logit"] = self.cont_head(feat).squeeze(-1)
+            out["cont_logit"] = _on_latent(self.cont_head, h, z, index).squeeze(-1)
         return out
 
     @torch.no_grad()
     def imagine(self, start: dict[str, torch.Tensor], action: torch.Tensor, samples: int = 1,
                 mode: bool = False) -> dict:
-        """Roll the prior from ``start`` ({"h": (B, D), "z": (B, Z)}) under actions (B, H, A), K = samples times.
+        """Roll the prior from ``start`` (observe's final "state": {"h": (B, D), "z": (B, Z), ...}; the transformer
+        keeps its attention history there too) under actions (B, H, A), K = samples times.
 
         Returns {"h": (K, B, H, D), "z": (K, B, H, Z), "obs": (K, B, H, O) decoded in physical units}.
         """
         B = action.shape[0]
         rep = {k: v.repeat(samples, *([1] * (v.dim() - 1))) for k, v in start.items()}
         traj = self.dynamics.imagine(rep, self.norm_action(action).repeat(samples, 1, 1), mode)
-        obs = self.to_physical(self.decode(self.features(traj["h"], traj["z"])))
+        index = self._latent_index(traj)
+        obs = self.to_physical(self._decode_latent(traj["h"], traj["z"], index))
         return {k: v.unflatten(0, (samples, B)) for k, v in {**traj, "obs": obs}.items()}
