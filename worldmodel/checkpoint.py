@@ -7,8 +7,6 @@ A checkpoint is a ``torch.save`` dict loaded with ``weights_only=True`` (no code
 from __future__ import annotations
 
 import os
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -38,7 +36,7 @@ def load(path: str | os.PathLike, map_location: str = "cpu") -> dict:
         raise CheckpointError(f"{path}: no such checkpoint")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as exc:
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds of error on damaged bytes
         raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or foreign file: "
                               f"{type(exc).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
