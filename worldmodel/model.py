@@ -16,7 +16,8 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from .config import ModelConfig
-from .rssm import RSSM, LinearNormAct, _bag, categorical_kl_terms, one_hot_index, sg
+from .rssm import RSSM, LinearNormAct, categorical_kl_terms, one_hot_index, sg
+from .rssm_fused import _bag
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
