@@ -17,6 +17,7 @@ from . import __version__
 from .config import ModelConfig
 from .loss import world_model_loss
 from .model import DataSpec, WorldModel
+from .train import make_optimizer
 
 
 def _sync(device: str) -> None:
@@ -27,7 +28,7 @@ def _sync(device: str) -> None:
 def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3) -> dict:
     torch.manual_seed(0)
     model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = make_optimizer(model, lr=1e-4)
     B, T = 16, 50
     batch = {"obs": torch.randn(B, T, 8, device=device), "action": torch.randn(B, T, 2, device=device),
              "is_first": torch.zeros(B, T, dtype=torch.bool, device=device)}
