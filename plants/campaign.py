@@ -79,14 +79,17 @@ def channels(cfg: ReactorCampaign) -> dict[str, ChannelSpec]:
     }
 
 
-def _versions() -> dict[str, str]:
-    import google.protobuf
-    import mcap
-    import scipy
+def versions(*packages: str) -> dict[str, str]:
+    """Versions of python, numpy, plants and the named distributions, for a recording's metadata."""
+    from importlib import metadata
 
-    return {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-            "mcap": getattr(mcap, "__version__", "?"), "protobuf": google.protobuf.__version__,
-            "plants": __version__}
+    out = {"python": platform.python_version(), "numpy": np.__version__, "plants": __version__}
+    for dist in packages:
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
 
 
 def config_dict(cfg: ReactorCampaign) -> dict:
@@ -110,7 +113,7 @@ def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> 
         "observation_channels": [c.topic for c in chans.values() if c.role == "observation"],
         "action_channels": [c.topic for c in chans.values() if c.role == "action"],
         "state_channels": [c.topic for c in chans.values() if c.role == "state"],
-        "versions": _versions(),
+        "versions": versions("scipy", "mcap", "protobuf"),
         "writer": f"plants {__version__}",
     }
 

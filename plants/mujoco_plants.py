@@ -21,11 +21,9 @@ from __future__ import annotations
 import ctypes.util
 import math
 import os
-import platform
 import sys
 from dataclasses import dataclass, field
 from functools import partial
-from importlib import metadata as _metadata
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +32,9 @@ _USER_GL = os.environ.get("MUJOCO_GL")
 if _USER_GL is None and "dm_control" not in sys.modules and "mujoco" not in sys.modules:
     os.environ["MUJOCO_GL"] = "disable"
 
-from . import __version__, mujoco_scene  # noqa: E402
+from . import mujoco_scene  # noqa: E402
 from .campaign import check_output, run_chunks, run_path, shard_indices  # noqa: E402
+from .campaign import versions as campaign_versions  # noqa: E402
 from .exploration import POLICIES, ActionSpace, PolicyConfig  # noqa: E402
 from .exploration import actions as policy_actions  # noqa: E402
 from .exploration import check as check_policy  # noqa: E402
@@ -337,20 +336,10 @@ def simulate_episode(sim, index: int, seed: int) -> Episode:
     return Episode(index, env_seed, n, acts[:n], reward[:n], discount[:n], {k: v[:n] for k, v in b.items()}, end)
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "numpy": np.__version__, "plants": __version__}
-    for dist in ("mujoco", "dm_control", "gymnasium", "mcap", "protobuf"):
-        try:
-            out[dist] = _metadata.version(dist)
-        except _metadata.PackageNotFoundError:
-            out[dist] = "absent"
-    return out
-
-
 def _simulate_and_write(plant: str, cfg: EpisodeConfig, seed: int, runs: int, indices: list[int], out_dir: str,
                         sim=None, progress=None) -> list[dict]:
     sim = sim or make_sim(plant, cfg)
-    versions, summaries = _versions(), []
+    versions, summaries = campaign_versions("mujoco", "dm_control", "gymnasium", "mcap", "protobuf"), []
     for i in indices:
         ep = simulate_episode(sim, i, seed)
         write_episode(sim, ep, run_path(Path(out_dir), i), seed, runs, versions)

@@ -66,9 +66,7 @@ def _default_topics(rec: Recording, key: str, role: str) -> list[str]:
 
 
 def _episode(rec: Recording, obs_topics, action_topics, reward_topics) -> Episode:
-    for topic in (*obs_topics, *action_topics, *reward_topics):
-        rec.channel(topic)  # one clear error naming what the file has
-    chans = [rec.channel(t) for t in (*obs_topics, *action_topics, *reward_topics)]
+    chans = [rec.channel(t) for t in (*obs_topics, *action_topics, *reward_topics)]  # one clear error if absent
     n = min(len(c) for c in chans)
     t0 = chans[0].t_ns[:n]
     for c in chans[1:]:
