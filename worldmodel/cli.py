@@ -7,6 +7,8 @@ Ctrl-C exits 130 and keeps every recording that was complete.
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import sys
 import time
@@ -338,31 +340,27 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_simulate(sub)
     _add_info(sub)
-    from .cli_train import add_bench, add_train
-    from .demo import add_demo
-
-    add_train(sub)
-    add_demo(sub)
-    add_bench(sub)
+    for name, module in _MODEL_COMMANDS.items():
+        if importlib.util.find_spec(f"{__package__}.{module}") is None:  # TODO(session): drop once all exist
+            continue
+        getattr(importlib.import_module(f".{module}", __package__), f"add_{name}")(sub)
     return parser
+
+
+# subcommand -> module that defines add_<name>(sub) and cmd_<name>(args); imported when used (torch is slow to load)
+_MODEL_COMMANDS = {"train": "cli_train", "evaluate": "cli_evaluate", "rollout": "cli_rollout",
+                   "whatif": "cli_rollout", "monitor": "cli_monitor", "demo": "demo", "bench": "cli_train"}
 
 
 def _model_command(name: str):
     def run(args) -> int:
-        from . import cli_train
-
-        return getattr(cli_train, f"cmd_{name}")(args)
+        module = importlib.import_module(f".{_MODEL_COMMANDS[name]}", __package__)
+        return getattr(module, f"cmd_{name}")(args)
     return run
 
 
-def cmd_demo(args) -> int:
-    from .demo import cmd_demo as run
-
-    return run(args)
-
-
-COMMANDS = {"simulate": cmd_simulate, "info": cmd_info, "train": _model_command("train"), "demo": cmd_demo,
-            "bench": _model_command("bench")}
+COMMANDS = {"simulate": cmd_simulate, "info": cmd_info,
+            **{name: _model_command(name) for name in _MODEL_COMMANDS}}
 
 
 def main(argv: list[str] | None = None) -> int:
