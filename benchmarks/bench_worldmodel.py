@@ -6,6 +6,8 @@ Standard work: obs 8, action 2, deter 256, hidden 256, 32 x 32 categorical, MLP 
 The plain version runs prior, posterior and decoder inside the time loop, as the textbook listing does, with the
 same layer sizes: only the placement of the work differs.
 
+Both precisions are timed: float32, and bfloat16 matmul operands (mixed precision; AMX tiles on this CPU).
+
     python benchmarks/bench_worldmodel.py [--repeats 10] [--json] [--skip-plain]
 """
 
@@ -100,18 +102,20 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-plain", action="store_true", help="do not time the plain per-step version")
     args = ap.parse_args()
-    figures = standard_work(repeats=args.repeats)
-    if not args.skip_plain:
-        figures.update(plain_figures(max(3, args.repeats // 2)))
+    runs = {p: standard_work(repeats=args.repeats, precision=p) for p in ("float32", "bfloat16")}
+    plain = {} if args.skip_plain else plain_figures(max(3, args.repeats // 2))
     if args.json:
-        print(json.dumps(figures))
+        print(json.dumps({"standard_work": runs, **plain}))
         return
-    print(f"torch {figures['torch']}, {figures['threads']} threads, {figures['parameters']:,} parameters")
-    for key, target in TARGETS.items():
-        value = figures[key]
-        plain = figures.get(f"plain_{key}")
-        ratio = f"  plain per-step version: {plain} ({plain / value:.1f}x slower)" if plain else ""
-        print(f"{key:<16} {value:>9}   target <= {target:<5} {'PASS' if value <= target else 'MISS'}{ratio}")
+    first = runs["float32"]
+    print(f"torch {first['torch']}, {first['threads']} threads, {first['parameters']:,} parameters")
+    for precision, figures in runs.items():
+        for key, target in TARGETS.items():
+            value = figures[key]
+            base = plain.get(f"plain_{key}")
+            ratio = f"  plain per-step version (float32): {base} ({base / value:.1f}x slower)" if base else ""
+            print(f"{precision:<9} {key:<14} {value:>9}   target <= {target:<5} "
+                  f"{'PASS' if value <= target else 'MISS'}{ratio}")
 
 
 if __name__ == "__main__":

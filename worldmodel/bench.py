@@ -25,9 +25,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3) -> dict:
+def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3, precision: str = "float32") -> dict:
+    """Medians of ``repeats`` timed training steps and imaginations (after ``warmup``), with matmul operands of
+    type ``precision`` (see ``WorldModel.set_precision``)."""
     torch.manual_seed(0)
-    model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).to(device)
+    model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).set_precision(precision).to(device)
     opt = make_optimizer(model, lr=1e-4)
     B, T = 16, 50
     batch = {"obs": torch.randn(B, T, 8, device=device), "action": torch.randn(B, T, 2, device=device),
@@ -66,7 +68,7 @@ def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3) -> di
         "imagine_s": round(statistics.median(imag), 4),
         "train_step_ms_all": [round(1e3 * s, 2) for s in steps],
         "imagine_s_all": [round(s, 4) for s in imag],
-        "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "precision": precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
         "cpu": platform.processor() or platform.machine(), "worldmodel": __version__,
         "parameters": sum(p.numel() for p in model.parameters()),
     }

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
-from .config import MODEL_KINDS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig
+from .config import MODEL_KINDS, PRECISIONS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
@@ -20,7 +20,7 @@ _FLAGS = {
     "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
     "warmup": ("train", "warmup"), "seed": ("train", "seed"), "validate_every": ("train", "validate_every"),
     "checkpoint_every": ("train", "checkpoint_every"), "checkpoint_minutes": ("train", "checkpoint_minutes"),
-    "context": ("train", "context"), "device": ("train", "device"),
+    "context": ("train", "context"), "device": ("train", "device"), "precision": ("train", "precision"),
 }
 
 
@@ -61,6 +61,9 @@ def add_train(sub) -> None:
     p.add_argument("--checkpoint-minutes", type=_positive_float, default=None,
                    help="also checkpoint after this many minutes (10)")
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="matmul operands: float32 (default) or bfloat16 (mixed precision, faster on CPUs with AMX "
+                        "and on GPUs)")
     p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -124,12 +127,14 @@ def add_bench(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--repeats", type=_positive_int, default=10, help="timed repetitions (default 10)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--precision", choices=PRECISIONS, default="float32",
+                   help="matmul operands (default float32; bfloat16: mixed precision, see 'train --precision')")
 
 
 def cmd_bench(args) -> int:
     from .bench import standard_work
 
-    figures = standard_work(repeats=args.repeats, device=args.device)
+    figures = standard_work(repeats=args.repeats, device=args.device, precision=args.precision)
     if args.json:
         print(json.dumps(figures))
     else:

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
+PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,13 @@ class TrainConfig:
     checkpoint_minutes: float = 10.0
     """Also checkpoint when this much wall time passed since the last one."""
     device: str = "cpu"
+    precision: str = "float32"
+    """Operand type of the batched matmuls: 'float32' or 'bfloat16' (mixed precision; see
+    ``WorldModel.set_precision``)."""
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)

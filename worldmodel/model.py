@@ -12,11 +12,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from .config import ModelConfig
-from .rssm import RSSM, LinearNormAct, categorical_kl_terms, one_hot_index, sg
+from .config import PRECISIONS, ModelConfig
+from .rssm import RSSM, LinearNormAct, categorical_kl_terms, mlp_apply, one_hot_index, sg
 from .rssm_fused import _bag
 
 
@@ -46,34 +47,41 @@ class _LatentLinear(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, h, z, index, weight):
+    def forward(ctx, h, z, index, weight, lo):
         ctx.save_for_backward(h, z, weight)
+        ctx.lo = lo
         D = h.shape[-1]
-        return _bag(index, weight[:, D:].t().contiguous()).addmm_(h, weight[:, :D].t())
+        x = _bag(index, weight[:, D:].t().contiguous())
+        if lo == h.dtype:
+            return x.addmm_(h, weight[:, :D].t())
+        return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
 
     @staticmethod
     @once_differentiable
     def backward(ctx, dy):
         h, z, weight = ctx.saved_tensors
-        D = h.shape[-1]
-        dh = dy @ weight[:, :D] if ctx.needs_input_grad[0] else None
-        dz = dy @ weight[:, D:] if ctx.needs_input_grad[1] else None
+        lo, D = ctx.lo, h.shape[-1]
+        mm = torch.mm if lo == dy.dtype else lambda a, b: torch.mm(a.to(lo), b.to(lo)).float()
+        dh = mm(dy, weight[:, :D]) if ctx.needs_input_grad[0] else None
+        dz = mm(dy, weight[:, D:]) if ctx.needs_input_grad[1] else None
         dw = None
         if ctx.needs_input_grad[3]:
             dyt = dy.t()
-            dw = torch.cat([dyt @ h, dyt @ z], 1)
-        return dh, dz, None, dw
+            dw = torch.cat([mm(dyt, h), mm(dyt, z)], 1)
+        return dh, dz, None, dw, None
 
 
 _CHUNK = 4096
 """Rows per chunk when decoding without gradients: the intermediates stay small and in cache."""
 
 
-def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
+def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None,
+               lo: torch.dtype = torch.float32) -> torch.Tensor:
     """``net(cat([h, z], -1))`` for an mlp whose first layer is a LinearNormAct.
 
     With ``index`` (..., S), the hot rows of a one-hot z, the first matmul is h @ W_h^T plus a sum of rows of W_z^T
-    (no concatenation, no dense matmul over the one-hot part). Without gradients the rows go through in chunks.
+    (no concatenation, no dense matmul over the one-hot part). Without gradients the rows go through in chunks,
+    their matmuls with operands of type ``lo`` (bfloat16: see ``WorldModel.set_precision``).
     """
     lead, D = h.shape[:-1], h.shape[-1]
     h2, z2 = h.reshape(-1, D), z.reshape(-1, z.shape[-1])
@@ -81,23 +89,20 @@ def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torc
     W = net[0][0].weight if i2 is not None else None
     if torch.is_grad_enabled():
         if i2 is None:
-            return net(torch.cat([h, z], -1))
-        x = _LatentLinear.apply(h2, z2, i2, W)
-        x = net[0][2](net[0][1](x))
-        for layer in net[1:]:
-            x = layer(x)
-        return x.unflatten(0, lead)
+            return mlp_apply(net, torch.cat([h, z], -1), lo)
+        x = _LatentLinear.apply(h2, z2, i2, W, lo)
+        return mlp_apply(net, net[0][2](net[0][1](x)), lo, first=1).unflatten(0, lead)
     if i2 is not None:
-        table, W_h = W[:, D:].t().contiguous(), W[:, :D].t()
+        table, W_h = W[:, D:].t().contiguous(), W[:, :D].t().to(lo)
     out = None
     for start in range(0, h2.shape[0], _CHUNK):
         rows = slice(start, start + _CHUNK)
         if i2 is None:
-            x = net(torch.cat([h2[rows], z2[rows]], -1))
+            x = mlp_apply(net, torch.cat([h2[rows], z2[rows]], -1), lo)
         else:
-            x = net[0][2](net[0][1](_bag(i2[rows], table).addmm_(h2[rows], W_h)))
-            for layer in net[1:]:
-                x = layer(x)
+            x0 = _bag(i2[rows], table)
+            x0 = x0.addmm_(h2[rows], W_h) if lo == h.dtype else x0.add_(torch.mm(h2[rows].to(lo), W_h))
+            x = mlp_apply(net, net[0][2](net[0][1](x0)), lo, first=1)
         if out is None:
             out = x.new_empty(h2.shape[0], x.shape[-1])
         out[rows] = x
@@ -132,6 +137,7 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: ModelConfig, spec: DataSpec):
         super().__init__()
         self.cfg, self.spec = cfg, spec
+        self.matmul_dtype = torch.float32
         O, A = spec.obs_size, spec.action_size
         for name, size in (("obs_mean", O), ("obs_std", O), ("act_mean", A), ("act_std", A)):
             self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
@@ -149,6 +155,19 @@ class WorldModel(nn.Module):
         self.reward_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_reward else None
         self.cont_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_continue else None
 
+    def set_precision(self, name: str) -> "WorldModel":
+        """The operand type of the matmuls that run on many rows at once: encoder, decoders, heads, the prior on
+        all steps, the weight gradients of the filtering loop, and every step of categorical ``imagine``.
+        'float32' (default) or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile
+        units) and on GPUs; weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering
+        loop's own per-step matmuls (batch-sized, latency-bound) stay float32."""
+        if name not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+        self.matmul_dtype = getattr(torch, name)
+        if hasattr(self.dynamics, "matmul_dtype"):
+            self.dynamics.matmul_dtype = self.matmul_dtype
+        return self
+
     def set_normalisation(self, obs_mean, obs_std, act_mean, act_std) -> None:
         for name, value in (("obs_mean", obs_mean), ("obs_std", obs_std), ("act_mean", act_mean),
                             ("act_std", act_std)):
@@ -162,7 +181,7 @@ class WorldModel(nn.Module):
 
     def embed(self, obs: torch.Tensor) -> torch.Tensor:
         """e_t (..., E) from physical observations (..., O)."""
-        return self.encoder(symlog(self.norm_obs(obs)))
+        return mlp_apply(self.encoder, symlog(self.norm_obs(obs)), self.matmul_dtype)
 
     def features(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return torch.cat([h, z], -1)
@@ -181,7 +200,7 @@ class WorldModel(nn.Module):
 
     def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
         """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
-        return {name: _on_latent(dec, h, z, index) for name, dec in self.decoders.items()}
+        return {name: _on_latent(dec, h, z, index, self.matmul_dtype) for name, dec in self.decoders.items()}
 
     def to_physical(self, raw: dict[str, torch.Tensor]) -> torch.Tensor:
         """Decoder outputs -> predicted observations (..., O) in physical units (the mean for gaussian_nll)."""
@@ -210,10 +229,10 @@ class WorldModel(nn.Module):
         else:
             out["kl"] = self.dynamics.kl(post["post"], prior)
         if self.reward_head is not None:
-            out["reward_raw"] = _on_latent(self.reward_head, h, z, index).squeeze(-1)  # symlog space
+            out["reward_raw"] = _on_latent(self.reward_head, h, z, index, self.matmul_dtype).squeeze(-1)  # symlog
             out["reward"] = symexp(out["reward_raw"])
         if self.cont_head is not None:
-            out["cont_logit"] = _on_latent(self.cont_head, h, z, index).squeeze(-1)
+            out["cont_logit"] = _on_latent(self.cont_head, h, z, index, self.matmul_dtype).squeeze(-1)
         return out
 
     @torch.no_grad()

@@ -49,6 +49,24 @@ class LinearNormAct(nn.Sequential):
         super().__init__(nn.Linear(n_in, n_out, bias=False), nn.LayerNorm(n_out), nn.SiLU())
 
 
+def mlp_apply(net: nn.Sequential, x: torch.Tensor, matmul_dtype: torch.dtype, first: int = 0) -> torch.Tensor:
+    """``net[first:](x)`` for a stack of LinearNormAct layers and Linear layers, the matmuls with operands of type
+    ``matmul_dtype`` (bfloat16: mixed precision; the weights, norms, activations and results stay float32, and
+    autograd's backward matmuls take the same operand type)."""
+    if matmul_dtype == x.dtype:
+        for layer in net[first:]:
+            x = layer(x)
+        return x
+    for layer in net[first:]:
+        lin = layer[0] if isinstance(layer, LinearNormAct) else layer
+        x = F.linear(x.to(matmul_dtype), lin.weight.to(matmul_dtype)).float()
+        if lin.bias is not None:
+            x = x + lin.bias
+        if isinstance(layer, LinearNormAct):
+            x = layer[2](layer[1](x))
+    return x
+
+
 def one_hot_index(z: torch.Tensor, stoch: int, classes: int) -> torch.Tensor:
     """Row indices (..., stoch) into a (stoch * classes, n) table of the hot class of every variable of a one-hot z
     (..., stoch * classes)."""
@@ -117,6 +135,9 @@ class _CategoricalKL(torch.autograd.Function):
 class RSSM(nn.Module):
     fused = True
     """Categorical ``observe`` through ``_FusedObserve`` (False: the plain per-step autograd loop, the reference)."""
+    matmul_dtype = torch.float32
+    """Operand type of the matmuls outside the filtering loop and in categorical ``imagine`` (see
+    ``WorldModel.set_precision``)."""
 
     def __init__(self, cfg: ModelConfig, embed: int, action: int):
         super().__init__()
@@ -191,7 +212,7 @@ class RSSM(nn.Module):
 
     def prior(self, h: torch.Tensor) -> torch.Tensor:
         """Prior parameters (..., P) from h (..., D)."""
-        return self.prior_net(h)
+        return mlp_apply(self.prior_net, h, self.matmul_dtype)
 
     # --- filtering and imagination -----------------------------------------------------------------------
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
@@ -258,7 +279,7 @@ class RSSM(nn.Module):
         h_seq, post, z_seq, z_index, probs, mixed = _FusedObserve.apply(
             embed, a_prev, z0, h, init_h, self.img_in[0].weight, self.gru.weight, gn.weight, gn.bias, n1.weight,
             n1.bias, self.post_net[0][0].weight, n3.weight, n3.bias, out.weight, out.bias, keep, resets, uniform,
-            (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, n3.eps), torch.is_grad_enabled())
+            (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, n3.eps, self.matmul_dtype), torch.is_grad_enabled())
         return {"h": h_seq, "z": z_seq, "post": post, "z_index": z_index, "post_probs": (probs, mixed)}
 
     @torch.no_grad()
@@ -289,11 +310,13 @@ class RSSM(nn.Module):
     def _imagine_categorical(self, h, z, action, mode):
         """``imagine`` for one-hot z: the input layer is one embedding bag per step (z's hot rows and the action
         rows, weighted by a_t), and every step writes into the same buffers (fresh memory for each result would
-        cost page faults at this size)."""
+        cost page faults at this size). With ``matmul_dtype`` bfloat16 the three matmuls of a step take bfloat16
+        operands (the state h, the norms, softmax and sampling stay float32)."""
         cfg = self.cfg
         B, H, A = action.shape
         S, K, Z, D, Hid = cfg.stoch, cfg.classes, cfg.z_size, cfg.deter, cfg.hidden
-        dev, dt = h.device, h.dtype
+        dev, dt, lo = h.device, h.dtype, self.matmul_dtype
+        low = lo != dt
         gru = _GRUWeights(self.gru.weight, self.gru_norm.weight, self.gru_norm.bias, D)
         n1, gn_eps = self.img_in[1], self.gru_norm.eps
         p1, pn, p2 = self.prior_net[0][0], self.prior_net[0][1], self.prior_net[1]
@@ -306,26 +329,41 @@ class RSSM(nn.Module):
         offsets = torch.arange(0, Z, K, device=dev)
         uniform = None if mode else torch.rand(H, B, S, 1, dtype=dt, device=dev)  # the stream ``sample`` draws
         uniform_k = h.new_full((), 1.0 / K)
-        Wgx_t, Wgh_t = gru.weight_t[:Hid], gru.weight_t[Hid:]
-        p1_t, p2_t = p1.weight.t().contiguous(), p2.weight.t().contiguous()
+        Wg_t, p1_t, p2_t = (w.to(lo).contiguous() for w in (gru.weight_t, p1.weight.t(), p2.weight.t()))
         x1, g, sig_r, sig_u, c, q1, y, logits = (h.new_empty(B, n) for n in (Hid, 3 * D, D, D, D, Hid, Hid, Z))
+        xh = h.new_empty(B, Hid + D, dtype=lo)  # the GRU's input [x1, h_{t-1}] as the matmul takes it
+        xh[:, Hid:] = h
+        g_lo, q1_lo, y_lo, logits_lo = (h.new_empty(B, n, dtype=lo) for n in (3 * D, Hid, Hid, Z)) if low else (
+            g, q1, y, logits)
         probs, mixed, cdf = h.new_empty(B, S, K), h.new_empty(B, S, K), h.new_empty(B, S, K - 1)
         drawn = torch.empty(B, S, 1, dtype=torch.long, device=dev)
         hs = h.new_empty(B, H, D)
         mixed_head, k_drawn, drawn_to = mixed[..., :-1], drawn.view(B, S), bag_idx[:, :, :S]
-        silu, native_ln, mm, addmm, sigmoid, mul, lerp, softmax, bag = (
-            torch._C._nn.silu, torch.native_layer_norm, torch.mm, torch.addmm, torch.sigmoid, torch.mul, torch.lerp,
+        silu, native_ln, mm, sigmoid, mul, lerp, softmax, bag = (
+            torch._C._nn.silu, torch.native_layer_norm, torch.mm, torch.sigmoid, torch.mul, torch.lerp,
             torch._softmax, torch.embedding_bag)
         for t in range(H):
             x0 = bag(table, bag_idx[t].view(-1), bag_offsets, False, 0, False, bag_w[t].view(-1))[0]
             silu(native_ln(x0, (Hid,), n1.weight, n1.bias, n1.eps)[0], out=x1)
-            mm(x1, Wgx_t, out=g).addmm_(h, Wgh_t)
+            xh[:, :Hid] = x1
+            mm(xh, Wg_t, out=g_lo)
+            if low:
+                g.copy_(g_lo)
             gn = native_ln(g, (3 * D,), gru.norm_w, gru.norm_b, gn_eps)[0]
             sigmoid(gn[:, :D], out=sig_r)
             sigmoid(gn[:, 2 * D:], out=sig_u)
             h = lerp(h, mul(sig_r, gn[:, D:2 * D], out=c).tanh_(), sig_u, out=hs[:, t])
-            silu(native_ln(mm(h, p1_t, out=q1), (Hid,), pn.weight, pn.bias, pn.eps)[0], out=y)
-            softmax(addmm(p2.bias, y, p2_t, out=logits).view(B, S, K), -1, False, out=probs)
+            xh[:, Hid:] = h
+            mm(xh[:, Hid:], p1_t, out=q1_lo)
+            if low:
+                q1.copy_(q1_lo)
+            silu(native_ln(q1, (Hid,), pn.weight, pn.bias, pn.eps)[0], out=y)
+            if low:
+                y_lo.copy_(y)
+            mm(y_lo, p2_t, out=logits_lo)
+            if low:
+                logits.copy_(logits_lo)
+            softmax(logits.add_(p2.bias).view(B, S, K), -1, False, out=probs)
             lerp(probs, uniform_k, cfg.unimix, out=mixed)  # (1 - unimix) * probs + unimix / K
             if uniform is None:
                 torch.add(mixed.argmax(-1), offsets, out=drawn_to[t + 1])

@@ -12,6 +12,13 @@ from torch.autograd.function import once_differentiable
 aten = torch.ops.aten
 
 
+def _mm_as(dtype: torch.dtype):
+    """a @ b with operands of type ``dtype``, the result float32 (plain ``torch.matmul`` for float32)."""
+    if dtype == torch.float32:
+        return torch.matmul
+    return lambda a, b: torch.matmul(a.to(dtype), b.to(dtype)).float()
+
+
 def _bag(index: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     """Sum of the rows ``index`` (N, S) of ``table`` (rows, n) -> (N, n): a one-hot matrix times the table."""
     return F.embedding_bag(index, table, mode="sum")
@@ -50,7 +57,8 @@ class _FusedObserve(torch.autograd.Function):
     uniforms, or argmax).
     Inputs: embed (B, T, E), a_prev (B, T, A) the actions each step sees, z0 (B, Z) or None, h_start (B, D),
     h_init (D,), the parameters, keep (B, T, 1) = not is_first, resets (list of bool: steps with a restart),
-    uniform (T, B, S, 1) or None, sizes, save (record for the backward).
+    uniform (T, B, S, 1) or None, sizes (with the operand type of the matmuls over all steps at once: the
+    embedding part of the posterior, the outside gradients, the weight gradients), save (record for the backward).
     Returns h (B, T, D), post (B, T, P), z (B, T, Z) and z's hot rows (B, T, S). z is straight-through: its
     gradient goes to the probabilities, times 1 - unimix (the slope of the mixture).
 
@@ -62,7 +70,7 @@ class _FusedObserve(torch.autograd.Function):
     @staticmethod
     def forward(ctx, embed, a_prev, z0, h_start, h_init, W_in, W_gru, g_w, g_b, n1_w, n1_b, W_post, n3_w, n3_b,
                 W_po, b_po, keep, resets, uniform, sizes, save):
-        S, K, unimix, eps1, eps2, eps3 = sizes
+        S, K, unimix, eps1, eps2, eps3, lo = sizes
         B, T = embed.shape[:2]
         D, A, Z, Hid = h_start.shape[-1], a_prev.shape[-1], S * K, W_in.shape[0]
         P = W_po.shape[0]
@@ -72,7 +80,7 @@ class _FusedObserve(torch.autograd.Function):
         W_z, W_a, W_ph, W_pe = W_in[:, :Z], W_in[:, Z:], W_post[:, :D], W_post[:, D:]
         table = W_in.t().contiguous()  # (Z + A, Hid): the one-hot rows, then the action rows
         Wg_t, Wph_t, Wpo_t = gru.weight_t, W_ph.t().contiguous(), W_po.t().contiguous()
-        ep_ = F.linear(embed, W_pe).unbind(1)  # the embedding part of the posterior's first layer, all steps
+        ep_ = (F.linear(embed, W_pe) if lo == embed.dtype else _mm_as(lo)(embed, W_pe.t())).unbind(1)  # the embedding part of the posterior's first layer, all steps
         x_first = F.linear(a_prev[:, 0], W_a)  # step 0's input layer: a_{-1} and z_{-1} of the state
         if z0 is not None:
             x_first = x_first.addmm_(z0, W_z.t())
@@ -154,7 +162,8 @@ class _FusedObserve(torch.autograd.Function):
     def backward(ctx, d_h, d_post, d_z, *_):
         (XH, H_all, SIG, RC, C, G, P1, P1S, SM, z_seq, embed, a_prev, z0, keep, W_in, W_post, W_gru, W_po, n1_w,
          n1_b, n3_w, n3_b) = ctx.saved_tensors
-        S, K, unimix, eps1, eps2, eps3 = ctx.sizes
+        S, K, unimix, eps1, eps2, eps3, lo = ctx.sizes
+        mm_lo = _mm_as(lo)
         resets, gru = ctx.resets, ctx.gru
         g_w, g_b = gru.norm_w, gru.norm_b
         x0_, x0n_, m1_, r1_, m2_, r2_, p1n_, m3_, r3_ = ctx.lists
@@ -186,7 +195,7 @@ class _FusedObserve(torch.autograd.Function):
         bias_ = bias.unbind(0)
         slope = 1.0 - unimix  # the straight-through slope of the mixture, (1 - unimix) d probs / d softmax
         dZ_ = d_z.unbind(1)
-        ext_ = torch.matmul(d_post, W_po).unbind(1)  # (B, Hid) per step: the outside gradient of post_t via W_po
+        ext_ = mm_lo(d_post, W_po).unbind(1)  # (B, Hid) per step: the outside gradient of post_t via W_po
         Wz_s = W_z * slope
         DP1, DG, DX0 = ([None] * T for _ in range(3))
         DL, DGN, DP1N, DX0N = new(T, B, P), new(T, B, D3), new(T, B, Hid), new(T, B, Hid)
@@ -229,15 +238,15 @@ class _FusedObserve(torch.autograd.Function):
         # weight gradients, batched over all steps
         st = lambda xs: xs.view(N, -1) if isinstance(xs, torch.Tensor) else torch.stack(xs).view(N, -1)  # noqa
         d_post_all = DL.add_(d_post.transpose(0, 1)).view(N, P)
-        dW_po = d_post_all.t() @ st(P1S)
+        dW_po = mm_lo(d_post_all.t(), st(P1S))
         db_po = d_post_all.sum(0)
         _, dn3_w, dn3_b = ln_bwd(st(DP1N), st(P1), (Hid,), st(m3_), st(r3_), n3_w, n3_b, [False, True, True])
         DP1 = torch.stack(DP1)  # (T, B, Hid): the gradient of the posterior's first matmul, h and e parts
-        dW_post = torch.cat([DP1.view(N, Hid).t() @ H_all.view(N, D),
-                             DP1.view(N, Hid).t() @ embed.transpose(0, 1).reshape(N, -1)], 1)
-        d_embed = (DP1.view(N, Hid) @ W_pe).view(T, B, -1).transpose(0, 1) if ctx.needs_input_grad[0] else None
+        dW_post = torch.cat([mm_lo(DP1.view(N, Hid).t(), H_all.view(N, D)),
+                             mm_lo(DP1.view(N, Hid).t(), embed.transpose(0, 1).reshape(N, -1))], 1)
+        d_embed = mm_lo(DP1.view(N, Hid), W_pe).view(T, B, -1).transpose(0, 1) if ctx.needs_input_grad[0] else None
         _, dg_w, dg_b = ln_bwd(st(DGN), st(G), (D3,), st(m2_), st(r2_), g_w, g_b, [False, True, True])
-        dW_gru = st(DG).t() @ XH[:T].view(N, Hid + D)
+        dW_gru = mm_lo(st(DG).t(), XH[:T].view(N, Hid + D))
         _, dn1_w, dn1_b = ln_bwd(st(DX0N), st(x0_), (Hid,), st(m1_), st(r1_), n1_w, n1_b, [False, True, True])
         # the input layer: x0_t = z_{t-1} W_z^T + a_{t-1} W_a^T, for t >= 1 with keep_t on the z part (on a_prev
         # already); z_{-1} = z0 at t = 0
@@ -247,7 +256,7 @@ class _FusedObserve(torch.autograd.Function):
         dx0_z = DX0[1:].view(-1, Hid)
         if any(resets[1:]):
             dx0_z = dx0_z * keep[:, 1:].transpose(0, 1).reshape(-1, 1)
-        dW_z = dx0_z.t() @ z_seq[:, :-1].transpose(0, 1).reshape(-1, Z)  # z_{t-1}, t >= 1
+        dW_z = mm_lo(dx0_z.t(), z_seq[:, :-1].transpose(0, 1).reshape(-1, Z))  # z_{t-1}, t >= 1
         d_z0 = None
         if z0 is not None:
             dW_z = dW_z.addmm_(DX0[0].t(), z0)

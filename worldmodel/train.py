@@ -47,7 +47,7 @@ def _distributed(device: str) -> tuple[int, int, str]:
 
 def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
     torch.manual_seed(cfg.train.seed)
-    model = WorldModel(cfg.model, data.spec)
+    model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision)
     model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
     return model.to(device)
 

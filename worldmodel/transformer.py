@@ -65,6 +65,7 @@ class TransformerDynamics(nn.Module):
     sample = RSSM.sample
     kl = RSSM.kl
     prior = RSSM.prior
+    matmul_dtype = RSSM.matmul_dtype
 
     def __init__(self, cfg: ModelConfig, embed: int, action: int):
         super().__init__()
