@@ -1,11 +1,12 @@
 """The worldmodel command as a user runs it: simulate, info, demo, and bad input."""
 
 import json
+import subprocess
 
 import numpy as np
 import pytest
 
-from conftest import worldmodel
+from conftest import rerun_cli, worldmodel
 from plants.recording import read
 
 
@@ -154,18 +155,31 @@ def test_ctrl_c_keeps_complete_recordings_only(tmp_path):
 
 
 def test_demo_runs_small(tmp_path):
-    res = worldmodel("demo", "--runs", 3, "--steps", 50, "--workers", 1, "--train-steps", 4, "--out",
-                     tmp_path / "demo", "--model-out", tmp_path / "model", "--quiet")
+    rrd = tmp_path / "demo.rrd"
+    res = worldmodel("demo", "--runs", 10, "--steps", 80, "--workers", 1, "--train-steps", 4, "--out",
+                     tmp_path / "demo", "--model-out", tmp_path / "model", "--rrd", rrd, "--quiet")
     assert res.returncode == 0, res.stderr
-    assert len(list((tmp_path / "demo").glob("run-*.mcap"))) == 3
-    assert "3 recordings" in res.stdout and "rerun" in res.stdout
+    assert len(list((tmp_path / "demo").glob("run-*.mcap"))) == 10
+    assert "10 recordings" in res.stdout and f"rerun {rrd}" in res.stdout
     assert "open-loop normalised MSE h1" in res.stdout and (tmp_path / "model" / "checkpoint.pt").exists()
+    report = json.loads((tmp_path / "model" / "evaluation" / "metrics.json").read_text())
+    assert sorted(m["kind"] for m in report["models"].values()) == ["arx", "persistence", "world_model"]
+    verify = subprocess.run([rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
 
 
-def test_help_for_every_command():
-    for cmd in ("simulate", "info", "demo"):
-        res = worldmodel(cmd, "--help")
-        assert res.returncode == 0 and "usage: worldmodel " + cmd in res.stdout
+def test_help_for_every_command(capsys):
+    from worldmodel.cli import COMMANDS, build_parser
+
+    assert {"simulate", "info", "train", "evaluate", "rollout", "whatif", "monitor", "demo", "bench",
+            "explore"} <= set(COMMANDS)
+    for cmd in COMMANDS:
+        with pytest.raises(SystemExit) as exit_:
+            build_parser().parse_args([cmd, "--help"])
+        assert exit_.value.code == 0
+        assert "usage: worldmodel " + cmd in capsys.readouterr().out
+    res = worldmodel("demo", "--help")  # and through the console script
+    assert res.returncode == 0 and "usage: worldmodel demo" in res.stdout
 
 
 def test_simulate_dm_control_and_gym_episodes(tmp_path):

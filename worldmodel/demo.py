@@ -17,13 +17,16 @@ from .cli import REACTOR_DEFAULTS, _nonneg_int, _positive_int, cmd_info, cmd_sim
 def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
                        description="Simulate a small reactor campaign with faults into recordings/demo, describe "
-                                   "it, and train a small world model on it (recordings/demo-model).",
+                                   "it, train a small world model on it (recordings/demo-model), evaluate it against "
+                                   "persistence and ARX on the held-out runs (recordings/demo-model/evaluation) and "
+                                   "write its rollout of one held-out run to recordings/demo.rrd.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
     p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
                    help="training run folder (replaced)")
     p.add_argument("--runs", type=_positive_int, default=24, help="runs to simulate")
     p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
+    p.add_argument("--rrd", type=Path, default=Path("recordings/demo.rrd"), help="Rerun recording (replaced)")
     p.add_argument("--train-steps", type=_positive_int, default=600, help="optimiser steps of the small model")
     p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
     p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign and training seed")
@@ -50,12 +53,12 @@ def cmd_demo(args) -> int:
     ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
                             policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
                             workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
-    print(f"[1/3] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
+    print(f"[1/5] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
     cmd_simulate(ns)
-    print("[2/3] what was recorded:")
+    print("[2/5] what was recorded:")
     cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
     cfg = demo_config(args.train_steps, args.seed)
-    print(f"[3/3] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
+    print(f"[3/5] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
           f"categorical) for {args.train_steps} steps into {args.model_out}")
     data = load([args.out], cfg.data, cfg.train.seq)
     if args.model_out.exists():
@@ -64,7 +67,27 @@ def cmd_demo(args) -> int:
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
     print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE {nmse} "
           f"(1.0 = no better than the training mean)")
-    print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'worldmodel info {args.out}/run-00000.mcap'; "
-          f"'rerun mcap convert {args.out}/run-00000.mcap -o run.rrd' then 'rerun run.rrd'; "
-          f"the model is {args.model_out}/checkpoint.pt, its metrics {args.model_out}/metrics.jsonl")
+    ckpt, report = args.model_out / "checkpoint.pt", args.model_out / "evaluation"
+    quiet = ["--quiet"] if args.quiet else []
+    print(f"[4/5] evaluating against persistence and ARX on the held-out runs into {report}")
+    horizon = min(50, args.steps - cfg.train.context)
+    _run(["evaluate", str(ckpt), str(args.out), "--out", str(report), "--horizon", str(horizon), "--samples", "8",
+          "--seed", str(args.seed), "--overwrite", *quiet])
+    print(f"[5/5] writing the rollout of a held-out run (real vs imagined, KL surprise) to {args.rrd}")
+    _run(["rollout", str(ckpt), str(args.out), "--out", str(args.rrd), "--seed", str(args.seed), "--overwrite",
+          *quiet])
+    print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'rerun {args.rrd}' opens the rollout; "
+          f"{report}/nmse_vs_horizon.png and traces.png show the evaluation; 'worldmodel info "
+          f"{args.out}/run-00000.mcap' describes a recording; the model is {ckpt}, its metrics "
+          f"{args.model_out}/metrics.jsonl")
     return 0
+
+
+def _run(argv: list[str]) -> None:
+    """One worldmodel subcommand, in this process, with its flags parsed as on the command line."""
+    from .cli import COMMANDS, build_parser
+
+    args = build_parser().parse_args(argv)
+    code = COMMANDS[args.command](args)
+    if code:
+        raise RuntimeError(f"'worldmodel {' '.join(argv)}' failed with exit code {code}")
