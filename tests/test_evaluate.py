@@ -116,11 +116,14 @@ def test_world_model_scores_are_consistent(setup):
     root, data, _, _, report = setup
     model, state = load_model(root / "rssm" / "checkpoint.pt")
     split = load([data], DataConfig(validation_fraction=0.25), seq=16)
-    # the point prediction is the mode rollout that training's validation scores
+    # the mode rollout scored as training's validation with samples=1 scores it
     expected = horizon_nmse(model, split.val, C, [1, 10, H], model.obs_std.numpy())
     m = report["models"]["rssm"]
     for h, v in expected.items():
-        assert m["nmse"]["mean"][h - 1] == pytest.approx(v, rel=1e-4)
+        assert m["nmse_mode"]["mean"][h - 1] == pytest.approx(v, rel=1e-4)
+    # the point prediction is the mean of the samples: its error is the samples' nmse_of_mean
+    assert m["point"] == "mean of samples"
+    np.testing.assert_allclose(m["nmse"]["mean"], m["samples"]["nmse_of_mean"]["mean"], rtol=1e-6)
     assert len(m["nmse"]["mean"]) == H and len(m["dimensions"]["nmse_mean"]) == H
     dims = np.array(m["dimensions"]["nmse_mean"])  # (H, O): the overall curve is its mean over dimensions
     np.testing.assert_allclose(dims.mean(1), m["nmse"]["mean"], rtol=1e-6)
@@ -164,8 +167,11 @@ def test_same_seed_same_report_other_seed_other_samples(setup, monkeypatch, caps
     assert main(args + ["--out", str(root / "seed1"), "--seed", "1"]) == 0
     other = json.loads((root / "seed1" / "metrics.json").read_text())
     for name in ("rssm", "arx(2,2)"):
-        assert other["models"][name]["nmse"] == report["models"][name]["nmse"]  # point predictions: no sampling
         assert other["models"][name]["samples"]["crps"] != report["models"][name]["samples"]["crps"]
+    # point predictions that do not sample stay: ARX's, the world model's mode rollout; its sample mean moves
+    assert other["models"]["arx(2,2)"]["nmse"] == report["models"]["arx(2,2)"]["nmse"]
+    assert other["models"]["rssm"]["nmse_mode"] == report["models"]["rssm"]["nmse_mode"]
+    assert other["models"]["rssm"]["nmse"] != report["models"]["rssm"]["nmse"]
     capsys.readouterr()
     assert main(args + ["--out", str(root / "again")]) == 1  # an existing report is kept
     assert "exists" in capsys.readouterr().err

@@ -102,6 +102,8 @@ class TrainConfig:
     """Open-loop horizons (steps after the context) at which validation reports normalised MSE."""
     context: int = 16
     """Observed steps before open-loop prediction in validation."""
+    validation_samples: int = 8
+    """Samples whose mean is validation's open-loop prediction (1: the mode rollout)."""
     checkpoint_every: int = 500
     """Optimiser steps between checkpoints (one is also written at the end and on Ctrl-C)."""
     checkpoint_minutes: float = 10.0

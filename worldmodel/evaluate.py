@@ -7,9 +7,10 @@ H steps under the recorded actions; persistence and ARX (fitted on the training 
 deviation (the model's ``obs_std`` buffer). Each window is scored, windows are averaged per run, and the spread
 is taken across runs.
 
-World models give a point prediction, the mode rollout (most likely latent at every step, the same prediction as
-training's validation), and, with K >= 2 samples, a predictive distribution: every sample filters the context
-with its own posterior samples and imagines with prior samples (``--seed`` fixes the draws). ARX samples add its
+World models give a predictive distribution from K samples: every sample filters the context with its own
+posterior samples and imagines with prior samples (``--seed`` fixes the draws). Their point prediction is the
+predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
+step); the mode rollout is scored as well ("nmse_mode"). ARX samples add its
 Gaussian one-step residual noise; persistence has no distribution.
 
 ``metrics.json`` (schema ``worldmodel-evaluation`` version 1; H lists are indexed by horizon h - 1, "spread"
@@ -26,6 +27,7 @@ over horizons 1..H)::
     versions: worldmodel, plants, torch, numpy, matplotlib, python
     models:   {name: {
         kind:         "world_model" | "persistence" | "arx"
+        world models: point ("mean of samples" | "mode rollout"), nmse_mode (spread of the mode rollout's)
         nmse:         spread of the point prediction's normalised MSE (mean over dimensions), plus
                       per_run (R x H)
         lab_horizon:  first h where nmse.mean exceeds lab_threshold, null if none within H
@@ -241,17 +243,22 @@ def _score(point, samples, truth, std, runs, channels, threshold) -> dict:
     return entry
 
 
-def _model_predictions(model, obs, act, cfg: EvalConfig, context: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """The mode rollout (N, H, O) and, for K >= 2, K samples (K, N, H, O) drawn under ``cfg.seed``."""
+def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
+    """(point (N, H, O), samples (K, N, H, O) or None, mode rollout (N, H, O)).
+
+    The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
+    minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
+    step, which is also what training's validation scores).
+    """
     H = cfg.horizon
-    point = rollout(model, obs, act, context, H, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0]
+    mode = rollout(model, obs, act, context, H, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0]
     if cfg.samples < 2:
-        return point, None
+        return mode, None, mode
     with torch.random.fork_rng(devices=[cfg.device] if cfg.device.startswith("cuda") else []):
         torch.manual_seed(cfg.seed)
         samples = rollout(model, obs, act, context, H, samples=cfg.samples, mode=False, device=cfg.device,
                           per_sample_posterior=True, chunk=cfg.chunk)
-    return point, samples
+    return samples.mean(0), samples, mode
 
 
 def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: EvalConfig, progress: bool = True,
@@ -323,12 +330,15 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
                          "lag_scores": {str(k): _list(v) for k, v in lag_scores.items()} if lag_scores else None}
     bar.update(1)
     for ck in [main, *others]:
-        point, smp = _model_predictions(ck.model, obs, act, cfg, context)
+        point, smp, mode = _model_predictions(ck.model, obs, act, cfg, context)
         points[ck.name] = point
         if smp is not None:
             samples[ck.name] = smp
+        mode_by_run = metrics.per_run(metrics.squared_error(mode, truth, std), runs).mean(-1)
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
-                                                           cfg.lab_threshold)}
+                                                           cfg.lab_threshold),
+                            "point": "mean of samples" if smp is not None else "mode rollout",
+                            "nmse_mode": _spread(mode_by_run)}
         bar.update(1)
     bar.close()
     report = {

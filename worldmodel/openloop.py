@@ -83,8 +83,16 @@ def normalised_mse(pred: np.ndarray, truth: np.ndarray, std: np.ndarray) -> np.n
 
 
 def horizon_nmse(model: WorldModel, episodes: list[Episode], context: int, horizons, obs_std: np.ndarray,
-                 device: str = "cpu") -> dict[int, float]:
-    """Mean normalised MSE over windows and dimensions at each horizon h (1 = first imagined step)."""
-    pred, truth = predict(model, episodes, context, max(horizons), device=device, mode=True)
-    err = normalised_mse(pred, truth, obs_std)
+                 device: str = "cpu", samples: int = 1) -> dict[int, float]:
+    """Mean normalised MSE over windows and dimensions at each horizon h (1 = first imagined step) of the point
+    prediction: the mode rollout (samples 1) or the mean of ``samples`` samples, each filtering the context with
+    its own posterior samples (the predictive mean, as ``worldmodel evaluate`` scores it)."""
+    wins = windows(episodes, context + max(horizons), 4)
+    if not wins:
+        raise ValueError(f"no run has {context + max(horizons)} steps for context {context} + horizon "
+                         f"{max(horizons)}")
+    obs, act = window_arrays(episodes, wins, context + max(horizons))
+    pred = rollout(model, obs, act, context, max(horizons), samples=samples, device=device, mode=samples == 1,
+                   per_sample_posterior=samples > 1)
+    err = normalised_mse(pred, obs[:, context:], obs_std)
     return {int(h): float(err[:, h - 1].mean()) for h in horizons}

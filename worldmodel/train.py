@@ -209,7 +209,8 @@ def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dic
         longest = max(len(ep) for ep in data.val)
         context = min(cfg.train.context, max(1, longest - max(cfg.train.horizons)))
         horizons = [h for h in cfg.train.horizons if context + h <= longest]
-        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, device) if horizons else {}
+        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, device,
+                            samples=cfg.train.validation_samples) if horizons else {}
     model.train()
     return {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
             "val_kl": metrics["kl"], "context": context, **{f"nmse_h{h}": v for h, v in nmse.items()}}
