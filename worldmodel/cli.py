@@ -349,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # subcommand -> module that defines add_<name>(sub) and cmd_<name>(args); imported when used (torch is slow to load)
 _MODEL_COMMANDS = {"train": "cli_train", "evaluate": "cli_evaluate", "rollout": "cli_rollout",
-                   "whatif": "cli_rollout", "monitor": "cli_monitor", "demo": "demo", "bench": "cli_train"}
+                   "whatif": "cli_rollout", "monitor": "cli_monitor", "demo": "demo", "bench": "cli_train",
+                   "explore": "cli_explore"}
 
 
 def _model_command(name: str):
