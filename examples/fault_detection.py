@@ -1,0 +1,209 @@
+"""Fault detection on the reactor: the world model's calibrated surprise monitor against PCA T^2 / SPE, dynamic PCA
+and one-step prediction residuals (ARX and the world model's own), all at the same false-alarm rate.
+
+    python examples/fault_detection.py [--out recordings/fault-detection] [--train-steps 2000] [--reuse]
+
+Every run is closed-loop operation: PI temperature control with set-points 315-335 K (up to the plant's default
+345 K a quarter of the fault-free runs ignite, which would make ignition part of "normal"). About 10 minutes on
+two busy CPU cores, most of it training; ``--reuse`` rescoring takes about a minute.
+
+1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
+   and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
+   onsets (drawn with the seed, uniform in 20-70 % of the run); stuck_valve has no magnitude: 2 x onsets runs.
+2. Trains a world model on the normal training runs (or reuses ``--checkpoint``), calibrates the monitor on the
+   normal validation runs (stored in the checkpoint), and fits the baselines on the training runs; every
+   threshold is set on the same validation runs to the same false-alarm rate.
+3. Scores every test run, prints the table (detection rate, mean delay, false-alarm rate) and the targets, and
+   writes OUT/fault_detection.json and OUT/fault_detection.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from plants import campaign, faults, policies, simulate
+from plants.recording import read
+from worldmodel import detection, monitor_baselines as B
+from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
+from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+from worldmodel.data import load
+from worldmodel.monitor import MonitorConfig, corrected, fields_of, smooth, standardised, trace_run
+from worldmodel.train import load_model, train
+
+
+def scenarios(kinds, onsets: int, duration_min: float, seed: int) -> list[tuple[str, float | None, float]]:
+    """(kind, magnitude or None, onset_min) of every fault run: two magnitudes per kind, random onsets."""
+    rng = np.random.default_rng([seed, 7])
+    out = []
+    for kind in kinds:
+        lo, hi = faults.KINDS[kind][1]
+        mags = [None, None] if lo == hi else [lo, hi]
+        for m in mags:
+            for _ in range(onsets):
+                out.append((kind, m, float(np.round(rng.uniform(0.2, 0.7) * duration_min, 2))))
+    return out
+
+
+def simulate_all(args, out: Path) -> dict[str, list[Path]]:
+    """Record the normal and fault campaigns (skipped where they exist with --reuse)."""
+    policy = policies.PolicyConfig(args.policy, setpoint_low_K=args.setpoint_low, setpoint_high_K=args.setpoint_high)
+    base = simulate.ReactorCampaign(steps=args.steps, policy=policy)
+    plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1)}
+    paths: dict[str, list[Path]] = {}
+    for name, (runs, seed) in plan.items():
+        folder = out / name
+        if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
+            campaign.run_campaign(base, folder, runs, seed, workers=args.workers, overwrite=True)
+        paths[name] = sorted(folder.glob("run-*.mcap"))
+    fault_dir = out / "faults"
+    specs = scenarios(args.kinds, args.onsets, base.duration_min, args.seed)
+    paths["faults"] = []
+    for j, (kind, mag, onset) in enumerate(tqdm(specs, desc="fault runs", file=sys.stderr, delay=1.0)):
+        spec = f"{kind}{'' if mag is None else f':{mag:g}'}@{onset:g}"
+        path = fault_dir / f"{kind}-{'x' if mag is None else f'{mag:g}'}-{j:03d}.mcap"
+        if not (args.reuse and path.is_file()):
+            cfg = dataclasses.replace(base, faults=(spec,))
+            run = simulate.simulate(cfg, args.seed + 2, [j])[0]
+            campaign.write_run(cfg, run, path, args.seed + 2, len(specs))
+        paths["faults"].append(path)
+    return paths
+
+
+def model_config(args) -> RunConfig:
+    w = args.deter
+    return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, stoch=args.stoch, classes=args.classes,
+                                 encoder_units=w, decoder_units=w),
+                     DataConfig(validation_fraction=args.validation_fraction),
+                     TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
+                                 validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
+
+
+def arrays(rec, describe: dict) -> tuple[np.ndarray, np.ndarray]:
+    """obs (T, O), action (T, A) of a recording in the checkpoint's column order."""
+    obs = np.concatenate([rec.channel(t).matrix() for t in describe["obs_topics"]], 1)
+    act = np.concatenate([rec.channel(t).matrix() for t in describe["action_topics"]], 1)
+    n = min(len(obs), len(act))
+    return obs[:n], act[:n]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("recordings/fault-detection"))
+    ap.add_argument("--checkpoint", type=Path, default=None, help="use this trained model instead of training one")
+    ap.add_argument("--reuse", action="store_true", help="keep recordings and the model found in OUT")
+    ap.add_argument("--train-runs", type=int, default=80, help="normal runs for training and calibration (80)")
+    ap.add_argument("--validation-fraction", type=float, default=0.25, help="of them, held out to calibrate (0.25)")
+    ap.add_argument("--test-normal-runs", type=int, default=20, help="normal runs for the false-alarm rate (20)")
+    ap.add_argument("--onsets", type=int, default=4, help="random onsets per fault kind and magnitude (4)")
+    ap.add_argument("--kinds", nargs="+", default=list(faults.KINDS), choices=list(faults.KINDS))
+    ap.add_argument("--steps", type=int, default=600, help="samples per run, 0.1 min each (600)")
+    ap.add_argument("--policy", default="pi", choices=policies.KINDS + ("mixed",),
+                    help="coolant policy of every run (default pi: closed-loop temperature control)")
+    ap.add_argument("--setpoint-low", type=float, default=315.0, help="PI set-points from (K, default 315)")
+    ap.add_argument("--setpoint-high", type=float, default=335.0,
+                    help="PI set-points up to (K, default 335; at 345 a quarter of the normal runs ignite)")
+    ap.add_argument("--train-steps", type=int, default=2000)
+    ap.add_argument("--deter", type=int, default=128, help="deter = hidden = embed = layer width (128)")
+    ap.add_argument("--stoch", type=int, default=16)
+    ap.add_argument("--classes", type=int, default=16)
+    ap.add_argument("--false-alarm-rate", type=float, default=0.01)
+    ap.add_argument("--smoothing", default="ewma", choices=("ewma", "cusum", "none"))
+    ap.add_argument("--combine", default="max", choices=("max", "sum"), help="terms -> score (max)")
+    ap.add_argument("--alpha", type=float, default=0.2)
+    ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
+    ap.add_argument("--lags", type=int, default=2, help="DPCA lags (2)")
+    ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    started = time.perf_counter()
+    out = args.out
+    paths = simulate_all(args, out)
+
+    ckpt = args.checkpoint or out / "model" / "checkpoint.pt"
+    run_cfg = model_config(args)
+    data = load([out / "normal"], run_cfg.data, run_cfg.train.seq)
+    if args.checkpoint is None and not (args.reuse and ckpt.is_file()):
+        if ckpt.exists():
+            ckpt.unlink()
+        print(f"training {run_cfg.model.deter}-wide RSSM ({run_cfg.model.stoch}x{run_cfg.model.classes}) for "
+              f"{run_cfg.train.steps} steps on {len(data.train)} normal runs")
+        train(data, ckpt.parent, run_cfg)
+    model, state = load_model(ckpt)
+    data = load([out / "normal"], DataConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                for k, v in state["config"]["data"].items()}),
+                state["config"]["train"]["seq"])
+    describe, columns = state["data"], state["data"]["columns"]
+
+    mcfg = MonitorConfig(smoothing=args.smoothing, alpha=args.alpha, warmup=args.warmup, combine=args.combine,
+                         false_alarm_rate=args.false_alarm_rate, seed=args.seed)
+    val = data.val  # the calibration runs: normal, held out of training
+    bar = tqdm(total=len(val), desc="calibrate", file=sys.stderr, delay=1.0)
+    cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
+    bar.close()
+    store_calibration(ckpt, state, cal, {"kl_threshold": kl_threshold})
+
+    fields = fields_of(columns)
+    train_runs = [(e.obs, e.action) for e in data.train]
+    pca, dpca = B.PCADetector(0, args.pca_variance).fit(train_runs), B.PCADetector(args.lags, args.pca_variance)
+    dpca.fit(train_runs)
+    arx = B.ARXDetector().fit(train_runs)
+    wm_scale = B.residual_scale([corrected(t, cal.gain)[args.warmup:] for t in val_traces])
+
+    def statistics(obs, act, trace) -> dict[str, np.ndarray]:
+        x, _ = standardised(trace, cal, fields)
+        stats = {"wm_surprise": smooth(x, mcfg),
+                 "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
+                 "arx_residual": arx.statistics(obs, act)["residual"]}
+        stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})
+        stats.update({f"dpca_{k}": v for k, v in dpca.statistics(obs, act).items()})
+        return stats
+
+    val_stats = [statistics(e.obs, e.action, t) for e, t in zip(val, val_traces)]
+    thresholds = {d: detection.threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
+                  for d in val_stats[0]}
+    thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
+    results: dict[str, list[dict]] = {d: [] for d in thresholds}
+    test = paths["normal-test"] + paths["faults"]
+    for path in tqdm(test, desc="score", file=sys.stderr, delay=1.0):
+        rec = read(path)
+        sc = detection.scenario_of(rec)
+        obs, act = arrays(rec, describe)
+        trace = trace_run(model, obs, act, mcfg)
+        for d, stat in statistics(obs, act, trace).items():
+            results[d].append(detection.run_metrics(detection.flags(stat, thresholds[d], args.warmup), sc,
+                                                    args.warmup))
+    tab = detection.table(results, args.false_alarm_rate)
+    tab["targets"] = detection.targets(tab, "wm_surprise")
+    tab["thresholds"] = thresholds
+    tab["setup"] = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
+                    "model": state["config"]["model"], "monitor": mcfg.to_dict(), "policy": args.policy,
+                    "setpoints_K": [args.setpoint_low, args.setpoint_high],
+                    "calibration_runs": len(val), "training_runs": len(data.train),
+                    "test_normal_runs": len(paths["normal-test"]), "fault_runs": len(paths["faults"]),
+                    "pca_components": pca.pca.components, "dpca_components": dpca.pca.components,
+                    "dpca_lags": args.lags, "seed": args.seed, "versions": versions(),
+                    "seconds": round(time.perf_counter() - started, 1)}
+    detection.write_json(out / "fault_detection.json", tab)
+    detection.write_png(out / "fault_detection.png", tab,
+                        f"reactor fault detection at a {args.false_alarm_rate:.0%} false-alarm rate "
+                        f"({len(paths['faults'])} fault runs, {len(paths['normal-test'])} normal runs)")
+    print(detection.format_table(tab))
+    print("targets (wm_surprise):")
+    for name, t in tab["targets"].items():
+        value = t.get("value", t.get("ratio"))
+        shown = "-" if value is None else f"{value:.3f}"
+        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}")
+    print(f"wrote {out / 'fault_detection.json'} and {out / 'fault_detection.png'} in "
+          f"{time.perf_counter() - started:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

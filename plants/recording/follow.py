@@ -1,0 +1,312 @@
+"""Follow a recording while it is being written: read what is complete, come back later for the rest.
+
+A :class:`Follower` keeps a file offset. Each :meth:`Follower.poll` reads the bytes that arrived since the last
+one, parses every complete MCAP record (top-level records and the records inside complete chunks), and returns
+the new samples per channel as columns. A record that is not complete yet (a file that ends mid-record, because
+the writer is still at work or stopped) stays pending until its remaining bytes arrive. The footer ends the
+stream. A writer that works under a temporary name (``run-NNNNN.mcap.tmp-PID``, see :mod:`.writer`) is followed
+through that file when the final name does not exist yet; the rename at its end does not disturb the reading.
+
+An :class:`Aligner` turns per-channel samples into time steps: step ``t`` is ready when every channel it waits for
+has a sample at ``t``, or has stopped (other channels are ``stall_steps`` samples ahead and it delivered nothing for
+``stall_seconds``), or the stream ended. Channels that stop or come back are reported as events.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel as McapChannel
+from mcap.records import Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+
+from . import codec
+from .reader import MAGIC, RecordingError, _check_version, _decode_metadata
+from .schema import ChannelSpec, message_class_from_schema
+from .writer import METADATA_NAME
+
+READ_BLOCK = 16 * 1024 * 1024
+"""Most bytes read per poll, so that following a large finished file keeps its memory bounded."""
+RECORD_LIMIT = 1 << 31
+"""A record length above this is damage, not data (the writer's chunks are 64 KiB)."""
+
+
+@dataclass
+class Update:
+    """What one poll found. ``samples[topic] = (t_ns (n,) int64, {field: (n, *shape)})`` for numeric channels."""
+
+    metadata: dict | None = None
+    """The recording's ``worldmodel`` metadata record, in the update that first reads it."""
+    channels: dict[str, ChannelSpec] = field(default_factory=dict)
+    """Channels first declared in this update."""
+    samples: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = field(default_factory=dict)
+    events: list[dict] = field(default_factory=list)
+    """Messages of event channels: {"topic", "t_s", and the event's fields (kind, name, magnitude, ...)}."""
+    problems: list[str] = field(default_factory=list)
+    """Damage found in this update (one line each); the stream ends there."""
+    finished: bool = False
+    """The footer was read (or damage ended the stream): nothing more will come."""
+    new_bytes: int = 0
+
+    @property
+    def empty(self) -> bool:
+        return not (self.metadata or self.channels or self.samples or self.events or self.problems)
+
+
+class Follower:
+    """Incremental reader of one recording that may still be growing. Not thread-safe; one reader per file."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.file: Path | None = None
+        """The file actually read: ``path``, or the writer's temporary file while ``path`` does not exist."""
+        self._fd: int | None = None
+        self._offset = 0
+        self._buf = b""
+        self._magic_ok = False
+        self._schemas: dict[int, Schema] = {}
+        self._specs: dict[int, ChannelSpec] = {}
+        self._event_classes: dict[int, object] = {}
+        self.metadata: dict | None = None
+        self.channels: dict[str, ChannelSpec] = {}
+        self.finished = False
+        self.messages = 0
+
+    @property
+    def incomplete_bytes(self) -> int:
+        """Bytes at the end of what was read that do not yet make a complete record."""
+        return len(self._buf)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "Follower":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _open(self) -> bool:
+        candidates = [self.path] if self.path.is_file() else \
+            sorted(self.path.parent.glob(f"{self.path.name}.tmp-*"), key=lambda p: p.stat().st_mtime)
+        for p in reversed(candidates):
+            try:
+                self._fd = os.open(p, os.O_RDONLY)
+            except FileNotFoundError:  # renamed between the listing and the open: try again next poll
+                continue
+            self.file = p
+            return True
+        return False
+
+    def poll(self) -> Update:
+        """Read what arrived since the last poll. Raises RecordingError when the file is not an MCAP recording."""
+        up = Update(finished=self.finished)
+        if self.finished or (self._fd is None and not self._open()):
+            return up
+        size = os.fstat(self._fd).st_size
+        if size > self._offset:
+            data = os.pread(self._fd, min(size - self._offset, READ_BLOCK), self._offset)
+            self._offset += len(data)
+            up.new_bytes = len(data)
+            self._buf += data
+        if not self._magic_ok:
+            if len(self._buf) < len(MAGIC):
+                return up
+            if self._buf[:len(MAGIC)] != MAGIC:
+                raise RecordingError(f"{self.file}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            self._buf, self._magic_ok = self._buf[len(MAGIC):], True
+        pending: dict[int, list[Message]] = {}
+        pos, buf = 0, self._buf
+        while len(buf) - pos >= 9 and not self.finished:
+            opcode = buf[pos]
+            length = int.from_bytes(buf[pos + 1:pos + 9], "little")
+            if length > RECORD_LIMIT:
+                self._damage(up, f"{self.file}: damaged record at byte {self._offset - len(buf) + pos} "
+                                 f"(length {length}); stopped reading there")
+                break
+            end = pos + 9 + length
+            if end > len(buf):
+                break  # the rest of this record has not arrived yet
+            try:
+                self._record(opcode, buf[pos + 9:end], length, pending, up)
+            except RecordingError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - damaged bytes of any kind end the stream, data so far kept
+                self._damage(up, f"{self.file}: damaged record at byte {self._offset - len(buf) + pos} "
+                                 f"({type(exc).__name__}); stopped reading there")
+                break
+            pos = end
+        self._buf = buf[pos:] if not self.finished else b""
+        self._decode(pending, up)
+        up.finished = self.finished
+        return up
+
+    def _damage(self, up: Update, line: str) -> None:
+        up.problems.append(line)
+        self.finished = True
+
+    def _record(self, opcode: int, content: bytes, length: int, pending: dict, up: Update) -> None:
+        stream = ReadDataStream(BytesIO(content))
+        if opcode == Opcode.CHUNK:
+            for r in breakup_chunk(Chunk.read(stream)):
+                self._inner(r, pending, up)
+        elif opcode == Opcode.MESSAGE:
+            self._inner(Message.read(stream, length), pending, up)
+        elif opcode == Opcode.SCHEMA:
+            self._inner(Schema.read(stream), pending, up)
+        elif opcode == Opcode.CHANNEL:
+            self._inner(McapChannel.read(stream), pending, up)
+        elif opcode == Opcode.METADATA:
+            record = Metadata.read(stream)
+            if record.name == METADATA_NAME:
+                self.metadata = _decode_metadata(dict(record.metadata))
+                _check_version(self.file, self.metadata)
+                up.metadata = self.metadata
+        elif opcode == Opcode.FOOTER:
+            self.finished = True
+        # header, indexes, statistics, summary offsets, attachments: nothing to follow
+
+    def _inner(self, record, pending: dict, up: Update) -> None:
+        if isinstance(record, Message):
+            if record.channel_id in self._specs or record.channel_id in self._event_classes:
+                pending.setdefault(record.channel_id, []).append(record)
+                self.messages += 1
+        elif isinstance(record, Schema):
+            self._schemas[record.id] = record
+        elif isinstance(record, McapChannel):
+            schema = self._schemas.get(record.schema_id)
+            spec = ChannelSpec.from_metadata(record.topic, schema.name if schema else "", dict(record.metadata))
+            if spec is None or schema is None:
+                return  # a channel of another tool (e.g. the Foxglove log): not followed
+            if spec.role == "event" or not spec.numeric:
+                self._event_classes[record.id] = (spec, message_class_from_schema(spec.message, schema.data))
+            else:
+                self._specs[record.id] = spec
+            self.channels[spec.topic] = up.channels[spec.topic] = spec
+
+    def _decode(self, pending: dict[int, list[Message]], up: Update) -> None:
+        for cid, msgs in pending.items():
+            if cid in self._event_classes:
+                spec, cls = self._event_classes[cid]
+                for m in msgs:
+                    msg = cls.FromString(m.data)
+                    up.events.append({"topic": spec.topic, "t_s": m.log_time / 1e9,
+                                      **{f.name: getattr(msg, f.name) for f in spec.fields}})
+                continue
+            spec = self._specs[cid]
+            t_ns = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
+            try:
+                up.samples[spec.topic] = (t_ns, codec.decode(spec, [m.data for m in msgs]))
+            except Exception as exc:  # noqa: BLE001 - foreign or damaged payloads
+                self._damage(up, f"{self.file}: channel {spec.topic} does not decode as {spec.message}: {exc}")
+        up.events.sort(key=lambda e: e["t_s"])
+
+
+def matrix(spec: ChannelSpec, columns: dict[str, np.ndarray]) -> np.ndarray:
+    """Fields side by side as (n, total size) float64, arrays flattened, in spec order (as ``Channel.matrix``)."""
+    n = len(next(iter(columns.values())))
+    return np.concatenate([columns[f.name].reshape(n, -1).astype(np.float64) for f in spec.fields], axis=1)
+
+
+@dataclass
+class Steps:
+    """Aligned time steps: t_ns (n,), rows[topic] (n, size) float64 (NaN where absent), present[topic] (n,) bool."""
+
+    t_ns: np.ndarray
+    rows: dict[str, np.ndarray]
+    present: dict[str, np.ndarray]
+    events: list[dict]
+    """Channel events at these steps: {"kind": "channel_stopped" | "channel_resumed", "topic", "t_s", "message"}."""
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+class Aligner:
+    """Groups per-channel samples into time steps for the channels ``sizes`` (topic -> row size).
+
+    A channel that has no sample at a step's time is absent there. The aligner waits for a channel that is behind
+    until the others are ``stall_steps`` samples ahead of it and it has delivered nothing for ``stall_seconds``;
+    then it goes on without it (event ``channel_stopped``), and takes it up again when its samples come back
+    (``channel_resumed``; samples for times already passed are dropped and counted).
+    """
+
+    def __init__(self, sizes: dict[str, int], stall_steps: int = 20, stall_seconds: float = 5.0, clock=time.monotonic):
+        self.sizes, self.stall_steps, self.stall_seconds, self.clock = dict(sizes), stall_steps, stall_seconds, clock
+        self._times = {t: deque() for t in sizes}
+        self._rows = {t: deque() for t in sizes}
+        start = clock()
+        self._arrived = {t: start for t in sizes}
+        self._absent = {t: False for t in sizes}
+        self._dropped = {t: 0 for t in sizes}
+        self._last: int | None = None
+        self.finished = False
+
+    def add(self, topic: str, t_ns: np.ndarray, rows: np.ndarray) -> None:
+        """New samples of ``topic``: t_ns (n,), rows (n, size)."""
+        if topic not in self._times or not len(t_ns):
+            return
+        self._arrived[topic] = self.clock()
+        for t, r in zip(np.asarray(t_ns).tolist(), rows):
+            if self._last is not None and t <= self._last:
+                self._dropped[topic] += 1  # a time already passed: too late to use
+            else:
+                self._times[topic].append(t)
+                self._rows[topic].append(r)
+
+    def finish(self) -> None:
+        """No more samples will come: every step still buffered can be emitted."""
+        self.finished = True
+
+    def _can_skip(self, topic: str, now: float) -> bool:
+        if self.finished or self._absent[topic]:
+            return True
+        ahead = max(len(q) for q in self._times.values())
+        return ahead >= self.stall_steps and now - self._arrived[topic] >= self.stall_seconds
+
+    def ready(self) -> Steps:
+        """Every step that can be emitted now, in time order."""
+        now = self.clock()
+        times, events = [], []
+        rows = {t: [] for t in self.sizes}
+        present = {t: [] for t in self.sizes}
+        while True:
+            heads = [q[0] for q in self._times.values() if q]
+            if not heads:
+                break
+            tau = min(heads)
+            waiting = [t for t, q in self._times.items() if not q and not self._can_skip(t, now)]
+            if waiting:
+                break
+            for topic, q in self._times.items():
+                here = bool(q) and q[0] == tau
+                if here:
+                    q.popleft()
+                    rows[topic].append(self._rows[topic].popleft())
+                else:
+                    rows[topic].append(np.full(self.sizes[topic], np.nan))
+                if here == self._absent[topic]:  # a change: absent -> present or present -> absent
+                    kind = "channel_resumed" if here else "channel_stopped"
+                    dropped = self._dropped[topic]
+                    more = f" ({dropped} late samples dropped)" if here and dropped else ""
+                    events.append({"kind": kind, "topic": topic, "t_s": tau / 1e9,
+                                   "message": f"{topic} {'resumed' if here else 'stopped'} at "
+                                              f"t = {tau / 60e9:.2f} min{more}"})
+                    self._absent[topic] = not here
+                present[topic].append(here)
+            times.append(tau)
+            self._last = tau
+        n = len(times)
+        return Steps(np.array(times, dtype=np.int64),
+                     {t: np.array(r).reshape(n, self.sizes[t]) for t, r in rows.items()},
+                     {t: np.array(p, dtype=bool) for t, p in present.items()}, events)

@@ -1,0 +1,293 @@
+"""The online monitor: exact incremental filtering, the predictive likelihood, calibration, alarms, and the
+``worldmodel monitor`` command on real reactor recordings (with gaps, NaN readings, truncation and --follow)."""
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+from scipy import stats
+
+from conftest import rerun_cli, worldmodel
+from plants import campaign, policies, sensors, simulate
+from plants.recording import RecordingWriter, read
+from worldmodel import checkpoint, data as D, monitor as M, train as T
+from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+
+WAVELENGTHS, STEPS = 64, 150
+TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)
+PI = policies.PolicyConfig("pi", setpoint_high_K=335.0)
+
+
+def _campaign(out, runs, seed, faults=()):
+    cfg = simulate.ReactorCampaign(steps=STEPS, policy=PI, sensors=sensors.SensorConfig(n_wavelengths=WAVELENGTHS),
+                                   faults=faults)
+    campaign.run_campaign(cfg, out, runs=runs, seed=seed)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model trained on 8 normal runs (2 held out for calibration), and a cooling-failure run."""
+    root = tmp_path_factory.mktemp("monitor")
+    normal = _campaign(root / "normal", 8, seed=1)
+    ds = D.load([normal], DataConfig(validation_fraction=0.25), seq=32)
+    cfg = RunConfig(TINY, DataConfig(validation_fraction=0.25),
+                    TrainConfig(steps=60, batch=8, seq=32, lr=3e-3, warmup=5, validate_every=60,
+                                checkpoint_every=60, context=8, horizons=(1, 5)))
+    T.train(ds, root / "run", cfg, progress=False, log=lambda s: None)
+    fault = _campaign(root / "fault", 1, seed=5, faults=("cooling_failure:20@8",)) / "run-00000.mcap"
+    return {"root": root, "normal": normal, "ckpt": root / "run" / "checkpoint.pt", "data": ds, "fault": fault}
+
+
+def _arrays(rec, state):
+    d = state["data"]
+    return (np.concatenate([rec.channel(t).matrix() for t in d["obs_topics"]], 1),
+            np.concatenate([rec.channel(t).matrix() for t in d["action_topics"]], 1))
+
+
+def test_online_filtering_in_any_chunks_equals_one_pass(trained):
+    model, state = T.load_model(trained["ckpt"])
+    obs, act = _arrays(read(trained["fault"]), state)
+    cfg = M.MonitorConfig(samples=8)
+    whole = M.trace_run(model, obs, act, cfg)
+    for sizes in ([1] * len(obs), [7, 1, 30, 2, 200]):
+        f, parts, i = M.SurpriseFilter(model, cfg), [], 0
+        for n in sizes:
+            parts.append(f.extend(obs[i:i + n], act[i:i + n]))
+            i += n
+        online = M.Trace.cat(parts)
+        assert len(online) == len(whole) == STEPS
+        for k in ("kl", "resid", "spread", "pred"):
+            np.testing.assert_allclose(getattr(online, k), getattr(whole, k), rtol=1e-4, atol=1e-4, err_msg=k)
+    assert np.isfinite(whole.kl).all() and (whole.kl >= -1e-6).all()
+
+
+def test_prior_samples_follow_the_prior_and_the_likelihood_is_gaussian(trained):
+    model, state = T.load_model(trained["ckpt"])
+    obs, act = _arrays(read(trained["fault"]), state)
+    with torch.no_grad():
+        out = model.observe(torch.as_tensor(obs[None, :20], dtype=torch.float32),
+                            torch.as_tensor(act[None, :20], dtype=torch.float32),
+                            torch.zeros(1, 20, dtype=torch.bool), mode=True)
+        h, prior = out["post"]["h"][0], out["prior"][0]
+        z = M.prior_samples(model, prior, 4000, seed=3, t0=0)  # (K, 20, S * C) one-hots
+        probs = torch.softmax(prior.unflatten(-1, (4, 4)), -1) * 0.99 + 0.01 / 4  # unimix 1 %, independently
+        freq = z.unflatten(-1, (4, 4)).mean(0)
+        assert (freq - probs).abs().max() < 5 * (0.25 / 4000) ** 0.5
+        assert torch.equal(M.prior_samples(model, prior, 16, 3, 0), M.prior_samples(model, prior, 16, 3, 0))
+        mean, var = M.predictive(model, h, prior, 16, 3, 0)
+        zs = M.prior_samples(model, prior, 16, 3, 0)
+        dec = torch.stack([model.norm_obs(model.to_physical(model.decode(torch.cat([h, zs[k]], -1))))
+                           for k in range(16)])
+        torch.testing.assert_close(mean, dec.mean(0))
+        torch.testing.assert_close(var, dec.var(0, unbiased=False))
+    tr = M.trace_run(model, obs, act, M.MonitorConfig(samples=16))
+    fields = M.fields_of(state["data"]["columns"])
+    floor = np.full(obs.shape[1], 0.05)
+    nll = M.field_nll(tr, floor, fields)
+    sd = np.sqrt(tr.spread + floor ** 2)
+    expected = -stats.norm.logpdf(tr.resid, 0, sd)
+    for j, (_, cols) in enumerate(fields):
+        np.testing.assert_allclose(nll[:, j], expected[:, cols].sum(1), rtol=1e-9)
+    normed = (obs - model.obs_mean.numpy()) / model.obs_std.numpy()
+    np.testing.assert_allclose(tr.resid, normed - (tr.pred - model.obs_mean.numpy()) / model.obs_std.numpy(),
+                               atol=1e-4)
+
+
+def test_smoothing_calibration_and_alarms():
+    cfg = M.MonitorConfig(alpha=0.3, warmup=2, cusum_k=0.5)
+    x = np.array([5.0, 5.0, 1.0, 2.0, -1.0, 4.0])
+    s, e = M.smooth(x, cfg), [0.0, 0.0]
+    for v in x[2:]:
+        e.append(0.7 * e[-1] + 0.3 * v)
+    np.testing.assert_allclose(s, e)
+    c, expect = M.smooth(x, M.MonitorConfig(smoothing="cusum", warmup=2, cusum_k=0.5)), [0.0, 0.0]
+    for v in x[2:]:
+        expect.append(max(0.0, expect[-1] + v - 0.5))
+    np.testing.assert_allclose(c, expect)
+    # calibration on synthetic traces: the threshold is the 99 % quantile of the smoothed score
+    rng = np.random.default_rng(0)
+    cols = [("/a", "x", 1), ("/a", "y", 3)]
+    traces = [M.Trace(rng.gamma(2.0, 1.0, 500), rng.normal(0, 0.3, (500, 4)), np.full((500, 4), 0.01),
+                      np.zeros((500, 4)), np.zeros((500, 1)), np.zeros((500, 4))) for _ in range(4)]
+    cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.05)
+    cal = M.calibrate(traces, cols, cfg)
+    np.testing.assert_allclose(cal.floor, np.sqrt(0.3 ** 2 - 0.01), rtol=0.05)
+    raw = np.concatenate([np.c_[M.field_nll(t, cal.floor, M.fields_of(cols)), t.kl][10:] for t in traces])
+    np.testing.assert_allclose(cal.term_mean, np.median(raw, 0))
+    s = np.concatenate([M.smooth(M.standardised(t, cal, M.fields_of(cols))[0], cfg)[10:] for t in traces])
+    assert cal.achieved_rate == np.mean(s > cal.threshold) and 0.05 - 1.5 / len(s) <= cal.achieved_rate <= 0.05
+    assert M.Calibration.from_dict(json.loads(json.dumps(cal.to_dict()))).threshold == cal.threshold
+    # alarms: stretches of flags, gaps up to merge_gap joined, channels ranked by mean surprise
+    flags = np.zeros(30, bool)
+    flags[[3, 4, 5, 8, 20, 21]] = True
+    z = np.zeros((30, 3))
+    z[3:9, 1], z[20:22, 0] = 5.0, 3.0
+    got = M.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
+    assert [(a["start_step"], a["end_step"]) for a in got] == [(3, 8), (20, 21)]
+    assert got[0]["channels"] == ["/a/y", "/a/x"] and got[1]["channels"][0] == "/a/x"
+    assert got[0]["score"] == 8.0 and got[1]["start_min"] == pytest.approx(2.0)
+
+
+def _write_reactor(path, seed: int, delay: float = 0.0, steps: int = 400, nan_steps=range(40, 45),
+                   stop_spectrum: int = 300):
+    """A reactor run written step by step (as a live recorder would: several chunks), its T_K reading NaN at
+    ``nan_steps`` and the spectrum channel stopping at step ``stop_spectrum``."""
+    cfg = simulate.ReactorCampaign(steps=steps, policy=PI, sensors=sensors.SensorConfig(n_wavelengths=WAVELENGTHS))
+    run = simulate.simulate(cfg, seed, [0])[0]
+    readings, spectrum = simulate.measure(cfg, run)
+    readings["T_K"][list(nan_steps)] = np.nan
+    ch = campaign.channels(cfg)
+    t_ns = np.round(run.t_min * 60e9).astype(np.int64)
+    with RecordingWriter(path, campaign.run_metadata(cfg, run, seed, 1)) as w:
+        for k in range(steps):
+            t = t_ns[k:k + 1]
+            w.write_columns(ch["action"], t, {ch["action"].fields[0].name: run.action[k:k + 1]})
+            w.write_columns(ch["sensors"], t, {n: v[k:k + 1] for n, v in readings.items()})
+            if k < stop_spectrum:
+                w.write_columns(ch["spectrum"], t, {"absorbance": spectrum[k:k + 1]})
+            if delay:
+                time.sleep(delay)
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_path):
+    gaps = tmp_path / "data" / "gaps.mcap"
+    _write_reactor(gaps, seed=9)
+    with open(gaps, "rb") as f:
+        second = sorted(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)[1]
+    cut = tmp_path / "data" / "cut.mcap"
+    cut.write_bytes(gaps.read_bytes()[:second + 40])  # ends in the middle of its second chunk
+    out = tmp_path / "mon"
+    res = worldmodel("monitor", trained["ckpt"], trained["fault"], gaps, cut, "--out", out, "--quiet",
+                     "--calibration-data", trained["normal"])
+    assert res.returncode == 0, res.stderr
+    assert "calibrated on 2 normal validation runs" in res.stdout
+    stored = checkpoint.load(trained["ckpt"])["monitor"]
+    report = json.loads((out / "alarms.json").read_text())
+    assert stored["threshold"] == report["threshold"] and stored["config"]["false_alarm_rate"] == 0.01
+    assert sorted(Path(r).name for r in stored["runs"]) == sorted(Path(e.name).name for e in trained["data"].val)
+    fault, g, c = report["runs"]
+    # the cooling failure (+20 K coolant at 8 min) is flagged within a minute of its onset
+    after = [a for a in fault["alarms"] if a["end_min"] >= 8.0]
+    assert after and 8.0 <= after[0]["start_min"] <= 9.0, fault
+    truth = [(g["name"], g["t_min"]) for g in fault["ground_truth"] if g["kind"] == "fault"]
+    assert truth == [("cooling_failure", 8.0)]
+    assert all(set(a) >= {"start_step", "end_step", "start_min", "end_min", "score", "channels"} for a in after)
+    rows = _rows(out / "run-00000.scores.csv")
+    assert len(rows) == STEPS and float(rows[0]["threshold"]) == pytest.approx(report["threshold"], rel=1e-9)
+    flagged = [int(r["flag"]) for r in rows]
+    assert sum(flagged[81:]) > 0.5 * len(flagged[81:])
+    # NaN readings, a channel that stops: events, and every step is still scored
+    kinds = [(e["kind"], e.get("step")) for e in g["events"]]
+    assert ("nan", 40) in kinds and ("finite_again", 45) in kinds and ("channel_stopped", 300) in kinds
+    assert g["steps"] == 400 and g["finished"]
+    # a file that ends mid-record: its complete steps, an event, nothing lost
+    assert 0 < c["steps"] < 400 and any(e["kind"] == "truncated" and "mid-record" in e["message"] for e in c["events"])
+    assert [r["kl"] for r in _rows(out / "cut.scores.csv")] == [r["kl"] for r in _rows(out / "gaps.scores.csv")][
+        :c["steps"]]  # (one pass each: the same numbers)
+    verify = subprocess.run([rerun_cli(), "rrd", "verify", str(out / "monitor.rrd")], capture_output=True, text=True,
+                            timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    # --follow: a file written by another process, started before it exists, gives the same scores
+    live = tmp_path / "live" / "gaps.mcap"
+    writer = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); from test_monitor import "
+              "_write_reactor; _write_reactor(sys.argv[2], 9, delay=0.005)", str(Path(__file__).parent), str(live)]
+    mon = subprocess.Popen([str(Path(sys.executable).parent / "worldmodel"), "monitor", str(trained["ckpt"]),
+                            str(live), "--follow", "--out", str(tmp_path / "follow"), "--poll-seconds", "0.1",
+                            "--idle-timeout", "60", "--stall-seconds", "0.2", "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    subprocess.run(writer, check=True, timeout=120)
+    stdout, stderr = mon.communicate(timeout=120)
+    assert mon.returncode == 0, stderr
+    followed = json.loads((tmp_path / "follow" / "alarms.json").read_text())["runs"][0]
+    assert followed["finished"] and followed["steps"] == 400
+    live_rows, batch_rows = _rows(tmp_path / "follow" / "gaps.scores.csv"), _rows(out / "gaps.scores.csv")
+    assert [r["flag"] for r in live_rows] == [r["flag"] for r in batch_rows]
+    for key in ("kl", "score", "smoothed"):  # equal up to float rounding: other chunks, the same filter
+        np.testing.assert_allclose([float(r[key]) for r in live_rows], [float(r[key]) for r in batch_rows],
+                                   rtol=1e-3, atol=1e-3, err_msg=key)
+    assert [(e["kind"], e["step"]) for e in followed["events"]] == [(e["kind"], e["step"]) for e in g["events"]]
+
+
+def test_monitor_cli_bad_input_is_one_line(trained, tmp_path):
+    not_mcap = tmp_path / "x.mcap"
+    not_mcap.write_text("hello")
+    corrupt = tmp_path / "bad.pt"
+    corrupt.write_bytes(b"\x00garbage")
+    cases = [
+        (("monitor", trained["ckpt"], not_mcap, "--out", tmp_path / "o"), 1, "not an MCAP file"),
+        (("monitor", trained["ckpt"], trained["fault"], trained["fault"], "--follow", "--out", tmp_path / "o"), 2,
+         "--follow takes exactly one DATA file"),
+        (("monitor", trained["ckpt"], trained["fault"], "--out", tmp_path / "o", "--false-alarm-rate", "1.5"), 2,
+         "expected a rate within (0, 1)"),
+        (("monitor", corrupt, trained["fault"], "--out", tmp_path / "o"), 1, "not a readable checkpoint"),
+    ]
+    for args, code, text in cases:
+        res = worldmodel(*args)
+        assert res.returncode == code, (args, res.stderr)
+        assert text in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    # other channels than the model's: a 128-wavelength spectrum
+    other = tmp_path / "other"
+    cfg = simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=128))
+    campaign.run_campaign(cfg, other, runs=1, seed=0)
+    res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o2", "--smoothing", "cusum")
+    assert res.returncode == 2 and "pass --calibration-data" in res.stderr, res.stderr
+    res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o3", "--calibration-data",
+                     trained["normal"])
+    assert res.returncode == 1 and "absorbance[128]; the model reads absorbance[64]" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_baselines_and_detection_metrics_against_hand_computations():
+    from worldmodel import detection as det
+    from worldmodel import monitor_baselines as B
+
+    rng = np.random.default_rng(1)
+    latent = rng.normal(size=(2000, 2))
+    x = latent @ rng.normal(size=(2, 6)) + 0.05 * rng.normal(size=(2000, 6))
+    obs, act = x[:, :5], x[:, 5:]
+    pca = B.PCADetector(0, variance=0.95).fit([(obs, act)])
+    assert pca.pca.components == 2  # two latent factors carry the variance
+    xs = (x - x.mean(0)) / x.std(0)
+    lam, vec = np.linalg.eigh(np.cov(xs.T))
+    P, L = vec[:, ::-1][:, :2], lam[::-1][:2]
+    st = pca.statistics(obs[:50], act[:50])
+    t = xs[:50] @ P
+    np.testing.assert_allclose(st["t2"], (t ** 2 / L).sum(1), rtol=1e-6)
+    np.testing.assert_allclose(st["spe"], ((xs[:50] - t @ P.T) ** 2).sum(1), rtol=1e-6, atol=1e-9)
+    lag = B.lagged(np.arange(12.0).reshape(6, 2), 2)
+    assert np.isnan(lag[:2]).all() and lag[2].tolist() == [4, 5, 2, 3, 0, 1]
+    # ARX recovers a linear system o_t = 0.9 o_{t-1} + 0.5 u_t: residuals at the noise level
+    u = rng.normal(size=(3000, 1))
+    o = np.zeros((3000, 1))
+    for k in range(1, 3000):
+        o[k] = 0.9 * o[k - 1] + 0.5 * u[k] + 0.01 * rng.normal()
+    arx = B.ARXDetector(ridge=1e-9).fit([(o, u)])
+    r = arx.residuals(o, u)[1:, 0] * arx.o_std[0]
+    assert np.isnan(arx.residuals(o, u)[0]).all() and abs(np.std(r) - 0.01) < 0.001
+    # detection figures of merit from hand-made flags: 100 steps of 0.1 min, onset 5.05 min (first sample 51)
+    fault = det.Scenario("f", "fouling", 0.05, 5.05, 100, 0.1)
+    flags = np.zeros(100, bool)
+    flags[[10, 60, 61, 62, 99]] = True
+    m = det.run_metrics(flags, fault, warmup=5)
+    assert (m["pre_samples"], m["pre_flagged"], m["post_samples"], m["post_flagged"]) == (46, 1, 49, 4)
+    assert m["delay_min"] == pytest.approx(6.0 - 5.05)
+    normal = det.run_metrics(np.r_[np.zeros(90, bool), np.ones(10, bool)], det.Scenario("n", "normal", None, None,
+                                                                                        100, 0.1), warmup=5)
+    tab = det.table({"d": [m, normal]}, 0.01)
+    assert tab["false_alarm_rate"]["d"] == pytest.approx(10 / 95)
+    assert tab["faults"]["fouling"]["d"]["fdr"] == pytest.approx(4 / 49)
+    assert det.threshold([np.arange(100.0)], 0.1, warmup=0) == 90.0
+    assert det.flags(np.arange(10.0), 4.5, warmup=7).tolist() == [False] * 7 + [True] * 3

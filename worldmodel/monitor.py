@@ -1,0 +1,448 @@
+"""Online monitoring with the world model: how surprised the filter is at each new observation, smoothed, against a
+threshold calibrated on normal runs.
+
+At every step t the filter (``model.observe`` with its state carried over, posterior modes) gives
+
+    prior      p(z_t | h_t)          h_t from the previous posterior and a_{t-1}: what the model expects
+    posterior  q(z_t | h_t, e_t)     after seeing o_t
+
+and two surprise terms:
+
+    kl_t     KL(q || p), nats, summed over the latent variables
+    nll_t,f  -log p(o_t | h_t) of each observation field f (a (topic, field) pair, e.g. /cstr/sensors/T_K):
+             K samples z_t^k ~ prior, decoded; per column a Gaussian with the samples' mean and variance plus a
+             floor^2, in normalised units (o - obs_mean) / obs_std of the training split, summed over the field
+
+The residual o_t - mean is first corrected by ``innovation_t @ gain``: readings of the applied input at t (the
+reactor's coolant) already show the action decided at t, which h_t has not seen; ``gain`` is the residual's
+least-squares response to a_t - a_{t-1} on normal runs.
+
+Calibration on normal runs standardises every term (median, robust scale), combines them into one score x_t (their
+maximum, or their sum over sqrt(n); standardised again), smooths it (EWMA, or a one-sided CUSUM) and sets the
+threshold at the (1 - rate) quantile of the smoothed score: on those runs, the share of steps flagged is the target
+false-alarm rate. An alarm is a stretch of flagged steps (gaps of up to ``merge_gap`` steps joined); the fields
+whose standardised surprise is highest over it are the channels that contribute most.
+
+Observations that are missing (a channel that stopped) or not finite are filled in with the prior's predictive
+mean before the filter sees them, and left out of the score. Shapes: T steps, O observation columns, F fields,
+A actions, K samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from .model import WorldModel
+
+SMOOTHING = ("ewma", "cusum", "none")
+TERMS = ("kl", "nll")
+COMBINE = ("max", "sum")
+CALIBRATION_VERSION = 1
+"""Stored with every calibration; another version is not used (the monitor calibrates again)."""
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """How surprise is scored, smoothed and thresholded. Stored with the calibration in the checkpoint."""
+
+    samples: int = 16
+    """K: prior samples per step for the predictive likelihood."""
+    floor: float = 0.02
+    """Smallest predictive standard deviation per column, normalised units; calibration raises it per column to
+    the residual scale left unexplained by the samples' spread on normal runs."""
+    terms: tuple[str, ...] = ("kl", "nll")
+    """Surprise terms in the score: 'kl' (KL(posterior || prior)) and / or 'nll' (predictive -log likelihood)."""
+    combine: str = "max"
+    """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
+    diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
+    smoothing: str = "ewma"
+    """'ewma' (s_t = (1 - alpha) s_{t-1} + alpha x_t), 'cusum' (s_t = max(0, s_{t-1} + x_t - cusum_k)) or 'none'."""
+    alpha: float = 0.2
+    """EWMA weight of the newest score."""
+    cusum_k: float = 0.5
+    """CUSUM allowance, in standard deviations of the score."""
+    false_alarm_rate: float = 0.01
+    """Target share of normal steps flagged; the threshold is the (1 - rate) quantile on the calibration runs."""
+    warmup: int = 30
+    """Steps after the start of a run that are never flagged (the filter forgets its initial state, the plant its
+    initial transient)."""
+    merge_gap: int = 10
+    """Alarms separated by at most this many unflagged steps are reported as one."""
+    seed: int = 0
+    """Seed of the prior samples; step t of a run always draws from (seed, t), online or in one pass."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 2:
+            raise ValueError(f"samples must be >= 2 (a spread needs two), got {self.samples}")
+        if not (self.floor > 0 and math.isfinite(self.floor)):
+            raise ValueError(f"floor must be a positive number, got {self.floor}")
+        if not self.terms or any(t not in TERMS for t in self.terms):
+            raise ValueError(f"terms must be a non-empty subset of {TERMS}, got {self.terms}")
+        if self.combine not in COMBINE:
+            raise ValueError(f"combine must be one of {COMBINE}, got {self.combine!r}")
+        if self.smoothing not in SMOOTHING:
+            raise ValueError(f"smoothing must be one of {SMOOTHING}, got {self.smoothing!r}")
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"alpha must be within (0, 1], got {self.alpha}")
+        if not 0 < self.false_alarm_rate < 1:
+            raise ValueError(f"the false-alarm rate must be within (0, 1), got {self.false_alarm_rate}")
+        if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0:
+            raise ValueError("warmup, merge_gap and cusum_k must be >= 0")
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "terms": list(self.terms)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MonitorConfig":
+        return cls(**{**d, "terms": tuple(d["terms"])})
+
+
+def fields_of(columns) -> list[tuple[str, slice]]:
+    """(name "topic/field", column slice) of every observation field, from a checkpoint's (topic, field, size)."""
+    out, start = [], 0
+    for topic, name, size in columns:
+        out.append((f"{topic}/{name}", slice(start, start + int(size))))
+        start += int(size)
+    return out
+
+
+@dataclass
+class Trace:
+    """What the filter saw at each of T steps (numpy float64): the raw material of every score."""
+
+    kl: np.ndarray
+    """(T,) KL(posterior || prior), nats."""
+    resid: np.ndarray
+    """(T, O) normalised observation minus the prior samples' mean; NaN where the observation was missing."""
+    spread: np.ndarray
+    """(T, O) variance of the prior samples' predictions, normalised units squared."""
+    pred: np.ndarray
+    """(T, O) the prior samples' mean prediction, physical units."""
+    innovation: np.ndarray
+    """(T, A) a_t - a_{t-1} in normalised units (0 at t = 0): the action decided at t, which o_t's prediction could
+    not see (h_t saw a_{t-1}) but which readings of the applied input at t already show."""
+    recon: np.ndarray
+    """(T, O) normalised observation minus its reconstruction from the posterior (after seeing o_t): how far o_t
+    lies from what the model can represent at all (NaN where the observation was missing)."""
+
+    def __len__(self) -> int:
+        return len(self.kl)
+
+    @staticmethod
+    def cat(traces: list["Trace"]) -> "Trace":
+        return Trace(*(np.concatenate([getattr(t, k) for t in traces])
+                       for k in ("kl", "resid", "spread", "pred", "innovation", "recon")))
+
+
+class SurpriseFilter:
+    """The exact online filter of one run: feed steps in chunks of any size, get the same trace as one pass."""
+
+    def __init__(self, model: WorldModel, cfg: MonitorConfig, device: str = "cpu"):
+        self.model, self.cfg, self.device = model, cfg, device
+        self.state: dict | None = None
+        self.t = 0
+        self.last_action: torch.Tensor | None = None  # a_{t-1}, physical units (1, A)
+
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+    @torch.no_grad()
+    def extend(self, obs: np.ndarray, action: np.ndarray, present: np.ndarray | None = None) -> Trace:
+        """Filter n more steps: obs (n, O) physical, action (n, A) finite, present (n, O) bool (None: all).
+
+        Stretches where everything is present are observed in one call; a step with missing or non-finite
+        readings is filled in from the prior's predictive mean first.
+        """
+        obs = np.asarray(obs, dtype=np.float64)
+        ok = np.isfinite(obs) if present is None else (np.asarray(present, dtype=bool) & np.isfinite(obs))
+        full = ok.all(1)
+        out, i, n = [], 0, len(obs)
+        while i < n:
+            j = i
+            while j < n and full[j] == full[i]:
+                j += 1
+            if full[i]:
+                out.append(self._observe(obs[i:j], action[i:j]))
+            else:
+                out += [self._fill_and_observe(obs[k], action[k], ok[k]) for k in range(i, j)]
+            i = j
+        return Trace.cat(out) if out else Trace(np.zeros(0), *(np.zeros((0, obs.shape[1])),) * 3,
+                                                np.zeros((0, np.shape(action)[1])), np.zeros((0, obs.shape[1])))
+
+    def _observe(self, obs: np.ndarray, action: np.ndarray, given: tuple | None = None) -> Trace:
+        m = self.model
+        o, a = self._tensor(obs)[None], self._tensor(action)[None]
+        first = torch.zeros(o.shape[:2], dtype=torch.bool, device=self.device)
+        first[0, 0] = self.t == 0
+        res = m.observe(o, a, first, state=self.state, mode=True)
+        if given is None:
+            mean, var = predictive(m, res["post"]["h"][0], res["prior"][0], self.cfg.samples, self.cfg.seed, self.t)
+        else:
+            mean, var = given
+        a_norm = m.norm_action(a[0])
+        before = a_norm[:1] if self.last_action is None else m.norm_action(self.last_action)
+        innovation = (a_norm - torch.cat([before, a_norm[:-1]])).double().cpu().numpy()
+        self.state, self.last_action, self.t = res["state"], a[:, -1], self.t + len(obs)
+        resid = (m.norm_obs(o[0]) - mean).double().cpu().numpy()
+        pred = (mean * m.obs_std + m.obs_mean).double().cpu().numpy()
+        recon = (m.norm_obs(o[0]) - m.norm_obs(res["pred"][0])).double().cpu().numpy()
+        return Trace(res["kl"][0].double().cpu().numpy(), resid, var.double().cpu().numpy(), pred, innovation, recon)
+
+    def _fill_and_observe(self, obs: np.ndarray, action: np.ndarray, ok: np.ndarray) -> Trace:
+        """One step with some readings missing: predict o_t from the prior, fill the gaps, then observe."""
+        m = self.model
+        if self.state is None:  # nothing to predict from yet: the training mean
+            given = None
+            filled = np.where(ok, obs, m.obs_mean.double().cpu().numpy())
+        else:
+            img = m.imagine(self.state, self.last_action[:, None], samples=1, mode=True)
+            h = img["h"][0, :, 0]  # (1, D): h_t from h_{t-1}, z_{t-1}, a_{t-1}
+            given = predictive(m, h, m.dynamics.prior(h), self.cfg.samples, self.cfg.seed, self.t)
+            guess = (given[0] * m.obs_std + m.obs_mean)[0].double().cpu().numpy()
+            filled = np.where(ok, obs, guess)
+        tr = self._observe(filled[None], action[None], given)
+        tr.resid[0, ~ok] = np.nan
+        tr.recon[0, ~ok] = np.nan
+        return tr
+
+
+def _step_generator(seed: int, t: int, device: str) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed((seed * 0x9E3779B97F4A7C15 + t) % (1 << 63))
+    return g
+
+
+def prior_samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int) -> torch.Tensor:
+    """K samples z (K, n, Z) from prior parameters (n, P) of steps t0 .. t0+n-1; step t draws from (seed, t)."""
+    dyn, cfg, dev = model.dynamics, model.cfg, prior.device
+    n, K = prior.shape[0], samples
+    if cfg.stochastic == "none":
+        return torch.tanh(prior).expand(K, n, -1)
+    if cfg.stochastic == "gaussian":
+        mean, std = dyn._gaussian(prior)
+        eps = torch.stack([torch.randn(K, mean.shape[-1], generator=_step_generator(seed, t0 + i, dev.type),
+                                       device=dev) for i in range(n)], 1)
+        return mean + std * eps
+    probs = dyn._categorical_probs(prior)  # (n, S, C) with unimix, as the model samples them
+    S, C = probs.shape[-2:]
+    u = torch.stack([torch.rand(K, S, 1, generator=_step_generator(seed, t0 + i, dev.type), device=dev)
+                     for i in range(n)], 1)  # (K, n, S, 1)
+    cdf = probs[..., :-1].cumsum(-1).expand(K, n, S, C - 1).contiguous()
+    index = torch.searchsorted(cdf, u.contiguous()).squeeze(-1)  # inverse-CDF sampling, as RSSM.sample
+    return torch.zeros(K, n, S, C, device=dev).scatter_(-1, index.unsqueeze(-1), 1.0).flatten(-2)
+
+
+def predictive(model: WorldModel, h: torch.Tensor, prior: torch.Tensor, samples: int, seed: int,
+               t0: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance (n, O) of the decoded prior samples at h (n, D), prior (n, P), normalised units."""
+    z = prior_samples(model, prior, samples, seed, t0)
+    feat = model.features(h.expand(samples, -1, -1), z)
+    pred = model.norm_obs(model.to_physical(model.decode(feat)))  # (K, n, O)
+    return pred.mean(0), pred.var(0, unbiased=False)
+
+
+@torch.no_grad()
+def trace_run(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig, device: str = "cpu",
+              present: np.ndarray | None = None) -> Trace:
+    """The trace of a whole run in one pass: obs (T, O), action (T, A)."""
+    return SurpriseFilter(model, cfg, device).extend(obs, action, present)
+
+
+@dataclass
+class Calibration:
+    """Per-column floors, the standardisation of every term and of the score, and the threshold."""
+
+    config: MonitorConfig
+    fields: list[str]
+    floor: np.ndarray
+    """(O,) predictive standard-deviation floor, normalised units."""
+    gain: np.ndarray
+    """(A, O) least-squares response of the residual to the action innovation on normal runs: the part of
+    o_t that the action decided at t explains (the readings of the applied coolant, above all)."""
+    term_mean: np.ndarray
+    """(F + 1,) centre (median) of each field's nll, then of kl, on the calibration runs."""
+    term_std: np.ndarray
+    """(F + 1,) their robust scale (1.4826 x median absolute deviation)."""
+    score_mean: float
+    score_std: float
+    threshold: float
+    """Threshold of the smoothed score."""
+    achieved_rate: float
+    """Share of calibration steps above the threshold (at most the target)."""
+    runs: list[str] = field(default_factory=list)
+    steps: int = 0
+
+    def to_dict(self) -> dict:
+        return {"version": CALIBRATION_VERSION, "config": self.config.to_dict(), "fields": list(self.fields),
+                "floor": self.floor.tolist(),
+                "gain": self.gain.tolist(),
+                "term_mean": self.term_mean.tolist(), "term_std": self.term_std.tolist(),
+                "score_mean": self.score_mean, "score_std": self.score_std, "threshold": self.threshold,
+                "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        """Inverse of ``to_dict``; ValueError for another calibration version."""
+        if d.get("version") != CALIBRATION_VERSION:
+            raise ValueError(f"monitor calibration version {d.get('version')} (this build uses {CALIBRATION_VERSION})")
+        return cls(MonitorConfig.from_dict(d["config"]), list(d["fields"]), np.asarray(d["floor"]),
+                   np.asarray(d["gain"]).reshape(-1, len(d["floor"])), np.asarray(d["term_mean"]),
+                   np.asarray(d["term_std"]), float(d["score_mean"]), float(d["score_std"]), float(d["threshold"]),
+                   float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]))
+
+
+def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
+    """(T, O) residual minus the part the action innovation explains: resid - innovation @ gain."""
+    return trace.resid if gain is None else trace.resid - trace.innovation @ gain
+
+
+def field_nll(trace: Trace, floor: np.ndarray, fields: list[tuple[str, slice]],
+              gain: np.ndarray | None = None) -> np.ndarray:
+    """(T, F) Gaussian -log likelihood of each field (of the residual corrected with ``gain``); a field with
+    missing columns is scaled up to its size, NaN when all its columns are missing."""
+    var = trace.spread + floor ** 2
+    nll = 0.5 * (np.log(2 * np.pi * var) + corrected(trace, gain) ** 2 / var)
+    out = np.empty((len(trace), len(fields)))
+    for j, (_, cols) in enumerate(fields):
+        part = nll[:, cols]
+        have = np.isfinite(part).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, j] = np.where(have > 0, np.nansum(part, 1) * part.shape[1] / np.maximum(have, 1), np.nan)
+    return out
+
+
+def terms(trace: Trace, cal: Calibration, fields: list[tuple[str, slice]]) -> np.ndarray:
+    """(T, F + 1) standardised surprise: every field's nll, then kl (NaN for absent fields or unused terms)."""
+    raw = np.concatenate([field_nll(trace, cal.floor, fields, cal.gain), trace.kl[:, None]], 1)
+    z = (raw - cal.term_mean) / cal.term_std
+    if "nll" not in cal.config.terms:
+        z[:, :-1] = np.nan
+    if "kl" not in cal.config.terms:
+        z[:, -1] = np.nan
+    return z
+
+
+def combine(z: np.ndarray, how: str = "max") -> np.ndarray:
+    """(T,) raw score from standardised terms (T, n) (NaN: not available): their maximum, or their sum over
+    sqrt(their number)."""
+    ok = np.isfinite(z)
+    if how == "max":
+        return np.where(ok.any(1), np.max(np.where(ok, z, -np.inf), 1), 0.0)
+    return np.where(ok, z, 0.0).sum(1) / np.sqrt(np.maximum(ok.sum(1), 1))
+
+
+class Smoother:
+    """EWMA or CUSUM of a standardised score, carried across calls; the first ``warmup`` steps are skipped."""
+
+    def __init__(self, cfg: MonitorConfig):
+        self.cfg, self.s, self.t = cfg, 0.0, 0
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        out = np.empty(len(x))
+        c = self.cfg
+        for i, v in enumerate(np.asarray(x, dtype=np.float64)):
+            if self.t < c.warmup:
+                self.s = 0.0
+            elif c.smoothing == "ewma":
+                self.s = (1 - c.alpha) * self.s + c.alpha * v
+            elif c.smoothing == "cusum":
+                self.s = max(0.0, self.s + v - c.cusum_k)
+            else:
+                self.s = v
+            out[i] = self.s
+            self.t += 1
+        return out
+
+
+def smooth(x: np.ndarray, cfg: MonitorConfig) -> np.ndarray:
+    """The smoothed score (T,) of one run's raw scores (T,)."""
+    return Smoother(cfg).update(x)
+
+
+def standardised(trace: Trace, cal: Calibration, fields) -> tuple[np.ndarray, np.ndarray]:
+    """(score x (T,), terms z (T, F + 1)): the raw score standardised with the calibration's mean and std."""
+    z = terms(trace, cal, fields)
+    return (combine(z, cal.config.combine) - cal.score_mean) / cal.score_std, z
+
+
+def robust_center_scale(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Median and 1.4826 x median absolute deviation (the standard deviation for Gaussian data) along ``axis``,
+    NaN left out: normal runs hold rare, huge surprises (fast transients) that must not set the scale."""
+    center = np.nanmedian(x, axis)
+    scale = 1.4826 * np.nanmedian(np.abs(x - np.expand_dims(center, axis)), axis)
+    return center, np.where(np.isfinite(scale) & (scale > 1e-9), scale, 1.0)
+
+
+def action_gain(innovation: np.ndarray, resid: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
+    """(A, O) least squares resid (N, O) ~ innovation (N, A) @ gain, with a small ridge (zero without innovation)."""
+    gram = innovation.T @ innovation
+    if not np.trace(gram) > 0:
+        return np.zeros((innovation.shape[1], resid.shape[1]))
+    return np.linalg.solve(gram + ridge * np.trace(gram) * np.eye(len(gram)), innovation.T @ resid)
+
+
+def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None) -> Calibration:
+    """Fit floors, standardisation and threshold on the traces of normal runs (``trace_run`` of each).
+
+    gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
+    median spread_c) with sigma_c the robust scale of the corrected residual;
+    every term and the combined score are standardised by their median and robust scale; the threshold is the
+    (1 - rate) quantile of the smoothed score over all steps after the warm-up.
+    """
+    fields = fields_of(columns)
+    if not traces:
+        raise ValueError("calibration needs at least one normal run")
+    w = cfg.warmup
+    body = [t for t in traces if len(t) > w]
+    if not body:
+        raise ValueError(f"calibration runs must be longer than the warm-up ({w} steps)")
+    resid = np.concatenate([t.resid[w:] for t in body])
+    innovation = np.concatenate([t.innovation[w:] for t in body])
+    ok = np.isfinite(resid).all(1)
+    gain = action_gain(innovation[ok], resid[ok])
+    spread = np.concatenate([t.spread[w:] for t in body])
+    _, sigma = robust_center_scale(resid - innovation @ gain)
+    unexplained = sigma ** 2 - np.nanmedian(spread, 0)
+    floor = np.sqrt(np.maximum(cfg.floor ** 2, np.nan_to_num(unexplained, nan=cfg.floor ** 2)))
+    cal = Calibration(cfg, [n for n, _ in fields], floor, gain, np.zeros(len(fields) + 1), np.ones(len(fields) + 1),
+                      0.0, 1.0, math.inf, 0.0, list(runs or []), int(sum(len(t) - w for t in body)))
+    raw = np.concatenate([np.concatenate([field_nll(t, floor, fields, gain), t.kl[:, None]], 1)[w:] for t in body])
+    cal.term_mean, cal.term_std = robust_center_scale(raw)
+    x = np.concatenate([combine(terms(t, cal, fields), cfg.combine)[w:] for t in body])
+    center, scale = robust_center_scale(x)
+    cal.score_mean, cal.score_std = float(center), float(scale)
+    s = np.concatenate([smooth(standardised(t, cal, fields)[0], cfg)[w:] for t in body])
+    cal.threshold = float(np.quantile(s, 1 - cfg.false_alarm_rate, method="higher"))
+    cal.achieved_rate = float(np.mean(s > cal.threshold))
+    return cal
+
+
+def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_min: np.ndarray,
+           merge_gap: int = 0, top: int = 3, open_end: bool = False) -> list[dict]:
+    """Alarms from per-step flags (T,): {"start_step", "end_step" (inclusive), "start_min", "end_min", "score"
+    (highest smoothed score), "channels" (the ``top`` fields by mean standardised surprise over the alarm),
+    "contributions" {field: mean standardised surprise, "kl" too}, "open" (still on at the last step)}.
+
+    z: (T, F + 1) standardised terms; names: the F field names; t_min: (T,) step times, minutes.
+    """
+    on = np.flatnonzero(flags)
+    if not len(on):
+        return []
+    breaks = np.flatnonzero(np.diff(on) > merge_gap + 1)
+    starts, ends = np.r_[on[0], on[breaks + 1]], np.r_[on[breaks], on[-1]]
+    out = []
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        with np.errstate(invalid="ignore"):
+            mean_z = np.nanmean(np.where(np.isfinite(z[a:b + 1]), z[a:b + 1], np.nan), 0) \
+                if np.isfinite(z[a:b + 1]).any() else np.full(z.shape[1], np.nan)
+        contrib = {n: round(float(v), 3) for n, v in zip([*names, "kl"], mean_z) if np.isfinite(v)}
+        ranked = sorted((n for n in names if n in contrib), key=lambda n: -contrib[n])
+        out.append({"start_step": a, "end_step": b, "start_min": float(t_min[a]), "end_min": float(t_min[b]),
+                    "score": float(np.max(smoothed[a:b + 1])), "channels": ranked[:top],
+                    "contributions": contrib, "open": bool(open_end and b == len(flags) - 1)})
+    return out
+
