@@ -206,7 +206,7 @@ def test_same_seed_same_values_other_seed_other_values(reactor, tmp_path):
     assert np.all(a.series(f"/{name}/kl/threshold")[1] == 2.5)
     assert "--threshold" in a.static(f"/{name}/kl/threshold", "SeriesLines:names")[0]
     ckpt = torch.load(reactor["ckpt"], weights_only=True)
-    ckpt["monitor"] = {"threshold": 7.25}
+    ckpt["monitor"] = {"threshold": 99.0, "kl_threshold": 7.25}  # the monitor's score threshold is not in nats
     torch.save(ckpt, tmp_path / "monitored.pt")
     assert cli.main(args[:1] + [str(tmp_path / "monitored.pt")] + args[2:-2] + ["--out", str(tmp_path / "m.rrd")]) == 0
     assert np.all(Store(tmp_path / "m.rrd").series(f"/{name}/kl/threshold")[1] == 7.25)

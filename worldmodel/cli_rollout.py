@@ -151,8 +151,11 @@ def cmd_rollout(args) -> int:
     cfg = _config(args, args.context or run_cfg.train.context)
     files = find(args.data)
     threshold, source = args.threshold, "--threshold"
-    if threshold is None and isinstance(state.get("monitor"), dict) and "threshold" in state["monitor"]:
-        threshold, source = float(state["monitor"]["threshold"]), "the checkpoint's monitor threshold"
+    monitor = state.get("monitor")
+    if threshold is None and isinstance(monitor, dict) and "kl_threshold" in monitor:
+        # the KL (nats) that the monitor's calibration finds at its false-alarm rate; its "threshold" is on the
+        # smoothed monitor score, another scale
+        threshold, source = float(monitor["kl_threshold"]), "the checkpoint's monitor calibration"
     validation = None
     if (args.runs is None or threshold is None) and len(files) >= 2:
         ds = load(args.data, run_cfg.data, run_cfg.train.seq)
