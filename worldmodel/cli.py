@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import sys
 import time
@@ -341,8 +340,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate(sub)
     _add_info(sub)
     for name, module in _MODEL_COMMANDS.items():
-        if importlib.util.find_spec(f"{__package__}.{module}") is None:  # TODO(session): drop once all exist
-            continue
         getattr(importlib.import_module(f".{module}", __package__), f"add_{name}")(sub)
     return parser
 
