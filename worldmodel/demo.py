@@ -24,10 +24,10 @@ def add_demo(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
     p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
                    help="training run folder (replaced)")
-    p.add_argument("--runs", type=_positive_int, default=24, help="runs to simulate")
+    p.add_argument("--runs", type=_positive_int, default=48, help="runs to simulate")
     p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
     p.add_argument("--rrd", type=Path, default=Path("recordings/demo.rrd"), help="Rerun recording (replaced)")
-    p.add_argument("--train-steps", type=_positive_int, default=600, help="optimiser steps of the small model")
+    p.add_argument("--train-steps", type=_positive_int, default=2000, help="optimiser steps of the small model")
     p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
     p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign and training seed")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -39,7 +39,7 @@ def demo_config(train_steps: int, seed: int):
 
     model = ModelConfig(deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
                         decoder_units=128)
-    train = TrainConfig(steps=train_steps, batch=16, seq=48, lr=1e-3, warmup=50, seed=seed,
+    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=5e-4, warmup=100, seed=seed,
                         validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
                         horizons=(1, 5, 10, 20))
     return RunConfig(model, DataConfig(validation_fraction=0.15), train)
