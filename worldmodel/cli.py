@@ -333,8 +333,9 @@ def _print_folder(path, runs, errors, show_all) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="worldmodel", description="World models for scientific monitoring: simulate plants, "
-                                                    "record MCAP logs, inspect them.")
+    parser = _Parser(prog="worldmodel", description="World models for scientific monitoring: simulate plants into "
+                                                    "MCAP logs, train world models on them, evaluate them against "
+                                                    "baselines, write Rerun rollouts, monitor runs for faults.")
     parser.add_argument("--version", action="version", version=f"worldmodel {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_simulate(sub)
@@ -346,8 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # subcommand -> module that defines add_<name>(sub) and cmd_<name>(args); imported when used (torch is slow to load)
 _MODEL_COMMANDS = {"train": "cli_train", "evaluate": "cli_evaluate", "rollout": "cli_rollout",
-                   "whatif": "cli_rollout", "monitor": "cli_monitor", "demo": "demo", "bench": "cli_train",
-                   "explore": "cli_explore"}
+                   "whatif": "cli_rollout", "monitor": "cli_monitor", "explore": "cli_explore", "demo": "demo",
+                   "bench": "cli_train"}
 
 
 def _model_command(name: str):
