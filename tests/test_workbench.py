@@ -211,7 +211,8 @@ def test_bad_input_is_one_line(setup, tmp_path):
     for ckpts, text in (([broken], "not a readable checkpoint"), ([ckpt, sensors_only], "other channels")):
         res = worldmodel("explore", *ckpts, "--out", tmp_path / "x", *SMALL)
         assert res.returncode == 1 and text in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
-    kept = setup["root"] / "t0" / "report.json"
+    kept = tmp_path / "kept" / "report.json"  # a report of our own (other tests' may be on another worker)
+    assert worldmodel("explore", ckpt, "--out", kept.parent, *SMALL, "--threshold", "inf").returncode == 0
     before = kept.read_bytes()
     res = worldmodel("explore", ckpt, "--out", kept.parent, *SMALL, "--threshold", "inf")
     assert res.returncode == 1 and "--overwrite" in res.stderr and kept.read_bytes() == before
