@@ -67,13 +67,14 @@ def rollout(model: WorldModel, obs: np.ndarray, action: np.ndarray, context: int
 
 @torch.no_grad()
 def predict(model: WorldModel, episodes: list[Episode], context: int, horizon: int, per_run: int = 4,
-            samples: int = 1, device: str = "cpu", mode: bool = False):
+            samples: int = 1, device: str = "cpu", mode: bool = False, per_sample_posterior: bool = False):
     """Returns (predictions (K, N, H, O), truth (N, H, O)) for N windows; numpy float32, physical units."""
     wins = windows(episodes, context + horizon, per_run)
     if not wins:
         raise ValueError(f"no run has {context + horizon} steps for context {context} + horizon {horizon}")
     obs, act = window_arrays(episodes, wins, context + horizon)
-    pred = rollout(model, obs, act, context, horizon, samples=samples, device=device, mode=mode)
+    pred = rollout(model, obs, act, context, horizon, samples=samples, device=device, mode=mode,
+                   per_sample_posterior=per_sample_posterior)
     return pred, obs[:, context:]
 
 
@@ -87,12 +88,7 @@ def horizon_nmse(model: WorldModel, episodes: list[Episode], context: int, horiz
     """Mean normalised MSE over windows and dimensions at each horizon h (1 = first imagined step) of the point
     prediction: the mode rollout (samples 1) or the mean of ``samples`` samples, each filtering the context with
     its own posterior samples (the predictive mean, as ``worldmodel evaluate`` scores it)."""
-    wins = windows(episodes, context + max(horizons), 4)
-    if not wins:
-        raise ValueError(f"no run has {context + max(horizons)} steps for context {context} + horizon "
-                         f"{max(horizons)}")
-    obs, act = window_arrays(episodes, wins, context + max(horizons))
-    pred = rollout(model, obs, act, context, max(horizons), samples=samples, device=device, mode=samples == 1,
-                   per_sample_posterior=samples > 1)
-    err = normalised_mse(pred, obs[:, context:], obs_std)
+    pred, truth = predict(model, episodes, context, max(horizons), samples=samples, device=device,
+                          mode=samples == 1, per_sample_posterior=samples > 1)
+    err = normalised_mse(pred, truth, obs_std)
     return {int(h): float(err[:, h - 1].mean()) for h in horizons}
