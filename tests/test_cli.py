@@ -164,6 +164,8 @@ def test_demo_runs_small(tmp_path):
     assert "open-loop normalised MSE h1" in res.stdout and (tmp_path / "model" / "checkpoint.pt").exists()
     report = json.loads((tmp_path / "model" / "evaluation" / "metrics.json").read_text())
     assert sorted(m["kind"] for m in report["models"].values()) == ["arx", "persistence", "world_model"]
+    assert "[6/6] monitoring" in res.stdout
+    assert (tmp_path / "model" / "monitor" / "alarms.json").exists() or "skipped monitoring" in res.stdout
     verify = subprocess.run([rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
 

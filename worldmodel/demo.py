@@ -18,8 +18,9 @@ def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
                        description="Simulate a small reactor campaign with faults into recordings/demo, describe "
                                    "it, train a small world model on it (recordings/demo-model), evaluate it against "
-                                   "persistence and ARX on the held-out runs (recordings/demo-model/evaluation) and "
-                                   "write its rollout of one held-out run to recordings/demo.rrd.",
+                                   "persistence and ARX on the held-out runs (recordings/demo-model/evaluation), "
+                                   "write its rollout of one held-out run to recordings/demo.rrd and monitor the "
+                                   "held-out runs for faults (recordings/demo-model/monitor).",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
     p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
@@ -47,18 +48,19 @@ def demo_config(train_steps: int, seed: int):
 
 def cmd_demo(args) -> int:
     from .data import load
+    from .errors import DataError
     from .train import train
 
     started = time.perf_counter()
     ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
                             policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
                             workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
-    print(f"[1/5] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
+    print(f"[1/6] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
     cmd_simulate(ns)
-    print("[2/5] what was recorded:")
+    print("[2/6] what was recorded:")
     cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
     cfg = demo_config(args.train_steps, args.seed)
-    print(f"[3/5] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
+    print(f"[3/6] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
           f"categorical) for {args.train_steps} steps into {args.model_out}")
     data = load([args.out], cfg.data, cfg.train.seq)
     if args.model_out.exists():
@@ -69,15 +71,24 @@ def cmd_demo(args) -> int:
           f"(1.0 = no better than the training mean)")
     ckpt, report = args.model_out / "checkpoint.pt", args.model_out / "evaluation"
     quiet = ["--quiet"] if args.quiet else []
-    print(f"[4/5] evaluating against persistence and ARX on the held-out runs into {report}")
+    print(f"[4/6] evaluating against persistence and ARX on the held-out runs into {report}")
     horizon = min(50, args.steps - cfg.train.context)
     _run(["evaluate", str(ckpt), str(args.out), "--out", str(report), "--horizon", str(horizon), "--samples", "8",
           "--seed", str(args.seed), "--overwrite", *quiet])
-    print(f"[5/5] writing the rollout of a held-out run (real vs imagined, KL surprise) to {args.rrd}")
+    print(f"[5/6] writing the rollout of a held-out run (real vs imagined, KL surprise) to {args.rrd}")
     _run(["rollout", str(ckpt), str(args.out), "--out", str(args.rrd), "--seed", str(args.seed), "--overwrite",
           *quiet])
+    monitored = args.model_out / "monitor"
+    print(f"[6/6] monitoring the {len(data.val)} held-out runs for faults (alarms into {monitored}/alarms.json and "
+          f"{args.rrd})")
+    try:
+        _run(["monitor", str(ckpt), *(ep.name for ep in data.val), "--out", str(monitored), "--calibration-data",
+              str(args.out), "--rrd", str(args.rrd), "--seed", str(args.seed), *quiet])
+    except DataError as exc:  # e.g. every held-out run has a fault: nothing to calibrate the alarms on
+        print(f"skipped monitoring: {exc}")
     print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'rerun {args.rrd}' opens the rollout; "
-          f"{report}/nmse_vs_horizon.png and traces.png show the evaluation; 'worldmodel info "
+          f"{report}/nmse_vs_horizon.png and traces.png show the evaluation, {monitored}/alarms.json the "
+          f"alarms; 'worldmodel info "
           f"{args.out}/run-00000.mcap' describes a recording; the model is {ckpt}, its metrics "
           f"{args.model_out}/metrics.jsonl")
     return 0
