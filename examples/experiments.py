@@ -69,7 +69,7 @@ def beta(args) -> dict:
     ax.set_yscale("log")
     ax.set_xlabel("beta = kl_dyn (kl_rep = beta / 5)")
     ax.set_ylabel("normalised MSE")
-    ax.set_title(f"{args.plant}: KL weight vs one- and five-step accuracy")
+    ax.set_title(f"{args.plant}: KL weight vs 1- and 5-step error", fontsize=10)
     ax.legend()
     common.save(fig, args.out / "beta" / "beta.png")
     return report
