@@ -6,7 +6,7 @@ observed ones, plot four state dimensions, report the normalised MSE at horizons
 The world model is scored against persistence and ARX on the held-out episodes by ``worldmodel evaluate``
 (metrics.json, nmse_vs_horizon.png, traces.png in OUT/evaluation); this script adds tryit.png: for one held-out
 episode, the observed context, what happened, and the imagined median with its 5-95 % band from 16 samples, for
-cart position, pole angle, cart velocity and pole angular velocity. About 10 minutes on 2 CPU cores.
+cart position, pole angle, cart velocity and pole angular velocity. About 2.5 minutes on 2 CPU cores.
 """
 
 from __future__ import annotations
