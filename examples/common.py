@@ -16,6 +16,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from worldmodel.atomic import write_atomic  # noqa: E402
 from worldmodel.cli import main as worldmodel  # noqa: E402
 
 
@@ -90,10 +91,10 @@ def nmse_overlay(report: dict, path: Path, title: str, names: list[str] | None =
 
 def save(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        write_atomic(path, lambda p: fig.savefig(p, dpi=120))
+    finally:
+        plt.close(fig)
 
 
 def table(report: dict, horizons=(1, 5, 10, 20, 40, 50)) -> str:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from worldmodel import __version__  # noqa: E402
+from worldmodel.atomic import write_atomic, write_text_atomic  # noqa: E402
 from worldmodel.config import ModelConfig  # noqa: E402
 from worldmodel.model import DataSpec, WorldModel  # noqa: E402
 
@@ -85,9 +85,7 @@ def main() -> None:
               "rows": rows, "exponent": {k: exponent(k) for k in ("rssm_s", "transformer_cached_s",
                                                                    "transformer_uncached_s")}}
     args.out.mkdir(parents=True, exist_ok=True)
-    tmp = args.out / f"cost.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, args.out / "cost.json")
+    write_text_atomic(args.out / "cost.json", json.dumps(result, indent=1))
     fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
     for key, label in (("rssm_s", "RSSM"), ("transformer_cached_s", "transformer, KV cache"),
                        ("transformer_uncached_s", "transformer, no cache")):
@@ -97,9 +95,7 @@ def main() -> None:
     ax.set_ylabel(f"imagine time for {B} trajectories (s)")
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
-    tmp = args.out / f"cost.png.tmp-{os.getpid()}.png"
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, args.out / "cost.png")
+    write_atomic(args.out / "cost.png", lambda p: fig.savefig(p, dpi=120))
     print(f"growth exponents (cost ~ H^p between the two longest horizons): {result['exponent']}")
     print(f"wrote {args.out / 'cost.json'} and {args.out / 'cost.png'}")
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import platform
 import shutil
 import sys
 from pathlib import Path
 
+from .atomic import write_atomic, write_text_atomic
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
 
 _FOLDERS = ("start", "calibration", "real", "scoring")
@@ -130,32 +130,23 @@ def versions() -> dict:
             "numpy": numpy.__version__, "scipy": scipy.__version__, "python": platform.python_version()}
 
 
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_outputs(out: Path, report: dict, arrays: dict, columns) -> dict[str, Path]:
     """report.json, tradeoff.json, outcomes.npz, tradeoff.png in ``out``, each written atomically."""
     import numpy as np
 
     files = {name: out / name for name in _FILES}
     text = json.dumps(report, indent=1, allow_nan=False)
-    _atomic(files["report.json"], lambda p: p.write_text(text))
+    write_text_atomic(files["report.json"], text)
     curve = {"tolerance": report["config"]["tolerance"], "threshold": report["threshold"],
              "note": "real_runs and saved_runs of the N candidates at each threshold (calibration runs not included)",
              "points": report["tradeoff"]}
-    _atomic(files["tradeoff.json"], lambda p: p.write_text(json.dumps(curve, indent=1, allow_nan=False)))
+    write_text_atomic(files["tradeoff.json"], json.dumps(curve, indent=1, allow_nan=False))
 
     def npz(p: Path) -> None:
         with open(p, "wb") as f:
             np.savez(f, **arrays, columns=np.array([f"{t}:{n}:{s}" for t, n, s in columns]))
-    _atomic(files["outcomes.npz"], npz)
-    _atomic(files["tradeoff.png"], lambda p: plot(report, p))
+    write_atomic(files["outcomes.npz"], npz)
+    write_atomic(files["tradeoff.png"], lambda p: plot(report, p))
     return files
 
 

@@ -8,7 +8,6 @@ truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the 
 from __future__ import annotations
 
 import json
-import os
 import platform
 import sys
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_text_atomic
 from .cli import UsageError, _checked, _nonneg_int, _positive_float, _positive_int
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
@@ -188,12 +188,7 @@ def _bar(total, desc: str, quiet: bool):
 
 def write_json(path: Path, obj) -> None:
     """Atomic JSON write: a temporary file in the same folder, then a rename."""
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1, default=_jsonable))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=_jsonable))
 
 
 def _jsonable(v):

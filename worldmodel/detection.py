@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import write_atomic, write_text_atomic
 
 ABRUPT = ("cooling_failure", "sensor_bias", "stuck_valve")
 SLOW = ("catalyst_decay", "fouling", "sensor_drift")
@@ -181,18 +182,9 @@ def format_table(tab: dict) -> str:
     return "\n".join(lines)
 
 
-def _atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_json(path: Path, obj: dict) -> None:
-    _atomic(Path(path), lambda p: p.write_text(json.dumps(obj, indent=1, default=_plain)))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=_plain))
 
 
 def _plain(v):
@@ -240,5 +232,6 @@ def write_png(path: Path, tab: dict, title: str = "") -> None:
     axes[2].set_ylabel("false alarm rate on normal runs, % (dashed: target)")
     if title:
         fig.suptitle(title, fontsize=10)
-    _atomic(Path(path), lambda p: fig.savefig(p, dpi=110, format="png"))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)

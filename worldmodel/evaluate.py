@@ -58,6 +58,7 @@ import numpy as np
 import torch
 
 from . import __version__, metrics
+from .atomic import write_text_atomic
 from .baselines import ARX, persistence, select_lags
 from .config import run_config_from_dict
 from .data import Dataset, load
@@ -396,12 +397,7 @@ def _checkpoint_entry(ck: Loaded) -> dict:
 
 def write_json(path: Path, report: dict) -> None:
     """Write ``report`` atomically (temporary name in the same folder, then a rename); strict JSON."""
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        text = json.dumps(report, indent=1, allow_nan=False)
-        # lists of numbers on one line each (a matrix: one row per line), the rest indented
-        text = re.sub(r"\[\s+([-+0-9.eEnul,\s]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text)
-        tmp.write_text(text + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    text = json.dumps(report, indent=1, allow_nan=False)
+    # lists of numbers on one line each (a matrix: one row per line), the rest indented
+    text = re.sub(r"\[\s+([-+0-9.eEnul,\s]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text)
+    write_text_atomic(path, text + "\n")

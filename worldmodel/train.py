@@ -21,6 +21,7 @@ import torch
 import torch.distributed as dist
 
 from . import __version__, checkpoint
+from .atomic import write_text_atomic
 from .config import RunConfig, run_config_from_dict, to_dict
 from .data import Dataset, SequenceSampler
 from .loss import world_model_loss
@@ -245,9 +246,7 @@ def _append(path: Path, record: dict) -> None:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, default=str))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, default=str))
 
 
 def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
