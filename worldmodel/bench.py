@@ -14,6 +14,7 @@ import time
 import torch
 
 from . import __version__
+from .allocator import keep_freed_memory
 from .config import ModelConfig
 from .loss import world_model_loss
 from .model import DataSpec, WorldModel
@@ -25,9 +26,10 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def standard_work(repeats: int = 10, device: str = "cpu", warmup: int = 3, precision: str = "float32") -> dict:
+def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, precision: str = "float32") -> dict:
     """Medians of ``repeats`` timed training steps and imaginations (after ``warmup``), with matmul operands of
     type ``precision`` (see ``WorldModel.set_precision``)."""
+    keep_freed_memory()
     torch.manual_seed(0)
     model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).set_precision(precision).to(device)
     opt = make_optimizer(model, lr=1e-4)

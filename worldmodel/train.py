@@ -21,6 +21,7 @@ import torch
 import torch.distributed as dist
 
 from . import __version__, checkpoint
+from .allocator import keep_freed_memory
 from .atomic import write_text_atomic
 from .config import RunConfig, run_config_from_dict, to_dict
 from .data import Dataset, SequenceSampler
@@ -74,6 +75,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
     """
     out = Path(out)
+    keep_freed_memory()
     if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainError("--device cuda asked for, but torch sees no CUDA device")
     rank, world, device = _distributed(cfg.train.device)

@@ -1,0 +1,50 @@
+"""keep_freed_memory: training steps stop page-faulting their freed blocks back in (glibc on Linux)."""
+
+import subprocess
+import sys
+
+import pytest
+
+# Training steps of the standard work (bench.py) on one thread; the page faults of the last ones are counted.
+SCRIPT = """
+import resource, sys, torch
+from worldmodel.allocator import keep_freed_memory
+from worldmodel.config import ModelConfig
+from worldmodel.loss import world_model_loss
+from worldmodel.model import DataSpec, WorldModel
+from worldmodel.train import make_optimizer
+torch.set_num_threads(1)
+applied = keep_freed_memory() if sys.argv[1] == "tuned" else False
+torch.manual_seed(0)
+model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2))
+opt = make_optimizer(model, lr=1e-4)
+B, T = 16, 50
+batch = {"obs": torch.randn(B, T, 8), "action": torch.randn(B, T, 2), "is_first": torch.zeros(B, T, dtype=torch.bool)}
+def step():
+    loss, _ = world_model_loss(model, batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+for _ in range(10):
+    step()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    step()
+print(applied, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 10)
+"""
+
+
+def _faults_per_step(mode: str) -> tuple[str, int]:
+    out = subprocess.run([sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, check=True)
+    applied, faults = out.stdout.split()
+    return applied, int(faults)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_training_steps_reuse_freed_memory():
+    applied, tuned = _faults_per_step("tuned")
+    _, plain = _faults_per_step("plain")
+    assert applied == "True"
+    # untuned, glibc returns freed blocks to the kernel and faults them in again every step (1,300-2,000 pages
+    # here); tuned, the heap keeps them (under 60)
+    assert plain >= 500 and tuned <= plain // 10, (tuned, plain)
