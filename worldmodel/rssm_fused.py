@@ -71,6 +71,7 @@ class _FusedObserve(torch.autograd.Function):
     def forward(ctx, embed, a_prev, z0, h_start, h_init, W_in, W_gru, g_w, g_b, n1_w, n1_b, W_post, n3_w, n3_b,
                 W_po, b_po, keep, resets, uniform, sizes, save):
         S, K, unimix, eps1, eps2, eps3, lo = sizes
+        ctx.set_materialize_grads(False)  # no zero gradients for the outputs without one (z_index, the probs)
         B, T = embed.shape[:2]
         D, A, Z, Hid = h_start.shape[-1], a_prev.shape[-1], S * K, W_in.shape[0]
         P = W_po.shape[0]
@@ -153,7 +154,8 @@ class _FusedObserve(torch.autograd.Function):
             ctx.lists = (X0, X0N, M1, R1, M2, R2, P1N, M3, R3)
             ctx.save_for_backward(XH, H_all, SIG, RC, C, G, P1, P1S, SM, z_seq, embed, a_prev, z0, keep, W_in,
                                   W_post, W_gru, W_po, n1_w, n1_b, n3_w, n3_b)
-        probs, mixed = SM.transpose(0, 1), MIX.transpose(0, 1)  # (B, T, S, K) views
+        # (B, T, S, K), contiguous: the KL's elementwise passes over them run fastest that way
+        probs, mixed = SM.transpose(0, 1).contiguous(), MIX.transpose(0, 1).contiguous()
         ctx.mark_non_differentiable(z_index, probs, mixed)
         return H_all.transpose(0, 1).contiguous(), POST.transpose(0, 1).contiguous(), z_seq, z_index, probs, mixed
 
@@ -164,6 +166,13 @@ class _FusedObserve(torch.autograd.Function):
          n1_b, n3_w, n3_b) = ctx.saved_tensors
         S, K, unimix, eps1, eps2, eps3, lo = ctx.sizes
         mm_lo = _mm_as(lo)
+        T, B, D = H_all.shape
+        if d_h is None:  # outputs that got no gradient (grads are not materialised)
+            d_h = H_all.new_zeros(B, T, D)
+        if d_post is None:
+            d_post = H_all.new_zeros(B, T, W_po.shape[0])
+        if d_z is None:
+            d_z = torch.zeros_like(z_seq)
         resets, gru = ctx.resets, ctx.gru
         g_w, g_b = gru.norm_w, gru.norm_b
         x0_, x0n_, m1_, r1_, m2_, r2_, p1n_, m3_, r3_ = ctx.lists
