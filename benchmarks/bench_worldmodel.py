@@ -8,7 +8,7 @@ same layer sizes: only the placement of the work differs.
 
 Both precisions are timed: float32, and bfloat16 matmul operands (mixed precision; AMX tiles on this CPU).
 
-    python benchmarks/bench_worldmodel.py [--repeats 10] [--json] [--skip-plain]
+    python benchmarks/bench_worldmodel.py [--repeats 20] [--json] [--skip-plain]
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def plain_figures(repeats: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-plain", action="store_true", help="do not time the plain per-step version")
     args = ap.parse_args()

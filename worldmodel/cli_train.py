@@ -125,7 +125,8 @@ def add_bench(sub) -> None:
                                    "MLP decoder 2 x 256; a training step on batch 16 x 50 steps, and imagination "
                                    "of 1000 trajectories x 50 steps with decoding. Medians of --repeats.")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--repeats", type=_positive_int, default=10, help="timed repetitions (default 10)")
+    p.add_argument("--repeats", type=_positive_int, default=20,
+                   help="timed training steps, after 5 untimed (default 20; half as many imaginations)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="matmul operands (default float32; bfloat16: mixed precision, see 'train --precision')")
