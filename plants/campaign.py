@@ -30,8 +30,8 @@ _SENSOR_DOCS = {
     "T_K": "reactor temperature",
     "Tj_K": "jacket temperature",
     "P_kPa": "headspace pressure (inert gas + water vapour, Antoine)",
-    "coolant_flow_L_per_min": "coolant flow delivered",
-    "coolant_inlet_K": "coolant temperature at the jacket inlet",
+    "coolant_flow_L_per_min": "coolant flow delivered over the interval before this sample",
+    "coolant_inlet_K": "coolant temperature at the jacket inlet over the interval before this sample",
 }
 _STATE_FIELDS = (
     ("Ca_mol_per_L", "mol/L", "concentration of A"),
@@ -42,8 +42,8 @@ _STATE_FIELDS = (
     ("Caf_mol_per_L", "mol/L", "feed concentration of A (disturbance)"),
     ("k_factor", "1", "k0 multiplier: deactivation spikes and catalyst decay"),
     ("UA_factor", "1", "UA multiplier: mixing events and fouling"),
-    ("coolant_inlet_K", "K", "coolant inlet temperature actually applied"),
-    ("coolant_flow_L_per_min", "L/min", "coolant flow actually applied"),
+    ("coolant_inlet_K", "K", "coolant inlet temperature actually applied from this sample to the next"),
+    ("coolant_flow_L_per_min", "L/min", "coolant flow actually applied from this sample to the next"),
 )
 _UNITS = {"K": "K", "kPa": "kPa", "L_per_min": "L/min", "mol_per_L": "mol/L"}
 

@@ -7,8 +7,8 @@ T_K                      K            reactor temperature (thermocouple)
 Tj_K                     K            jacket temperature
 P_kPa                    kPa          headspace: inert gas at constant volume P0 T/T0 plus the solvent's (water)
                                       vapour pressure by Antoine's equation
-coolant_flow_L_per_min   L/min        coolant flow actually delivered
-coolant_inlet_K          K            coolant temperature at the jacket inlet
+coolant_flow_L_per_min   L/min        coolant flow actually delivered, over the interval before the sample
+coolant_inlet_K          K            coolant temperature at the jacket inlet, over the interval before the sample
 absorbance               AU           Beer-Lambert: l (eps_A(lambda) Ca + eps_B(lambda) Cb) + baseline + noise,
                                       on ``n_wavelengths`` wavelengths; A and B have distinct Gaussian bands; the
                                       baseline offset and slope drift as random walks
@@ -110,17 +110,26 @@ def headspace_pressure_kPa(T_K, cfg: SensorConfig):
     return cfg.inert_pressure_kPa * T / cfg.inert_reference_K + vapour_pressure_kPa(T)
 
 
-def true_scalars(state: dict[str, np.ndarray], cfg: SensorConfig) -> dict[str, np.ndarray]:
-    """Noise-free scalar readings from the true state: keys of ``SCALARS``, arrays of the state's shape.
+def held_before(u: np.ndarray) -> np.ndarray:
+    """What an instrument at sample k sees of a zero-order-held input u (steps,), u[k] applied over [t_k, t_k+1):
+    the value of the interval before, u[k - 1]; at k = 0, u[0] (the input the run starts with)."""
+    u = np.asarray(u)
+    return np.concatenate([u[:1], u[:-1]]) if u.size else u
 
-    state needs T_K, Tj_K, coolant_flow_L_per_min, coolant_inlet_K (actual, after actuator faults).
+
+def true_scalars(state: dict[str, np.ndarray], cfg: SensorConfig) -> dict[str, np.ndarray]:
+    """Noise-free scalar readings of one run from its true state: keys of ``SCALARS``, arrays (steps,).
+
+    state needs T_K, Tj_K (at the sample instants) and coolant_flow_L_per_min, coolant_inlet_K (actually applied,
+    after actuator faults, over the interval from each sample). The coolant readings are causal: at sample k they
+    show the coolant of the interval before (``held_before``), not the one the policy chooses at k.
     """
     return {
         "T_K": state["T_K"],
         "Tj_K": state["Tj_K"],
         "P_kPa": headspace_pressure_kPa(state["T_K"], cfg),
-        "coolant_flow_L_per_min": state["coolant_flow_L_per_min"],
-        "coolant_inlet_K": state["coolant_inlet_K"],
+        "coolant_flow_L_per_min": held_before(state["coolant_flow_L_per_min"]),
+        "coolant_inlet_K": held_before(state["coolant_inlet_K"]),
     }
 
 

@@ -195,8 +195,10 @@ def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_p
     assert g["steps"] == 400 and g["finished"]
     # a file that ends mid-record: its complete steps, an event, nothing lost
     assert 0 < c["steps"] < 400 and any(e["kind"] == "truncated" and "mid-record" in e["message"] for e in c["events"])
-    assert [r["kl"] for r in _rows(out / "cut.scores.csv")] == [r["kl"] for r in _rows(out / "gaps.scores.csv")][
-        :c["steps"]]  # (one pass each: the same numbers)
+    # one pass each: the same numbers, up to the cut's last step, which may lack a channel (filled with the prior's
+    # prediction) when the chunk ended between that step's messages
+    cut_kl, full_kl = [r["kl"] for r in _rows(out / "cut.scores.csv")], [r["kl"] for r in _rows(out / "gaps.scores.csv")]
+    assert len(cut_kl) == c["steps"] and cut_kl[:-1] == full_kl[:c["steps"] - 1]
     verify = subprocess.run([rerun_cli(), "rrd", "verify", str(out / "monitor.rrd")], capture_output=True, text=True,
                             timeout=120)
     assert verify.returncode == 0, verify.stderr

@@ -40,6 +40,17 @@ def test_round_trip_equals_the_simulation(small_campaign):
     assert rec.channel("/cstr/spectrum").spec.extra_value("wavelengths_nm")[0] == pytest.approx(200.0)
 
 
+def test_coolant_readings_show_the_interval_before_the_sample(small_campaign):
+    """Format 2.0: the coolant an instrument reads at sample k flowed over k-1 -> k, not the input chosen at k."""
+    _, out, _ = small_campaign
+    rec = read(out / "run-00000.mcap")  # a cooling failure (+15 K at 180 s) steps the applied coolant
+    applied = rec.channel("/cstr/state").data["coolant_inlet_K"]
+    read_K = rec.channel("/cstr/sensors").data["coolant_inlet_K"]
+    noise = read_K[1:] - applied[:-1]
+    assert abs(noise.mean()) < 0.05 and 0.05 < noise.std() < 0.2  # sigma 0.1 K around the value held before
+    assert abs(read_K[0] - applied[0]) < 0.5
+
+
 def test_metadata_records_seed_config_faults_and_versions(small_campaign):
     cfg, out, runs = small_campaign
     meta = read(out / "run-00001.mcap").metadata

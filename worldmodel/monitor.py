@@ -13,9 +13,10 @@ and two surprise terms:
              K samples z_t^k ~ prior, decoded; per column a Gaussian with the samples' mean and variance plus a
              floor^2, in normalised units (o - obs_mean) / obs_std of the training split, summed over the field
 
-The residual o_t - mean is first corrected by ``innovation_t @ gain``: readings of the applied input at t (the
-reactor's coolant) already show the action decided at t, which h_t has not seen; ``gain`` is the residual's
-least-squares response to a_t - a_{t-1} on normal runs.
+The residual o_t - mean is first corrected by ``innovation_t @ gain``, for data whose readings at t already show
+the action decided at t, which h_t has not seen (reactor recordings of format 1.x did, for the coolant; format 2.0
+readings are causal and their gain comes out near zero); ``gain`` is the residual's least-squares response to
+a_t - a_{t-1} on normal runs.
 
 Calibration on normal runs standardises every term (median, robust scale), combines them into one score x_t (their
 maximum, or their sum over sqrt(n); standardised again), smooths it (EWMA, or a one-sided CUSUM) and sets the
@@ -262,7 +263,7 @@ class Calibration:
     """(O,) predictive standard-deviation floor, normalised units."""
     gain: np.ndarray
     """(A, O) least-squares response of the residual to the action innovation on normal runs: the part of
-    o_t that the action decided at t explains (the readings of the applied coolant, above all)."""
+    o_t that the action decided at t explains (near zero where the readings are causal)."""
     term_mean: np.ndarray
     """(F + 1,) centre (median) of each field's nll, then of kl, on the calibration runs."""
     term_std: np.ndarray

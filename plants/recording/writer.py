@@ -16,7 +16,7 @@ from mcap.writer import CompressionType, Writer
 from . import codec
 from .schema import ChannelSpec
 
-FORMAT_VERSION = "1.1"
+FORMAT_VERSION = "2.0"
 """Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
 METADATA_NAME = "worldmodel"
 """Name of the MCAP metadata record that holds the run's description."""
