@@ -12,6 +12,7 @@ import json
 import math
 import os
 import platform
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from functools import partial
@@ -118,23 +119,26 @@ def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> 
     }
 
 
-def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs: int) -> None:
-    """Record one simulated run to ``path`` (atomically)."""
+def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs: int,
+              pace_s: float | None = None) -> None:
+    """Record one simulated run to ``path`` (atomically: under a temporary name, renamed at the end).
+
+    pace_s None: all at once. Otherwise as a live recorder writes: sample by sample, every sample's messages (and
+    the events that happen in its interval) flushed together, one sample every ``pace_s`` seconds of wall time (0:
+    as fast as it goes), so that ``worldmodel monitor --follow`` sees each sample as it arrives. The messages are
+    the same either way; only their order in the file and its chunking differ.
+    """
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
     chans = channels(cfg)
     readings, spectrum = measure(cfg, run)
     t_ns = np.round(run.t_min * 60e9).astype(np.int64)
-    with RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w:
-        action = chans["action"]
-        w.write_columns(action, t_ns, {action.fields[0].name: run.action})
-        w.write_columns(chans["sensors"], t_ns, readings)
-        w.write_columns(chans["spectrum"], t_ns, {"absorbance": spectrum})
-        w.write_columns(chans["state"], t_ns, run.state)
-        events = chans["events"]
-        w.channel(events)
-        w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
-        for e in run.events:
+    columns = [(chans["action"], {chans["action"].fields[0].name: run.action}), (chans["sensors"], readings),
+               (chans["spectrum"], {"absorbance": spectrum}), (chans["state"], run.state)]
+    events = chans["events"]
+
+    def write_events(w, evs) -> None:
+        for e in evs:
             t = int(round(e["t_min"] * 60e9))
             w.write_message(events, t, events.message_class(
                 kind=e["kind"], name=e["name"], magnitude=e["magnitude"], unit=e["unit"], target=e["target"]))
@@ -142,6 +146,29 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
                       message=f"{e['kind']}: {e['name']} magnitude {e['magnitude']:.4g} {e['unit']}".rstrip())
             log.timestamp.FromNanoseconds(t)
             w.write_message("/log", t, log)
+
+    with RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w:
+        if pace_s is None:  # channel by channel (a file cut short holds the channels it got to)
+            for spec, cols in columns:
+                w.write_columns(spec, t_ns, cols)
+            w.channel(events)
+            w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
+            write_events(w, run.events)
+            return
+        for spec, _ in columns:
+            w.channel(spec)
+        w.channel(events)
+        w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
+        step = np.searchsorted(t_ns, [int(round(e["t_min"] * 60e9)) for e in run.events], side="right") - 1
+        start = time.monotonic()
+        for k in range(len(t_ns)):
+            for spec, cols in columns:
+                w.write_columns(spec, t_ns[k:k + 1], {n: v[k:k + 1] for n, v in cols.items()})
+            write_events(w, [e for e, s in zip(run.events, step) if max(s, 0) == k])
+            w.flush()
+            wait = start + (k + 1) * pace_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
 
 
 def run_path(out_dir: Path, index: int) -> Path:
@@ -155,10 +182,11 @@ def shard_indices(runs: int, shard: tuple[int, int] = (0, 1)) -> list[int]:
     return list(range(i, runs, n))
 
 
-def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: list[int], out_dir: str) -> list[dict]:
+def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: list[int], out_dir: str,
+                        pace_s: float | None = None) -> list[dict]:
     summaries = []
     for run in simulate(cfg, seed, indices):
-        write_run(cfg, run, run_path(Path(out_dir), run.plan.index), seed, runs)
+        write_run(cfg, run, run_path(Path(out_dir), run.plan.index), seed, runs, pace_s)
         summaries.append({"index": run.plan.index, "policy": run.plan.policy,
                           "faults": [f.kind for f in run.plan.faults],
                           "runaway": any(e["kind"] == "runaway" for e in run.events),
@@ -215,13 +243,16 @@ def run_chunks(work, tasks: list[list[int]], workers: int, progress=None) -> lis
 
 def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, seed: int, workers: int = 1,
                  shard: tuple[int, int] = (0, 1), overwrite: bool = False, progress=None,
-                 chunk: int | None = None) -> list[dict]:
+                 chunk: int | None = None, pace_s: float | None = None) -> list[dict]:
     """Simulate and record runs ``shard_indices(runs, shard)`` into ``out_dir``; returns one summary per run.
 
     progress: optional callable(n_runs_done). Refuses to replace existing recordings unless ``overwrite``.
+    pace_s: record live, one sample every pace_s seconds (``write_run``), one run after the other in this process.
     """
     indices = shard_indices(runs, shard)
     out = check_output(out_dir, indices, overwrite)
     out.mkdir(parents=True, exist_ok=True)
-    work = partial(_simulate_and_write, cfg, seed, runs, out_dir=str(out))
+    work = partial(_simulate_and_write, cfg, seed, runs, out_dir=str(out), pace_s=pace_s)
+    if pace_s is not None:
+        workers, chunk = 1, 1
     return run_chunks(work, _chunks(indices, workers, chunk), workers, progress)

@@ -30,6 +30,22 @@ def test_simulate_writes_one_file_per_run(one_worker):
     assert "wrote 6 runs x 80 steps" in res.stdout
 
 
+def test_simulate_live_writes_the_same_runs_sample_by_sample(one_worker, tmp_path):
+    out, _ = one_worker
+    res = worldmodel("simulate", "cstr", "--runs", 2, "--steps", 80, "--seed", 5, "--fault", "random",
+                     "--out", tmp_path / "live", "--live", 0, "--quiet")
+    assert res.returncode == 0, res.stderr
+    for i in range(2):
+        name = f"run-{i:05d}.mcap"
+        a, b = _arrays(out / name), _arrays(tmp_path / "live" / name)
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    bad = worldmodel("simulate", "cstr", "--runs", 2, "--live", 0, "--workers", 2, "--out", tmp_path / "x")
+    assert bad.returncode == 2 and "--live" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "x").exists()
+    neg = worldmodel("simulate", "cstr", "--live", -1, "--out", tmp_path / "y")
+    assert neg.returncode == 2 and "Traceback" not in neg.stderr
+
+
 def test_same_seed_same_arrays_whatever_the_worker_count_or_shard(one_worker, tmp_path):
     out, _ = one_worker
     res = worldmodel("simulate", "cstr", "--runs", 6, "--steps", 80, "--seed", 5, "--fault", "random",

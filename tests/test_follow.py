@@ -160,3 +160,29 @@ def test_not_mcap_and_damage(tmp_path, reactor_file):
     damaged.write_bytes(bytes(data))
     up = Follower(damaged).poll()
     assert up.finished and len(up.problems) == 1 and "damaged record at byte 8" in up.problems[0]
+
+
+def test_a_live_recording_arrives_sample_by_sample(tmp_path):
+    """write_run(pace_s=...) flushes every sample: a follower sees a few samples per poll, not a 64 KiB chunk's
+    worth, and the finished file holds the same messages as one written all at once."""
+    cfg = simulate.ReactorCampaign(steps=150, faults=("cooling_failure:10@6",),
+                                   sensors=sensors.SensorConfig(n_wavelengths=64))
+    run = simulate.simulate(cfg, 3, [0])[0]
+    bulk, live = tmp_path / "bulk.mcap", tmp_path / "live.mcap"
+    campaign.write_run(cfg, run, bulk, 3, 1)
+    writer = threading.Thread(target=campaign.write_run, args=(cfg, run, live, 3, 1, 0.01))
+    writer.start()
+    f = Follower(live)
+    updates, deadline = [], time.monotonic() + 60
+    while time.monotonic() < deadline:
+        up = f.poll()
+        updates.append(up)
+        if up.finished:
+            break
+        time.sleep(0.005)
+    writer.join()
+    f.close()
+    per_poll = [len(up.samples["/cstr/sensors"][0]) for up in updates if "/cstr/sensors" in up.samples]
+    assert sum(per_poll) == 150 and len(per_poll) >= 30 and max(per_poll) <= 20, per_poll
+    _assert_same(_collect(updates), read(bulk))
+    assert [e["name"] for e in read(live).events] == [e["name"] for e in run.events] and run.events

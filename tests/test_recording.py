@@ -166,6 +166,14 @@ def test_unknown_format_version(tmp_path):
         read(tmp_path / "v9.mcap")
 
 
+def test_a_channel_without_messages_reads_as_empty(tmp_path):
+    spec = ChannelSpec("/x", "t.X", "observation", (FieldSpec("a", "K"), FieldSpec("v", shape=(3,))))
+    with RecordingWriter(tmp_path / "empty.mcap", {"plant": "test"}) as w:
+        w.channel(spec)
+    ch = read(tmp_path / "empty.mcap").channel("/x")
+    assert len(ch) == 0 and ch.data["a"].shape == (0,)
+
+
 def test_nan_values_are_reported_with_their_time(tmp_path):
     spec = ChannelSpec("/x", "t.X", "observation", (FieldSpec("a", "K"),))
     with RecordingWriter(tmp_path / "nan.mcap", {"plant": "test"}) as w:

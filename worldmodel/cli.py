@@ -42,6 +42,7 @@ _positive_int = _checked(int, lambda v: v >= 1, "a positive integer")
 _nonneg_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
 _positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive number")
 _fraction = _checked(float, lambda v: 0 <= v <= 1, "a number within 0-1")
+_nonneg_float = _checked(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -108,6 +109,10 @@ def _add_simulate(sub) -> None:
     r.add_argument("--no-disturbances", action="store_true", default=None, help="hold the feed at nominal")
     r.add_argument("--no-jacket", action="store_true", default=None,
                    help="ideal jacket: the classic two-state reactor")
+    r.add_argument("--live", type=_nonneg_float, default=None, metavar="SECONDS",
+                   help="record as a live plant does: sample by sample, each flushed to the file, one every "
+                        "SECONDS of wall time (0: as fast as it goes), one run after the other; watch it with "
+                        "'worldmodel monitor CKPT FILE --follow'")
 
 
 def _campaign_config(args):
@@ -163,13 +168,16 @@ def _simulate_reactor(args) -> int:
                      f"{', '.join(policies.KINDS + ('mixed',))}")
     if args.pixels:
         raise _usage("--pixels is for dm_control plants")
+    if args.live is not None and args.workers > 1:
+        raise _usage("--live records one run after the other; leave out --workers")
     cfg = _campaign_config(args)
     indices = campaign.shard_indices(args.runs, args.shard)
     start = time.perf_counter()
     bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
     try:
         summaries = campaign.run_campaign(cfg, args.out, args.runs, args.seed, workers=args.workers,
-                                          shard=args.shard, overwrite=args.overwrite, progress=bar.update)
+                                          shard=args.shard, overwrite=args.overwrite, progress=bar.update,
+                                          pace_s=args.live)
     finally:
         bar.close()
     faulted = sum(bool(s["faults"]) for s in summaries)

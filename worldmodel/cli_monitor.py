@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_text_atomic
-from .cli import UsageError, _checked, _nonneg_int, _positive_float, _positive_int
+from .cli import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_float, _positive_int
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
 _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "combine", "smoothing": "smoothing",
@@ -25,7 +25,6 @@ _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "
           "merge_gap": "merge_gap", "seed": "seed"}
 _rate = _checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
 _alpha = _checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
-_nonneg_float = _checked(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 
 
 def add_monitor(sub) -> None:

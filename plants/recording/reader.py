@@ -195,6 +195,8 @@ def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite:
         rec.channels[topic] = Channel(spec, t_ns, data)
         if check_finite and spec.role in ("observation", "action", "state", "reward"):
             for name, values in data.items():
+                if not len(values):  # a channel declared without messages
+                    continue
                 bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
                 if bad.any():
                     first = t_ns[np.argmax(bad)] / 1e9

@@ -120,6 +120,12 @@ class RecordingWriter:
         for t, data in zip(np.asarray(t_ns, dtype=np.int64).tolist(), datas):
             self._add(cid, t, data)
 
+    def flush(self) -> None:
+        """End the chunk in progress and hand everything written so far to the OS (no fsync): a reader following
+        the growing file (``follow.Follower``) then sees every message up to here. A live recorder calls it once
+        per sample; each call costs a chunk record and its index (compression works per chunk)."""
+        self._writer.flush()
+
     def write_message(self, topic_or_spec, t_ns: int, message) -> None:
         """Write one protobuf message (an instance of the channel's message class) at t_ns."""
         topic = topic_or_spec.topic if isinstance(topic_or_spec, ChannelSpec) else topic_or_spec
