@@ -54,7 +54,7 @@ def cmd_demo(args) -> int:
     started = time.perf_counter()
     ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
                             policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
-                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet)
+                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet, live=None)
     print(f"[1/6] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
     cmd_simulate(ns)
     print("[2/6] what was recorded:")
