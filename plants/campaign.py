@@ -126,7 +126,8 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
     pace_s None: all at once. Otherwise as a live recorder writes: sample by sample, every sample's messages (and
     the events that happen in its interval) flushed together, one sample every ``pace_s`` seconds of wall time (0:
     as fast as it goes), so that ``worldmodel monitor --follow`` sees each sample as it arrives. The messages are
-    the same either way; only their order in the file and its chunking differ.
+    the same either way; only their order in the file and its chunking differ. Ctrl-C during a live recording
+    finishes the file with the samples written so far (under its final name), then re-raises.
     """
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
@@ -160,15 +161,21 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
         w.channel(events)
         w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
         step = np.searchsorted(t_ns, [int(round(e["t_min"] * 60e9)) for e in run.events], side="right") - 1
-        start = time.monotonic()
+        start, interrupted = time.monotonic(), False
         for k in range(len(t_ns)):
-            for spec, cols in columns:
-                w.write_columns(spec, t_ns[k:k + 1], {n: v[k:k + 1] for n, v in cols.items()})
-            write_events(w, [e for e, s in zip(run.events, step) if max(s, 0) == k])
-            w.flush()
-            wait = start + (k + 1) * pace_s - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
+            try:
+                for spec, cols in columns:
+                    w.write_columns(spec, t_ns[k:k + 1], {n: v[k:k + 1] for n, v in cols.items()})
+                write_events(w, [e for e, s in zip(run.events, step) if max(s, 0) == k])
+                w.flush()
+                wait = start + (k + 1) * pace_s - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+            except KeyboardInterrupt:  # a live recording keeps what it recorded: the file is finished as it is
+                interrupted = True
+                break
+    if interrupted:
+        raise KeyboardInterrupt
 
 
 def run_path(out_dir: Path, index: int) -> Path:

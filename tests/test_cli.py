@@ -46,6 +46,30 @@ def test_simulate_live_writes_the_same_runs_sample_by_sample(one_worker, tmp_pat
     assert neg.returncode == 2 and "Traceback" not in neg.stderr
 
 
+def test_ctrl_c_during_a_live_recording_keeps_what_it_recorded(tmp_path):
+    import signal
+    import sys
+    import time
+
+    from conftest import BIN
+
+    exe = BIN / "worldmodel"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "worldmodel.cli"]
+    out = tmp_path / "live"
+    proc = subprocess.Popen(cmd + ["simulate", "cstr", "--runs", "1", "--steps", "600", "--live", "0.01", "--out",
+                                   str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(out.glob("run-00000.mcap.tmp-*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # about 100 samples in
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    rec = read(out / "run-00000.mcap")  # finished, under its final name
+    assert 10 < len(rec.channel("/cstr/sensors")) < 600 and not rec.truncated
+    assert not list(out.glob("*.tmp-*"))
+
+
 def test_same_seed_same_arrays_whatever_the_worker_count_or_shard(one_worker, tmp_path):
     out, _ = one_worker
     res = worldmodel("simulate", "cstr", "--runs", 6, "--steps", 80, "--seed", 5, "--fault", "random",
