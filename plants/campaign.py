@@ -149,17 +149,16 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
             w.write_message("/log", t, log)
 
     with RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w:
-        if pace_s is None:  # channel by channel (a file cut short holds the channels it got to)
-            for spec, cols in columns:
+        for spec, cols in columns:
+            if pace_s is None:  # all at once, channel by channel (a file cut short holds those it got to)
                 w.write_columns(spec, t_ns, cols)
-            w.channel(events)
-            w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
-            write_events(w, run.events)
-            return
-        for spec, _ in columns:
-            w.channel(spec)
+            else:
+                w.channel(spec)
         w.channel(events)
         w.foreign_channel("/log", Log, "log", doc="the events as human-readable lines (Foxglove Log panel)")
+        if pace_s is None:
+            write_events(w, run.events)
+            return
         step = np.searchsorted(t_ns, [int(round(e["t_min"] * 60e9)) for e in run.events], side="right") - 1
         start, interrupted = time.monotonic(), False
         for k in range(len(t_ns)):
