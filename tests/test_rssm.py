@@ -109,3 +109,19 @@ def test_any_batch_size_and_cuda_only_when_asked():
         out = m.observe(*_batch(B=B).values())
         assert out["pred"].shape[0] == B
     assert next(m.parameters()).device.type == "cpu"
+
+
+@pytest.mark.parametrize("obs_loss", ["symlog_mse", "gaussian_nll"])
+def test_group_weighting_gives_every_channel_the_same_share(obs_loss):
+    """'groups': a group's summed loss times O / (G size); 'dims' leaves it alone. Groups of 3 and 2 in O = 5."""
+    b = _batch()
+    terms = {}
+    for weighting in ("dims", "groups"):
+        m = _model(obs_loss=obs_loss, recon_weighting=weighting)
+        _, metrics = world_model_loss(m, b)
+        terms[weighting] = metrics
+    assert terms["groups"]["recon/a"] == pytest.approx(terms["dims"]["recon/a"] * 5 / (2 * 3), rel=1e-5)
+    assert terms["groups"]["recon/b"] == pytest.approx(terms["dims"]["recon/b"] * 5 / (2 * 2), rel=1e-5)
+    assert terms["groups"]["kl_dyn"] == pytest.approx(terms["dims"]["kl_dyn"], rel=1e-6)
+    with pytest.raises(ValueError, match="recon_weighting"):
+        ModelConfig(recon_weighting="fields")

@@ -119,10 +119,12 @@ def test_bad_data(reactor_runs, tmp_path):
 def test_cli_train_and_its_errors(reactor_runs, tmp_path):
     out = tmp_path / "cli"
     args = ["train", reactor_runs, "--out", out, "--steps", 6, "--batch", 2, "--seq", 16, "--deter", 16,
-            "--hidden", 16, "--stoch", 4, "--classes", 4, "--validate-every", 3, "--context", 4, "--quiet"]
+            "--hidden", 16, "--stoch", 4, "--classes", 4, "--validate-every", 3, "--context", 4,
+            "--recon-weighting", "groups", "--quiet"]
     res = worldmodel(*args)
     assert res.returncode == 0, res.stderr
     assert "validation open-loop normalised MSE" in res.stdout and (out / "checkpoint.pt").exists()
+    assert json.loads((out / "config.json").read_text())["config"]["model"]["recon_weighting"] == "groups"
     res = worldmodel(*args[:-1], "--lr", "0.01", "--resume", "--quiet")
     assert res.returncode == 1 and "changed configuration" in res.stderr and len(res.stderr.splitlines()) == 1
     res = worldmodel("train", reactor_runs, "--out", out, "--resume", "--steps", 8, "--quiet")

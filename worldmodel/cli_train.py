@@ -8,14 +8,14 @@ import sys
 from pathlib import Path
 
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
-from .config import MODEL_KINDS, PRECISIONS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig
+from .config import MODEL_KINDS, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
     "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
     "hidden": ("model", "hidden"), "stoch": ("model", "stoch"), "classes": ("model", "classes"),
     "obs_loss": ("model", "obs_loss"), "kl_dyn": ("model", "kl_dyn"), "kl_rep": ("model", "kl_rep"),
-    "free_nats": ("model", "free_nats"),
+    "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
     "obs": ("data", "obs"), "action": ("data", "action"), "validation_fraction": ("data", "validation_fraction"),
     "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
     "warmup": ("train", "warmup"), "seed": ("train", "seed"), "validate_every": ("train", "validate_every"),
@@ -51,6 +51,9 @@ def add_train(sub) -> None:
     p.add_argument("--classes", type=_positive_int, default=None, help="classes per variable (default 32)")
     p.add_argument("--obs-loss", choices=("symlog_mse", "gaussian_nll"), default=None,
                    help="reconstruction loss (default symlog_mse)")
+    p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
+                   help="how the channels share the reconstruction loss: dims (default, every dimension alike) "
+                        "or groups (every channel alike: a spectrum does not drown the scalar readings)")
     p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
     p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
     p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("float32", "bfloat16")
+RECON_WEIGHTINGS = ("dims", "groups")
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,10 @@ class ModelConfig:
     decoder_units: int = 256
     obs_loss: str = "symlog_mse"
     """Reconstruction loss: 'symlog_mse' or 'gaussian_nll' (learned per-dimension scale)."""
+    recon_weighting: str = "dims"
+    """How the observation groups (channels) share the reconstruction loss: 'dims' (DreamerV3: every dimension
+    alike, so a 128-wavelength spectrum outweighs 5 scalar readings 25 to 1) or 'groups' (every group alike in
+    total: a group's sum over its dimensions times O / (G size), O dimensions in G groups)."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1
@@ -53,6 +58,8 @@ class ModelConfig:
             raise ValueError(f"stochastic must be one of {STOCHASTIC_KINDS}, got {self.stochastic!r}")
         if self.obs_loss not in ("symlog_mse", "gaussian_nll"):
             raise ValueError(f"obs_loss must be 'symlog_mse' or 'gaussian_nll', got {self.obs_loss!r}")
+        if self.recon_weighting not in RECON_WEIGHTINGS:
+            raise ValueError(f"recon_weighting must be one of {RECON_WEIGHTINGS}, got {self.recon_weighting!r}")
         for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

@@ -21,10 +21,12 @@ from .rssm import categorical_kl_terms, sg
 
 
 def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per observation group, the mean over (B, T) of the loss summed over the group's dimensions."""
+    """Per observation group, the mean over (B, T) of the loss summed over the group's dimensions (times
+    O / (G size) with ``recon_weighting`` 'groups')."""
     target = symlog(model.norm_obs(obs))
+    groups = model.spec.obs_groups
     out, start = {}, 0
-    for name, size in model.spec.obs_groups:
+    for name, size in groups:
         y = target[..., start:start + size]
         pred = raw[name]
         if model.cfg.obs_loss == "symlog_mse":
@@ -33,6 +35,8 @@ def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tenso
             mean, log_std = pred[..., :size], pred[..., size:].clamp(-5.0, 2.0)
             nll = 0.5 * ((y - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
             out[name] = nll.sum(-1).mean()
+        if model.cfg.recon_weighting == "groups":
+            out[name] = out[name] * (model.spec.obs_size / (len(groups) * size))
         start += size
     return out
 
