@@ -1,11 +1,17 @@
 """Fault detection on the reactor: the world model's calibrated surprise monitor against PCA T^2 / SPE, dynamic PCA
 and one-step prediction residuals (ARX and the world model's own), all at the same false-alarm rate.
 
-    python examples/fault_detection.py [--out recordings/fault-detection] [--train-steps 2000] [--reuse]
+    python examples/fault_detection.py [--out recordings/fault-detection] [--train-steps 8000] [--reuse]
 
 Every run is closed-loop operation: PI temperature control with set-points 315-335 K (up to the plant's default
 345 K a quarter of the fault-free runs ignite, which would make ignition part of "normal"). About 10 minutes on
-two busy CPU cores, most of it training; ``--reuse`` rescoring takes about a minute.
+two CPU cores, most of it training; ``--reuse`` rescoring takes about a minute.
+
+The model gives every channel the same share of the reconstruction loss (``--recon-weighting groups``): with the
+default per-dimension weighting the 128-wavelength spectrum outweighs the five scalar readings 25 to 1, and after
+8000 steps the model reconstructs the reactor temperature with about twice the error (0.71 K against 0.37 K,
+robust RMS on normal runs). ``--train-steps 2000`` takes a quarter of the training time; in one such run the
+detection rates came out 1-4 points lower and the test runs' false-alarm rate 1.5 % (8000 steps: 0.2 %).
 
 1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
    and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
@@ -79,7 +85,8 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
 def model_config(args) -> RunConfig:
     w = args.deter
     return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, stoch=args.stoch, classes=args.classes,
-                                 encoder_units=w, decoder_units=w),
+                                 encoder_units=w, decoder_units=w, obs_loss=args.obs_loss,
+                                 kl_dyn=args.kl_dyn, kl_rep=args.kl_rep, recon_weighting=args.recon_weighting),
                      DataConfig(validation_fraction=args.validation_fraction),
                      TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
@@ -109,10 +116,16 @@ def main() -> None:
     ap.add_argument("--setpoint-low", type=float, default=315.0, help="PI set-points from (K, default 315)")
     ap.add_argument("--setpoint-high", type=float, default=335.0,
                     help="PI set-points up to (K, default 335; at 345 a quarter of the normal runs ignite)")
-    ap.add_argument("--train-steps", type=int, default=2000)
+    ap.add_argument("--train-steps", type=int, default=8000)
     ap.add_argument("--deter", type=int, default=128, help="deter = hidden = embed = layer width (128)")
     ap.add_argument("--stoch", type=int, default=16)
     ap.add_argument("--classes", type=int, default=16)
+    ap.add_argument("--obs-loss", default="symlog_mse", choices=("symlog_mse", "gaussian_nll"),
+                    help="reconstruction loss of the model (symlog_mse)")
+    ap.add_argument("--recon-weighting", default="groups", choices=("dims", "groups"),
+                    help="how the channels share the reconstruction loss (groups: alike)")
+    ap.add_argument("--kl-dyn", type=float, default=ModelConfig.kl_dyn, help="KL balancing: dynamics weight")
+    ap.add_argument("--kl-rep", type=float, default=ModelConfig.kl_rep, help="KL balancing: representation weight")
     ap.add_argument("--false-alarm-rate", type=float, default=0.01)
     ap.add_argument("--smoothing", default="ewma", choices=("ewma", "cusum", "none"))
     ap.add_argument("--combine", default="max", choices=("max", "sum"), help="terms -> score (max)")
