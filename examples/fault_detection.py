@@ -11,7 +11,8 @@ The model gives every channel the same share of the reconstruction loss (``--rec
 default per-dimension weighting the 128-wavelength spectrum outweighs the five scalar readings 25 to 1, and after
 8000 steps the model reconstructs the reactor temperature with about twice the error (0.71 K against 0.37 K,
 robust RMS on normal runs). ``--train-steps 2000`` takes a quarter of the training time; in one such run the
-detection rates came out 1-4 points lower and the test runs' false-alarm rate 1.5 % (8000 steps: 0.2 %).
+detection rates came within 2 points of 8000 steps', but the false-alarm rate on the normal test runs was 1.5 %,
+over the 1 % target (8000 steps: 0.2 %).
 
 1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
    and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
@@ -84,7 +85,8 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
 
 def model_config(args) -> RunConfig:
     w = args.deter
-    return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, stoch=args.stoch, classes=args.classes,
+    return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, stochastic=args.stochastic, stoch=args.stoch,
+                                 classes=args.classes,
                                  encoder_units=w, decoder_units=w, obs_loss=args.obs_loss,
                                  kl_dyn=args.kl_dyn, kl_rep=args.kl_rep, recon_weighting=args.recon_weighting),
                      DataConfig(validation_fraction=args.validation_fraction),
@@ -118,6 +120,8 @@ def main() -> None:
                     help="PI set-points up to (K, default 335; at 345 a quarter of the normal runs ignite)")
     ap.add_argument("--train-steps", type=int, default=8000)
     ap.add_argument("--deter", type=int, default=128, help="deter = hidden = embed = layer width (128)")
+    ap.add_argument("--stochastic", default="categorical", choices=("categorical", "gaussian", "none"),
+                    help="the model's stochastic state (categorical)")
     ap.add_argument("--stoch", type=int, default=16)
     ap.add_argument("--classes", type=int, default=16)
     ap.add_argument("--obs-loss", default="symlog_mse", choices=("symlog_mse", "gaussian_nll"),
