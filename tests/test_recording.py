@@ -112,6 +112,21 @@ def test_writer_is_atomic_on_error(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_ctrl_c_while_the_file_is_finished_leaves_nothing(tmp_path, monkeypatch):
+    """Ctrl-C can land after the last message, inside finish or fsync: the file must not get its final name."""
+    spec = ChannelSpec("/x", "t.X", "observation", (FieldSpec("a"),))
+    target = tmp_path / "run.mcap"
+
+    def interrupted(fd):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with RecordingWriter(target, {"plant": "test"}) as w:
+            w.write_columns(spec, np.arange(3), {"a": np.ones(3)})
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_existing_recordings_are_never_replaced_silently(small_campaign):
     cfg, out, _ = small_campaign
     before = (out / "run-00000.mcap").read_bytes()

@@ -71,14 +71,16 @@ class RecordingWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        complete = False  # renamed only once finished and on disk: not when Ctrl-C lands inside finish or fsync
         try:
             if exc_type is None:
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
+                complete = True
         finally:
             self._file.close()
-            if exc_type is None:
+            if complete:
                 os.replace(self._tmp, self.path)
             else:
                 self._tmp.unlink(missing_ok=True)
