@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
-from .config import MODEL_KINDS, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig
+from .config import (MODEL_KINDS, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig,
+                     TrainConfig)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {

@@ -6,7 +6,8 @@
 The dynamics term trains the prior towards the (fixed) posterior; the representation term keeps the posterior
 close to the (fixed) prior. Each KL is summed over the latent variables before the free-bits clip, then averaged
 over batch and time. Reconstruction: symlog-MSE of the normalised channel group, summed over its dimensions, or a
-Gaussian negative log-likelihood with a learned scale in the same space.
+Gaussian negative log-likelihood with a learned scale in the same space; with ``recon_weighting`` 'groups' each
+group's sum is scaled by O / (G size), so that every group weighs the same whatever its width.
 """
 
 from __future__ import annotations
