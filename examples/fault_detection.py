@@ -39,7 +39,8 @@ from plants import campaign, faults, policies, simulate
 from plants.recording import read
 from worldmodel import detection, monitor_baselines as B
 from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
-from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+from worldmodel.config import (OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig,
+                               TrainConfig)
 from worldmodel.data import load
 from worldmodel.monitor import MonitorConfig, corrected, fields_of, smooth, standardised, trace_run
 from worldmodel.train import load_model, train
@@ -85,10 +86,10 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
 
 def model_config(args) -> RunConfig:
     w = args.deter
-    return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, stochastic=args.stochastic, stoch=args.stoch,
-                                 classes=args.classes,
-                                 encoder_units=w, decoder_units=w, obs_loss=args.obs_loss,
-                                 kl_dyn=args.kl_dyn, kl_rep=args.kl_rep, recon_weighting=args.recon_weighting),
+    return RunConfig(ModelConfig(deter=w, hidden=w, embed=w, encoder_units=w, decoder_units=w,
+                                 stochastic=args.stochastic, stoch=args.stoch, classes=args.classes,
+                                 obs_loss=args.obs_loss, recon_weighting=args.recon_weighting,
+                                 kl_dyn=args.kl_dyn, kl_rep=args.kl_rep),
                      DataConfig(validation_fraction=args.validation_fraction),
                      TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
@@ -120,13 +121,13 @@ def main() -> None:
                     help="PI set-points up to (K, default 335; at 345 a quarter of the normal runs ignite)")
     ap.add_argument("--train-steps", type=int, default=8000)
     ap.add_argument("--deter", type=int, default=128, help="deter = hidden = embed = layer width (128)")
-    ap.add_argument("--stochastic", default="categorical", choices=("categorical", "gaussian", "none"),
+    ap.add_argument("--stochastic", default="categorical", choices=STOCHASTIC_KINDS,
                     help="the model's stochastic state (categorical)")
     ap.add_argument("--stoch", type=int, default=16)
     ap.add_argument("--classes", type=int, default=16)
-    ap.add_argument("--obs-loss", default="symlog_mse", choices=("symlog_mse", "gaussian_nll"),
+    ap.add_argument("--obs-loss", default="symlog_mse", choices=OBS_LOSSES,
                     help="reconstruction loss of the model (symlog_mse)")
-    ap.add_argument("--recon-weighting", default="groups", choices=("dims", "groups"),
+    ap.add_argument("--recon-weighting", default="groups", choices=RECON_WEIGHTINGS,
                     help="how the channels share the reconstruction loss (groups: alike)")
     ap.add_argument("--kl-dyn", type=float, default=ModelConfig.kl_dyn, help="KL balancing: dynamics weight")
     ap.add_argument("--kl-rep", type=float, default=ModelConfig.kl_rep, help="KL balancing: representation weight")

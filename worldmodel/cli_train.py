@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
-from .config import (MODEL_KINDS, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig,
-                     TrainConfig)
+from .config import (MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig,
+                     ModelConfig, RunConfig, TrainConfig)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
@@ -50,7 +50,7 @@ def add_train(sub) -> None:
     p.add_argument("--hidden", type=_positive_int, default=None, help="hidden units (default 256)")
     p.add_argument("--stoch", type=_positive_int, default=None, help="categorical variables (default 32)")
     p.add_argument("--classes", type=_positive_int, default=None, help="classes per variable (default 32)")
-    p.add_argument("--obs-loss", choices=("symlog_mse", "gaussian_nll"), default=None,
+    p.add_argument("--obs-loss", choices=OBS_LOSSES, default=None,
                    help="reconstruction loss (default symlog_mse)")
     p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
                    help="how the channels share the reconstruction loss: dims (default, every dimension alike) "

@@ -8,6 +8,7 @@ STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("float32", "bfloat16")
 RECON_WEIGHTINGS = ("dims", "groups")
+OBS_LOSSES = ("symlog_mse", "gaussian_nll")
 
 
 @dataclass(frozen=True)
@@ -56,8 +57,8 @@ class ModelConfig:
             raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
         if self.stochastic not in STOCHASTIC_KINDS:
             raise ValueError(f"stochastic must be one of {STOCHASTIC_KINDS}, got {self.stochastic!r}")
-        if self.obs_loss not in ("symlog_mse", "gaussian_nll"):
-            raise ValueError(f"obs_loss must be 'symlog_mse' or 'gaussian_nll', got {self.obs_loss!r}")
+        if self.obs_loss not in OBS_LOSSES:
+            raise ValueError(f"obs_loss must be one of {OBS_LOSSES}, got {self.obs_loss!r}")
         if self.recon_weighting not in RECON_WEIGHTINGS:
             raise ValueError(f"recon_weighting must be one of {RECON_WEIGHTINGS}, got {self.recon_weighting!r}")
         for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
