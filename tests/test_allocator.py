@@ -5,9 +5,10 @@ import sys
 
 import pytest
 
-# Training steps of the standard work (bench.py) on one thread; the page faults of the last ones are counted.
+# Training steps of the standard work (bench.py) on one thread; the median page faults per step of the last ones
+# are printed (a median, so that one step disturbed by the rest of the machine does not decide the test).
 SCRIPT = """
-import resource, sys, torch
+import resource, statistics, sys, torch
 from worldmodel.allocator import keep_freed_memory
 from worldmodel.config import ModelConfig
 from worldmodel.loss import world_model_loss
@@ -27,10 +28,12 @@ def step():
     opt.step()
 for _ in range(10):
     step()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(10):
+faults = []
+for _ in range(15):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     step()
-print(applied, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 10)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(applied, int(statistics.median(faults)))
 """
 
 
@@ -45,6 +48,7 @@ def test_training_steps_reuse_freed_memory():
     applied, tuned = _faults_per_step("tuned")
     _, plain = _faults_per_step("plain")
     assert applied == "True"
-    # untuned, glibc returns freed blocks to the kernel and faults them in again every step (1,300-2,000 pages
-    # here); tuned, the heap keeps them (under 60)
-    assert plain >= 500 and tuned <= plain // 10, (tuned, plain)
+    # untuned, glibc returns freed blocks to the kernel and faults them in again every step (median 770-3,500 pages
+    # here, also with the machine loaded); tuned, the heap keeps them (median 0; a mean over ten steps reached 138
+    # once in CI)
+    assert plain >= 300 and tuned <= plain // 10, (tuned, plain)
