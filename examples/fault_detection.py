@@ -39,8 +39,8 @@ from plants import campaign, faults, policies, simulate
 from plants.recording import read
 from worldmodel import detection, monitor_baselines as B
 from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
-from worldmodel.config import (OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig,
-                               TrainConfig)
+from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
+                               RunConfig, TrainConfig)
 from worldmodel.data import load
 from worldmodel.monitor import MonitorConfig, corrected, fields_of, smooth, standardised, trace_run
 from worldmodel.train import load_model, train
@@ -92,6 +92,7 @@ def model_config(args) -> RunConfig:
                                  kl_dyn=args.kl_dyn, kl_rep=args.kl_rep),
                      DataConfig(validation_fraction=args.validation_fraction),
                      TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
+                                 lr_schedule=args.lr_schedule,
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
 
 
@@ -129,6 +130,8 @@ def main() -> None:
                     help="reconstruction loss of the model (symlog_mse)")
     ap.add_argument("--recon-weighting", default="groups", choices=RECON_WEIGHTINGS,
                     help="how the channels share the reconstruction loss (groups: alike)")
+    ap.add_argument("--lr-schedule", default="constant", choices=LR_SCHEDULES,
+                    help="learning rate after the warm-up (constant)")
     ap.add_argument("--kl-dyn", type=float, default=ModelConfig.kl_dyn, help="KL balancing: dynamics weight")
     ap.add_argument("--kl-rep", type=float, default=ModelConfig.kl_rep, help="KL balancing: representation weight")
     ap.add_argument("--false-alarm-rate", type=float, default=0.01)

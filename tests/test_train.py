@@ -66,9 +66,23 @@ def test_training_lowers_the_loss_and_logs(reactor_runs, tmp_path):
     assert saved["normalisation"]["obs_mean"] == pytest.approx(ds.obs_mean.tolist(), rel=1e-6)
 
 
+def test_learning_rate_schedules():
+    constant = TrainConfig(steps=1000, warmup=100)
+    cosine = TrainConfig(steps=1000, warmup=100, lr_schedule="cosine", lr_final_fraction=0.1)
+    for cfg in (constant, cosine):
+        assert T.lr_factor(0, cfg) == pytest.approx(0.01) and T.lr_factor(49, cfg) == pytest.approx(0.5)
+    assert [T.lr_factor(s, constant) for s in (99, 500, 999)] == [1.0, 1.0, 1.0]
+    falling = [T.lr_factor(s, cosine) for s in range(99, 1000)]
+    assert falling[0] == pytest.approx(1.0, abs=1e-4) and falling[-1] == pytest.approx(0.1)
+    assert all(a >= b for a, b in zip(falling, falling[1:]))
+    assert T.lr_factor(549, cosine) == pytest.approx(0.55, abs=1e-2)  # half-way down the cosine
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+
+
 def test_resume_ends_where_an_uninterrupted_run_would(reactor_runs, tmp_path):
     ds = D.load([reactor_runs], DataConfig(), seq=24)
-    cfg = _cfg()
+    cfg = _cfg(lr_schedule="cosine")  # the schedule resumes at the saved step
     T.train(ds, tmp_path / "whole", cfg, progress=False, log=lambda s: None)
     T.train(ds, tmp_path / "split", cfg, progress=False, log=lambda s: None, stop_after=12)
     assert checkpoint.load(tmp_path / "split" / "checkpoint.pt")["step"] == 12
@@ -120,11 +134,12 @@ def test_cli_train_and_its_errors(reactor_runs, tmp_path):
     out = tmp_path / "cli"
     args = ["train", reactor_runs, "--out", out, "--steps", 6, "--batch", 2, "--seq", 16, "--deter", 16,
             "--hidden", 16, "--stoch", 4, "--classes", 4, "--validate-every", 3, "--context", 4,
-            "--recon-weighting", "groups", "--quiet"]
+            "--recon-weighting", "groups", "--lr-schedule", "cosine", "--quiet"]
     res = worldmodel(*args)
     assert res.returncode == 0, res.stderr
     assert "validation open-loop normalised MSE" in res.stdout and (out / "checkpoint.pt").exists()
-    assert json.loads((out / "config.json").read_text())["config"]["model"]["recon_weighting"] == "groups"
+    saved_cfg = json.loads((out / "config.json").read_text())["config"]
+    assert saved_cfg["model"]["recon_weighting"] == "groups" and saved_cfg["train"]["lr_schedule"] == "cosine"
     res = worldmodel(*args[:-1], "--lr", "0.01", "--resume", "--quiet")
     assert res.returncode == 1 and "changed configuration" in res.stderr and len(res.stderr.splitlines()) == 1
     res = worldmodel("train", reactor_runs, "--out", out, "--resume", "--steps", 8, "--quiet")

@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from .cli import UsageError, _nonneg_int, _positive_float, _positive_int
-from .config import (MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig,
-                     ModelConfig, RunConfig, TrainConfig)
+from .config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
+                     DataConfig, ModelConfig, RunConfig, TrainConfig)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
@@ -19,7 +19,8 @@ _FLAGS = {
     "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
     "obs": ("data", "obs"), "action": ("data", "action"), "validation_fraction": ("data", "validation_fraction"),
     "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
-    "warmup": ("train", "warmup"), "seed": ("train", "seed"), "validate_every": ("train", "validate_every"),
+    "warmup": ("train", "warmup"), "lr_schedule": ("train", "lr_schedule"), "seed": ("train", "seed"),
+    "validate_every": ("train", "validate_every"),
     "checkpoint_every": ("train", "checkpoint_every"), "checkpoint_minutes": ("train", "checkpoint_minutes"),
     "context": ("train", "context"), "device": ("train", "device"), "precision": ("train", "precision"),
 }
@@ -42,6 +43,9 @@ def add_train(sub) -> None:
     p.add_argument("--seq", type=_positive_int, default=None, help="sequence length T (default 64)")
     p.add_argument("--lr", type=_positive_float, default=None, help="peak learning rate (default 3e-4)")
     p.add_argument("--warmup", type=_nonneg_int, default=None, help="warm-up steps (default 200)")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
+                   help="after the warm-up: constant (default, as DreamerV3) or cosine (decays to 5%% of --lr by "
+                        "the last step; finer reconstructions)")
     p.add_argument("--seed", type=_nonneg_int, default=None, help="seed of weights and batches (default 0)")
     p.add_argument("--model", choices=MODEL_KINDS, default=None, help="latent dynamics (default rssm)")
     p.add_argument("--stochastic", choices=STOCHASTIC_KINDS, default=None,

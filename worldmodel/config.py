@@ -9,6 +9,7 @@ MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("float32", "bfloat16")
 RECON_WEIGHTINGS = ("dims", "groups")
 OBS_LOSSES = ("symlog_mse", "gaussian_nll")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,12 @@ class TrainConfig:
     """Peak learning rate of AdamW."""
     warmup: int = 200
     """Linear learning-rate warm-up, optimiser steps."""
+    lr_schedule: str = "constant"
+    """After the warm-up: 'constant' (DreamerV3) or 'cosine' (half a cosine from lr down to lr_final_fraction * lr
+    at the last step; the model's finer detail, such as a temperature to a few tenths of a kelvin, needs the
+    smaller steps)."""
+    lr_final_fraction: float = 0.05
+    """Learning rate at the last step of the 'cosine' schedule, as a fraction of lr."""
     weight_decay: float = 0.0
     grad_clip: float = 100.0
     """Global gradient-norm clip."""
@@ -124,6 +131,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if not 0 <= self.lr_final_fraction <= 1:
+            raise ValueError("lr_final_fraction must be within [0, 1]")
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from . import __version__, checkpoint
 from .allocator import keep_freed_memory
 from .atomic import write_text_atomic
-from .config import RunConfig, run_config_from_dict, to_dict
+from .config import RunConfig, TrainConfig, run_config_from_dict, to_dict
 from .data import Dataset, SequenceSampler
 from .loss import world_model_loss
 from .model import DataSpec, WorldModel
@@ -62,6 +62,16 @@ def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float = 0.0)
         return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, eps=1e-6)
 
 
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Learning rate of optimiser step ``step`` (0-based) as a fraction of cfg.lr: linear warm-up over
+    cfg.warmup steps, then constant or half a cosine down to cfg.lr_final_fraction at step cfg.steps - 1."""
+    warm = max(1, cfg.warmup)
+    if step < warm or cfg.lr_schedule == "constant":
+        return min(1.0, (step + 1) / warm)
+    progress = min(1.0, (step - warm + 1) / max(1, cfg.steps - warm))
+    return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 def _versions() -> dict:
     return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": str(np.__version__),
             "python": platform.python_version()}
@@ -81,8 +91,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     rank, world, device = _distributed(cfg.train.device)
     model = build_model(cfg, data, device)
     opt = make_optimizer(model, cfg.train.lr, cfg.train.weight_decay)
-    warm = max(1, cfg.train.warmup)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.train))
     sampler = SequenceSampler(data.train, cfg.train.seq, cfg.train.batch, cfg.train.seed, rank)
     step = 0
     ckpt_path = out / "checkpoint.pt"
