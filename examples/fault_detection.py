@@ -42,7 +42,7 @@ from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.data import load
-from worldmodel.monitor import MonitorConfig, corrected, fields_of, smooth, standardised, trace_run
+from worldmodel.monitor import TERMS, MonitorConfig, corrected, fields_of, score_run, trace_run
 from worldmodel.train import load_model, train
 
 
@@ -138,6 +138,10 @@ def main() -> None:
     ap.add_argument("--smoothing", default="ewma", choices=("ewma", "cusum", "none"))
     ap.add_argument("--combine", default="max", choices=("max", "sum"), help="terms -> score (max)")
     ap.add_argument("--alpha", type=float, default=0.2)
+    ap.add_argument("--shift-lambda", type=float, default=MonitorConfig.shift_lambda,
+                    help="EWMA weight of the newest residual in the monitor's shift term")
+    ap.add_argument("--terms", nargs="+", default=list(MonitorConfig.terms), choices=TERMS,
+                    help="the monitor's surprise terms")
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
     ap.add_argument("--lags", type=int, default=2, help="DPCA lags (2)")
     ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
@@ -164,7 +168,8 @@ def main() -> None:
     describe, columns = state["data"], state["data"]["columns"]
 
     mcfg = MonitorConfig(smoothing=args.smoothing, alpha=args.alpha, warmup=args.warmup, combine=args.combine,
-                         false_alarm_rate=args.false_alarm_rate, seed=args.seed)
+                         false_alarm_rate=args.false_alarm_rate, seed=args.seed, terms=tuple(args.terms),
+                         shift_lambda=args.shift_lambda)
     val = data.val  # the calibration runs: normal, held out of training
     bar = tqdm(total=len(val), desc="calibrate", file=sys.stderr, delay=1.0)
     cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
@@ -179,8 +184,7 @@ def main() -> None:
     wm_scale = B.residual_scale([corrected(t, cal.gain)[args.warmup:] for t in val_traces])
 
     def statistics(obs, act, trace) -> dict[str, np.ndarray]:
-        x, _ = standardised(trace, cal, fields)
-        stats = {"wm_surprise": smooth(x, mcfg),
+        stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
                  "arx_residual": arx.statistics(obs, act)["residual"]}
         stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})

@@ -17,7 +17,7 @@ from scipy import stats
 from conftest import rerun_cli, worldmodel
 from plants import campaign, policies, sensors, simulate
 from plants.recording import RecordingWriter, read
-from worldmodel import checkpoint, data as D, monitor as M, train as T
+from worldmodel import checkpoint, data as D, monitor as M, shift as S, train as T
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 WAVELENGTHS, STEPS = 64, 150
@@ -117,7 +117,7 @@ def test_smoothing_calibration_and_alarms():
     cols = [("/a", "x", 1), ("/a", "y", 3)]
     traces = [M.Trace(rng.gamma(2.0, 1.0, 500), rng.normal(0, 0.3, (500, 4)), np.full((500, 4), 0.01),
                       np.zeros((500, 4)), np.zeros((500, 1)), np.zeros((500, 4))) for _ in range(4)]
-    cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.05)
+    cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.05, terms=("kl", "nll"))
     cal = M.calibrate(traces, cols, cfg)
     np.testing.assert_allclose(cal.floor, np.sqrt(0.3 ** 2 - 0.01), rtol=0.05)
     raw = np.concatenate([np.c_[M.field_nll(t, cal.floor, M.fields_of(cols)), t.kl][10:] for t in traces])
@@ -134,6 +134,42 @@ def test_smoothing_calibration_and_alarms():
     assert [(a["start_step"], a["end_step"]) for a in got] == [(3, 8), (20, 21)]
     assert got[0]["channels"] == ["/a/y", "/a/x"] and got[1]["channels"][0] == "/a/x"
     assert got[0]["score"] == 8.0 and got[1]["start_min"] == pytest.approx(2.0)
+
+
+def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
+    """Two readings of one quantity (their residuals move together); a fault offsets one of them by 0.4 noise
+    standard deviations. The residuals' whitened EWMA sees it; the smoothed per-step surprise alone does not."""
+    rng = np.random.default_rng(1)
+    cols = [("/a", "x", 1), ("/a", "y", 1), ("/b", "spectrum", 12)]
+
+    def trace(offset_from=None):
+        common = rng.normal(0, 0.3, (600, 1))
+        resid = np.c_[common + rng.normal(0, 0.03, (600, 1)), common + rng.normal(0, 0.03, (600, 1)),
+                      rng.normal(0, 0.1, (600, 12))]
+        if offset_from is not None:
+            resid[offset_from:, 0] += 0.4 * 0.3
+        return M.Trace(rng.gamma(2.0, 1.0, 600), resid, np.full((600, 14), 0.01), np.zeros((600, 14)),
+                       np.zeros((600, 1)), resid.copy())
+
+    normal = [trace() for _ in range(6)]
+    fields = M.fields_of(cols)
+    for terms in (("kl", "nll", "shift"), ("kl", "nll"), ("shift",)):
+        cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.02, terms=terms)
+        cal = M.calibrate(normal, cols, cfg)
+        assert (cal.shift is not None) == ("shift" in terms)
+        flagged = np.concatenate([M.score_run(t, cal, fields)["smoothed"][10:] > cal.threshold for t in normal])
+        assert cal.achieved_rate == pytest.approx(flagged.mean()) and 0.015 <= cal.achieved_rate <= 0.02
+        faulty = trace(offset_from=300)
+        hit = np.mean(M.score_run(faulty, cal, fields)["smoothed"][330:] > cal.threshold)
+        assert hit > 0.9 if "shift" in terms else hit < 0.2, (terms, hit)
+    cal = M.calibrate(normal, cols, M.MonitorConfig(warmup=10, false_alarm_rate=0.02))
+    assert cal.shift.basis.shape == (14, 2 + cal.config.shift_components)  # x, y whole; the spectrum's top ones
+    back = M.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    np.testing.assert_array_equal(M.score_run(faulty, back, fields)["smoothed"],
+                                  M.score_run(faulty, cal, fields)["smoothed"])
+    tracker = S.ShiftTracker(cal.shift, 10)  # in chunks, as online monitoring feeds it
+    chunks = np.concatenate([tracker.update(faulty.resid[a:a + 77]) for a in range(0, 600, 77)])
+    np.testing.assert_allclose(chunks, S.statistic(cal.shift, faulty.resid, 10), rtol=1e-12)
 
 
 def _write_reactor(path, seed: int, delay: float = 0.0, steps: int = 400, nan_steps=range(40, 45),

@@ -20,7 +20,7 @@ from .cli import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_flo
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
 _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "combine", "smoothing": "smoothing",
-          "alpha": "alpha",
+          "alpha": "alpha", "shift_lambda": "shift_lambda",
           "cusum_k": "cusum_k", "false_alarm_rate": "false_alarm_rate", "warmup": "warmup",
           "merge_gap": "merge_gap", "seed": "seed"}
 _rate = _checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
@@ -33,11 +33,13 @@ def add_monitor(sub) -> None:
         description="Filter each run step by step with a trained model and score its surprise: KL(posterior || "
                     "prior) and the predictive -log likelihood of every observation field under K prior samples, "
                     "combined, smoothed (EWMA or CUSUM) and compared with a threshold calibrated on the normal "
-                    "validation runs to a target false-alarm rate. The calibration is stored in the checkpoint "
-                    "(key 'monitor'); it is made when missing or asked for (--calibrate), from --calibration-data. "
-                    "Writes OUT/alarms.json, OUT/<run>.scores.csv and a Rerun recording of the alarms. With "
-                    "--follow, DATA is one file that may still be being written (or not exist yet): new samples "
-                    "are scored as they arrive, and the outputs are updated after every poll.")
+                    "validation runs to a target false-alarm rate; beside it, the shift term watches the running "
+                    "mean of the prediction residuals (a multivariate EWMA) for small offsets that persist. The "
+                    "calibration is stored in the checkpoint (key 'monitor'); it is made when missing or asked for "
+                    "(--calibrate), from --calibration-data. Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
+                    "Rerun recording of the alarms. With --follow, DATA is one file that may still be being written "
+                    "(or not exist yet): new samples are scored as they arrive, and the outputs are updated after "
+                    "every poll.")
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
     p.add_argument("data", nargs="+", type=Path, help="recordings to monitor (.mcap files or folders)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -49,7 +51,10 @@ def add_monitor(sub) -> None:
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
     p.add_argument("--cusum-k", type=_nonneg_float, default=None, help="CUSUM allowance, standard deviations (0.5)")
-    p.add_argument("--terms", nargs="+", choices=("kl", "nll"), default=None, help="surprise terms (kl nll)")
+    p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift"), default=None,
+                   help="surprise terms (kl nll shift): KL, predictive likelihood, the residuals' running mean")
+    p.add_argument("--shift-lambda", type=_alpha, default=None,
+                   help="EWMA weight of the newest residual in the shift term (0.1)")
     p.add_argument("--combine", choices=("max", "sum"), default=None,
                    help="terms -> score: the most surprising one (max, default) or their sum over sqrt(n)")
     p.add_argument("--samples", type=_checked(int, lambda v: v >= 2, "an integer >= 2"), default=None,

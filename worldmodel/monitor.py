@@ -19,10 +19,16 @@ readings are causal and their gain comes out near zero); ``gain`` is the residua
 a_t - a_{t-1} on normal runs.
 
 Calibration on normal runs standardises every term (median, robust scale), combines them into one score x_t (their
-maximum, or their sum over sqrt(n); standardised again), smooths it (EWMA, or a one-sided CUSUM) and sets the
-threshold at the (1 - rate) quantile of the smoothed score: on those runs, the share of steps flagged is the target
-false-alarm rate. An alarm is a stretch of flagged steps (gaps of up to ``merge_gap`` steps joined); the fields
-whose standardised surprise is highest over it are the channels that contribute most.
+maximum, or their sum over sqrt(n); standardised again) and smooths it (EWMA, or a one-sided CUSUM). A third term,
+'shift', watches the mean of the residuals instead: g_t, their multivariate EWMA whitened on normal runs (see
+``shift``), for offsets smaller than the model's per-step error that persist (a sensor bias the controller hides,
+a drift, fouling). A step is flagged where the smoothed score passes its threshold or g_t passes its own; both
+thresholds are the (1 - q) quantiles of their statistics on the calibration runs, q chosen so that the share of
+those runs' steps flagged by either is the target false-alarm rate. The score reported and plotted is the smoothed
+score, raised to g_t mapped onto its scale where that is higher: max(s_t, threshold + (g_t - g_threshold) k),
+k the ratio of their robust scales, so that one threshold line stands for both. An alarm is a stretch of flagged
+steps (gaps of up to ``merge_gap`` steps joined); the fields whose standardised surprise is highest over it are
+the channels that contribute most.
 
 Observations that are missing (a channel that stopped) or not finite are filled in with the prior's predictive
 mean before the filter sees them, and left out of the score. Shapes: T steps, O observation columns, F fields,
@@ -37,12 +43,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from . import shift as S
 from .model import WorldModel
 
 SMOOTHING = ("ewma", "cusum", "none")
-TERMS = ("kl", "nll")
+TERMS = ("kl", "nll", "shift")
 COMBINE = ("max", "sum")
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
 """Stored with every calibration; another version is not used (the monitor calibrates again)."""
 
 
@@ -55,8 +62,9 @@ class MonitorConfig:
     floor: float = 0.02
     """Smallest predictive standard deviation per column, normalised units; calibration raises it per column to
     the residual scale left unexplained by the samples' spread on normal runs."""
-    terms: tuple[str, ...] = ("kl", "nll")
-    """Surprise terms in the score: 'kl' (KL(posterior || prior)) and / or 'nll' (predictive -log likelihood)."""
+    terms: tuple[str, ...] = ("kl", "nll", "shift")
+    """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood) and 'shift' (the
+    residuals' multivariate EWMA, its own threshold at the same joint rate); any non-empty subset."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
@@ -66,6 +74,10 @@ class MonitorConfig:
     """EWMA weight of the newest score."""
     cusum_k: float = 0.5
     """CUSUM allowance, in standard deviations of the score."""
+    shift_lambda: float = 0.1
+    """EWMA weight of the newest residual in the 'shift' term."""
+    shift_components: int = 4
+    """Principal directions of a wide field's (a spectrum's) residuals that the 'shift' term watches."""
     false_alarm_rate: float = 0.01
     """Target share of normal steps flagged; the threshold is the (1 - rate) quantile on the calibration runs."""
     warmup: int = 30
@@ -89,6 +101,10 @@ class MonitorConfig:
             raise ValueError(f"smoothing must be one of {SMOOTHING}, got {self.smoothing!r}")
         if not 0 < self.alpha <= 1:
             raise ValueError(f"alpha must be within (0, 1], got {self.alpha}")
+        if not 0 < self.shift_lambda <= 1:
+            raise ValueError(f"shift_lambda must be within (0, 1], got {self.shift_lambda}")
+        if self.shift_components < 1:
+            raise ValueError(f"shift_components must be >= 1, got {self.shift_components}")
         if not 0 < self.false_alarm_rate < 1:
             raise ValueError(f"the false-alarm rate must be within (0, 1), got {self.false_alarm_rate}")
         if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0:
@@ -276,6 +292,12 @@ class Calibration:
     """Share of calibration steps above the threshold (at most the target)."""
     runs: list[str] = field(default_factory=list)
     steps: int = 0
+    shift: S.ShiftModel | None = None
+    """The 'shift' term's model (None without that term)."""
+    shift_threshold: float = math.inf
+    """Threshold of g_t."""
+    shift_gain: float = 1.0
+    """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
 
     def to_dict(self) -> dict:
         return {"version": CALIBRATION_VERSION, "config": self.config.to_dict(), "fields": list(self.fields),
@@ -283,7 +305,10 @@ class Calibration:
                 "gain": self.gain.tolist(),
                 "term_mean": self.term_mean.tolist(), "term_std": self.term_std.tolist(),
                 "score_mean": self.score_mean, "score_std": self.score_std, "threshold": self.threshold,
-                "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps}
+                "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps,
+                "shift": None if self.shift is None else self.shift.to_dict(),
+                "shift_threshold": None if self.shift is None else self.shift_threshold,
+                "shift_gain": self.shift_gain}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -293,7 +318,9 @@ class Calibration:
         return cls(MonitorConfig.from_dict(d["config"]), list(d["fields"]), np.asarray(d["floor"]),
                    np.asarray(d["gain"]).reshape(-1, len(d["floor"])), np.asarray(d["term_mean"]),
                    np.asarray(d["term_std"]), float(d["score_mean"]), float(d["score_std"]), float(d["threshold"]),
-                   float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]))
+                   float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]),
+                   None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
+                   math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]), float(d["shift_gain"]))
 
 
 def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
@@ -364,6 +391,45 @@ def smooth(x: np.ndarray, cfg: MonitorConfig) -> np.ndarray:
     return Smoother(cfg).update(x)
 
 
+def _surprise_terms(cfg: MonitorConfig) -> bool:
+    return "kl" in cfg.terms or "nll" in cfg.terms
+
+
+def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration) -> np.ndarray:
+    """The reported score (T,): the smoothed score s, raised to threshold + (g - g_threshold) k where that is
+    higher (g: the shift statistic, None without it). It passes the threshold exactly where s or g passes its own."""
+    if cal.shift is None or g is None:
+        return smoothed
+    lifted = cal.threshold + (g - cal.shift_threshold) * cal.shift_gain
+    return np.maximum(smoothed, lifted) if _surprise_terms(cal.config) else lifted
+
+
+def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
+    """One whole run's {"score" x (T,), "z" (T, F + 1), "smoothed" (T,) the reported score, "shift" g (T,) (NaN
+    without that term)}: what ``monitor_stream.OnlineMonitor`` gives step by step."""
+    x, z = standardised(trace, cal, fields)
+    g = None if cal.shift is None else S.statistic(cal.shift, corrected(trace, cal.gain), cal.config.warmup)
+    return {"score": x, "z": z, "smoothed": merged(smooth(x, cal.config), g, cal),
+            "shift": np.full(len(x), np.nan) if g is None else g}
+
+
+def _joint_rate(s: np.ndarray | None, g: np.ndarray, rate: float) -> float:
+    """The largest q (<= rate) at which the steps over either statistic's (1 - q) quantile are at most ``rate``."""
+    def union(q: float) -> float:
+        over = g > np.quantile(g, 1 - q, method="higher")
+        if s is not None:
+            over |= s > np.quantile(s, 1 - q, method="higher")
+        return float(np.mean(over))
+
+    lo, hi = 0.0, rate
+    if union(hi) <= rate:
+        return hi
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if union(mid) <= rate else (lo, mid)
+    return lo
+
+
 def standardised(trace: Trace, cal: Calibration, fields) -> tuple[np.ndarray, np.ndarray]:
     """(score x (T,), terms z (T, F + 1)): the raw score standardised with the calibration's mean and std."""
     z = terms(trace, cal, fields)
@@ -417,8 +483,23 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     center, scale = robust_center_scale(x)
     cal.score_mean, cal.score_std = float(center), float(scale)
     s = np.concatenate([smooth(standardised(t, cal, fields)[0], cfg)[w:] for t in body])
-    cal.threshold = float(np.quantile(s, 1 - cfg.false_alarm_rate, method="higher"))
-    cal.achieved_rate = float(np.mean(s > cal.threshold))
+    if "shift" not in cfg.terms:
+        cal.threshold = float(np.quantile(s, 1 - cfg.false_alarm_rate, method="higher"))
+        cal.achieved_rate = float(np.mean(s > cal.threshold))
+        return cal
+    resids = [corrected(t, gain) for t in body]
+    cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w)
+    g = np.concatenate([S.statistic(cal.shift, r, w)[w:] for r in resids])
+    both = _surprise_terms(cfg)
+    q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
+    cal.shift_threshold = float(np.quantile(g, 1 - q, method="higher"))
+    if both:
+        cal.threshold = float(np.quantile(s, 1 - q, method="higher"))
+        cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(g)[1])
+        cal.achieved_rate = float(np.mean((s > cal.threshold) | (g > cal.shift_threshold)))
+    else:
+        cal.threshold, cal.shift_gain = cal.shift_threshold, 1.0
+        cal.achieved_rate = float(np.mean(g > cal.shift_threshold))
     return cal
 
 

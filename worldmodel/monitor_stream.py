@@ -20,7 +20,8 @@ from plants.recording.follow import Aligner, Follower, matrix
 
 from .errors import DataError
 from .model import WorldModel
-from .monitor import Calibration, SurpriseFilter, Smoother, alarms, fields_of, standardised
+from .monitor import Calibration, SurpriseFilter, Smoother, alarms, corrected, fields_of, merged, standardised
+from .shift import ShiftTracker
 
 
 class OnlineMonitor:
@@ -32,8 +33,9 @@ class OnlineMonitor:
             raise ValueError("the calibration was made for other observation fields than this model's")
         self.filter = SurpriseFilter(model, cal.config, device)
         self.smoother = Smoother(cal.config)
-        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_min", "kl", "score", "smoothed", "flag",
-                                                                      "z", "pred")}
+        self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
+        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_min", "kl", "score", "smoothed", "shift",
+                                                                      "flag", "z", "pred")}
 
     @property
     def names(self) -> list[str]:
@@ -43,17 +45,19 @@ class OnlineMonitor:
                present: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Score n more steps: obs (n, O), action (n, A), t_min (n,) minutes, present (n, O) bool.
 
-        Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,), "flag" (n,) bool,
-        "z" (n, F + 1) standardised terms, "pred" (n, O) predicted observations (physical)}.
+        Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
+        ``monitor.merged``), "shift" (n,) the shift statistic g (NaN without it), "flag" (n,) bool, "z" (n, F + 1)
+        standardised terms, "pred" (n, O) predicted observations (physical)}.
         """
         t0 = self.filter.t
         trace = self.filter.extend(obs, action, present)
         x, z = standardised(trace, self.cal, self.fields)
-        s = self.smoother.update(x)
+        g = None if self.shift is None else self.shift.update(corrected(trace, self.cal.gain))
+        s = merged(self.smoother.update(x), g, self.cal)
         steps = t0 + np.arange(len(x))
         flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
         out = {"t_min": np.asarray(t_min, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
-               "flag": flag, "z": z, "pred": trace.pred}
+               "shift": np.full(len(x), np.nan) if g is None else g, "flag": flag, "z": z, "pred": trace.pred}
         for k, v in out.items():
             self.history[k].append(v)
         return out
