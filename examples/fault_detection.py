@@ -42,7 +42,8 @@ from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.data import load
-from worldmodel.monitor import TERMS, MonitorConfig, corrected, fields_of, score_run, trace_run
+from worldmodel.monitor import TERMS, MonitorConfig, fields_of, trace_run
+from worldmodel.monitor_score import corrected, score_run
 from worldmodel.train import load_model, train
 
 

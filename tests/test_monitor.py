@@ -17,7 +17,7 @@ from scipy import stats
 from conftest import rerun_cli, worldmodel
 from plants import campaign, policies, sensors, simulate
 from plants.recording import RecordingWriter, read
-from worldmodel import checkpoint, data as D, monitor as M, shift as S, train as T
+from worldmodel import checkpoint, data as D, monitor as M, monitor_score as MS, shift as S, train as T
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 WAVELENGTHS, STEPS = 64, 150
@@ -91,7 +91,7 @@ def test_prior_samples_follow_the_prior_and_the_likelihood_is_gaussian(trained):
     tr = M.trace_run(model, obs, act, M.MonitorConfig(samples=16))
     fields = M.fields_of(state["data"]["columns"])
     floor = np.full(obs.shape[1], 0.05)
-    nll = M.field_nll(tr, floor, fields)
+    nll = MS.field_nll(tr, floor, fields)
     sd = np.sqrt(tr.spread + floor ** 2)
     expected = -stats.norm.logpdf(tr.resid, 0, sd)
     for j, (_, cols) in enumerate(fields):
@@ -104,11 +104,11 @@ def test_prior_samples_follow_the_prior_and_the_likelihood_is_gaussian(trained):
 def test_smoothing_calibration_and_alarms():
     cfg = M.MonitorConfig(alpha=0.3, warmup=2, cusum_k=0.5)
     x = np.array([5.0, 5.0, 1.0, 2.0, -1.0, 4.0])
-    s, e = M.smooth(x, cfg), [0.0, 0.0]
+    s, e = MS.smooth(x, cfg), [0.0, 0.0]
     for v in x[2:]:
         e.append(0.7 * e[-1] + 0.3 * v)
     np.testing.assert_allclose(s, e)
-    c, expect = M.smooth(x, M.MonitorConfig(smoothing="cusum", warmup=2, cusum_k=0.5)), [0.0, 0.0]
+    c, expect = MS.smooth(x, M.MonitorConfig(smoothing="cusum", warmup=2, cusum_k=0.5)), [0.0, 0.0]
     for v in x[2:]:
         expect.append(max(0.0, expect[-1] + v - 0.5))
     np.testing.assert_allclose(c, expect)
@@ -118,19 +118,19 @@ def test_smoothing_calibration_and_alarms():
     traces = [M.Trace(rng.gamma(2.0, 1.0, 500), rng.normal(0, 0.3, (500, 4)), np.full((500, 4), 0.01),
                       np.zeros((500, 4)), np.zeros((500, 1)), np.zeros((500, 4))) for _ in range(4)]
     cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.05, terms=("kl", "nll"))
-    cal = M.calibrate(traces, cols, cfg)
+    cal = MS.calibrate(traces, cols, cfg)
     np.testing.assert_allclose(cal.floor, np.sqrt(0.3 ** 2 - 0.01), rtol=0.05)
-    raw = np.concatenate([np.c_[M.field_nll(t, cal.floor, M.fields_of(cols)), t.kl][10:] for t in traces])
+    raw = np.concatenate([np.c_[MS.field_nll(t, cal.floor, M.fields_of(cols)), t.kl][10:] for t in traces])
     np.testing.assert_allclose(cal.term_mean, np.median(raw, 0))
-    s = np.concatenate([M.smooth(M.standardised(t, cal, M.fields_of(cols))[0], cfg)[10:] for t in traces])
+    s = np.concatenate([MS.smooth(MS.standardised(t, cal, M.fields_of(cols))[0], cfg)[10:] for t in traces])
     assert cal.achieved_rate == np.mean(s > cal.threshold) and 0.05 - 1.5 / len(s) <= cal.achieved_rate <= 0.05
-    assert M.Calibration.from_dict(json.loads(json.dumps(cal.to_dict()))).threshold == cal.threshold
+    assert MS.Calibration.from_dict(json.loads(json.dumps(cal.to_dict()))).threshold == cal.threshold
     # alarms: stretches of flags, gaps up to merge_gap joined, channels ranked by mean surprise
     flags = np.zeros(30, bool)
     flags[[3, 4, 5, 8, 20, 21]] = True
     z = np.zeros((30, 3))
     z[3:9, 1], z[20:22, 0] = 5.0, 3.0
-    got = M.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
+    got = MS.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
     assert [(a["start_step"], a["end_step"]) for a in got] == [(3, 8), (20, 21)]
     assert got[0]["channels"] == ["/a/y", "/a/x"] and got[1]["channels"][0] == "/a/x"
     assert got[0]["score"] == 8.0 and got[1]["start_min"] == pytest.approx(2.0)
@@ -155,18 +155,18 @@ def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
     fields = M.fields_of(cols)
     for terms in (("kl", "nll", "shift"), ("kl", "nll"), ("shift",)):
         cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.02, terms=terms)
-        cal = M.calibrate(normal, cols, cfg)
+        cal = MS.calibrate(normal, cols, cfg)
         assert (cal.shift is not None) == ("shift" in terms)
-        flagged = np.concatenate([M.score_run(t, cal, fields)["smoothed"][10:] > cal.threshold for t in normal])
+        flagged = np.concatenate([MS.score_run(t, cal, fields)["smoothed"][10:] > cal.threshold for t in normal])
         assert cal.achieved_rate == pytest.approx(flagged.mean()) and 0.015 <= cal.achieved_rate <= 0.02
         faulty = trace(offset_from=300)
-        hit = np.mean(M.score_run(faulty, cal, fields)["smoothed"][330:] > cal.threshold)
+        hit = np.mean(MS.score_run(faulty, cal, fields)["smoothed"][330:] > cal.threshold)
         assert hit > 0.9 if "shift" in terms else hit < 0.2, (terms, hit)
-    cal = M.calibrate(normal, cols, M.MonitorConfig(warmup=10, false_alarm_rate=0.02))
+    cal = MS.calibrate(normal, cols, M.MonitorConfig(warmup=10, false_alarm_rate=0.02))
     assert cal.shift.basis.shape == (14, 2 + cal.config.shift_components)  # x, y whole; the spectrum's top ones
-    back = M.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
-    np.testing.assert_array_equal(M.score_run(faulty, back, fields)["smoothed"],
-                                  M.score_run(faulty, cal, fields)["smoothed"])
+    back = MS.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    np.testing.assert_array_equal(MS.score_run(faulty, back, fields)["smoothed"],
+                                  MS.score_run(faulty, cal, fields)["smoothed"])
     tracker = S.ShiftTracker(cal.shift, 10)  # in chunks, as online monitoring feeds it
     chunks = np.concatenate([tracker.update(faulty.resid[a:a + 77]) for a in range(0, 600, 77)])
     np.testing.assert_allclose(chunks, S.statistic(cal.shift, faulty.resid, 10), rtol=1e-12)

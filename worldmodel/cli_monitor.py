@@ -1,7 +1,7 @@
 """``worldmodel monitor``: score runs with a trained model as they arrive, raise calibrated alarms.
 
-The scores and the calibration are worldmodel/monitor.py; following a file that is still being written is
-plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
+The filter is worldmodel/monitor.py, the scores and the calibration worldmodel/monitor_score.py; following a
+file that is still being written is plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
 truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the alarms (``--rrd``).
 """
 
@@ -141,8 +141,9 @@ def versions() -> dict:
 
 
 def calibrate_model(model, state: dict, episodes, cfg, device: str = "cpu", progress=None):
-    """Calibration (see monitor.calibrate) on normal episodes, plus the KL threshold at the same rate."""
-    from .monitor import calibrate, trace_run
+    """Calibration (see monitor_score.calibrate) on normal episodes, plus the KL threshold at the same rate."""
+    from .monitor import trace_run
+    from .monitor_score import calibrate
 
     traces = []
     for ep in episodes:
@@ -156,7 +157,7 @@ def calibrate_model(model, state: dict, episodes, cfg, device: str = "cpu", prog
 
 
 def _calibration(args, ckpt: Path, model, state: dict):
-    from .monitor import Calibration
+    from .monitor_score import Calibration
 
     stored = state.get("monitor") if isinstance(state.get("monitor"), dict) else None
     cfg = monitor_config(args, stored)

@@ -20,7 +20,8 @@ from plants.recording.follow import Aligner, Follower, matrix
 
 from .errors import DataError
 from .model import WorldModel
-from .monitor import Calibration, SurpriseFilter, Smoother, alarms, corrected, fields_of, merged, standardised
+from .monitor import SurpriseFilter, fields_of
+from .monitor_score import Calibration, Smoother, alarms, corrected, merged, standardised
 from .shift import ShiftTracker
 
 
@@ -46,7 +47,7 @@ class OnlineMonitor:
         """Score n more steps: obs (n, O), action (n, A), t_min (n,) minutes, present (n, O) bool.
 
         Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
-        ``monitor.merged``), "shift" (n,) the shift statistic g (NaN without it), "flag" (n,) bool, "z" (n, F + 1)
+        ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "flag" (n,) bool, "z" (n, F + 1)
         standardised terms, "pred" (n, O) predicted observations (physical)}.
         """
         t0 = self.filter.t
