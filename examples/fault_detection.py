@@ -5,21 +5,25 @@ and one-step prediction residuals (ARX and the world model's own), all at the sa
 
 Every run is closed-loop operation: PI temperature control with set-points 315-335 K (up to the plant's default
 345 K a quarter of the fault-free runs ignite, which would make ignition part of "normal"). About 10 minutes on
-two CPU cores, most of it training; ``--reuse`` rescoring takes about a minute.
+two CPU cores, most of it training; ``--reuse`` rescoring takes under a minute.
 
 The model gives every channel the same share of the reconstruction loss (``--recon-weighting groups``): with the
 default per-dimension weighting the 128-wavelength spectrum outweighs the five scalar readings 25 to 1, and after
 8000 steps the model reconstructs the reactor temperature with about twice the error (0.71 K against 0.37 K,
-robust RMS on normal runs). ``--train-steps 2000`` takes a quarter of the training time; in one such run the
-detection rates came within 2 points of 8000 steps', but the false-alarm rate on the normal test runs was 1.5 %,
-over the 1 % target (8000 steps: 0.2 %).
+robust RMS on normal runs). Its learning rate decays along a cosine (``--lr-schedule cosine``): 0.29 K against
+0.37 K. ``--train-steps 2000`` takes a quarter of the training time; in one such run the detection rates came
+within 2 points of 8000 steps', but the false-alarm rate on the normal test runs was 1.5 %, over the 1 % target.
+
+The thresholds are calibrated on the 20 held-out training runs and ``--calibration-runs`` (40) more normal runs
+that no model was trained on: with the 20 alone, the false-alarm rate on one seed's normal test runs was 1.8 %
+(0.2 % with the 60), as a 99th percentile of a smoothed statistic over 20 runs rests on a handful of excursions.
 
 1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
    and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
    onsets (drawn with the seed, uniform in 20-70 % of the run); stuck_valve has no magnitude: 2 x onsets runs.
 2. Trains a world model on the normal training runs (or reuses ``--checkpoint``), calibrates the monitor on the
-   normal validation runs (stored in the checkpoint), and fits the baselines on the training runs; every
-   threshold is set on the same validation runs to the same false-alarm rate.
+   held-out normal runs and the calibration runs (stored in the checkpoint), and fits the baselines on the
+   training runs; every threshold is set on the same calibration runs to the same false-alarm rate.
 3. Scores every test run, prints the table (detection rate, mean delay, false-alarm rate) and the targets, and
    writes OUT/fault_detection.json and OUT/fault_detection.png.
 """
@@ -64,9 +68,13 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
     """Record the normal and fault campaigns (skipped where they exist with --reuse)."""
     policy = policies.PolicyConfig(args.policy, setpoint_low_K=args.setpoint_low, setpoint_high_K=args.setpoint_high)
     base = simulate.ReactorCampaign(steps=args.steps, policy=policy)
-    plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1)}
+    plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1),
+            "normal-calibration": (args.calibration_runs, args.seed + 3)}
     paths: dict[str, list[Path]] = {}
     for name, (runs, seed) in plan.items():
+        if runs == 0:
+            paths[name] = []
+            continue
         folder = out / name
         if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
             campaign.run_campaign(base, folder, runs, seed, workers=args.workers, overwrite=True)
@@ -112,6 +120,8 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="keep recordings and the model found in OUT")
     ap.add_argument("--train-runs", type=int, default=80, help="normal runs for training and calibration (80)")
     ap.add_argument("--validation-fraction", type=float, default=0.25, help="of them, held out to calibrate (0.25)")
+    ap.add_argument("--calibration-runs", type=int, default=40,
+                    help="more normal runs, never trained on, that calibrate the thresholds with the held-out ones (40)")
     ap.add_argument("--test-normal-runs", type=int, default=20, help="normal runs for the false-alarm rate (20)")
     ap.add_argument("--onsets", type=int, default=4, help="random onsets per fault kind and magnitude (4)")
     ap.add_argument("--kinds", nargs="+", default=list(faults.KINDS), choices=list(faults.KINDS))
@@ -131,8 +141,8 @@ def main() -> None:
                     help="reconstruction loss of the model (symlog_mse)")
     ap.add_argument("--recon-weighting", default="groups", choices=RECON_WEIGHTINGS,
                     help="how the channels share the reconstruction loss (groups: alike)")
-    ap.add_argument("--lr-schedule", default="constant", choices=LR_SCHEDULES,
-                    help="learning rate after the warm-up (constant)")
+    ap.add_argument("--lr-schedule", default="cosine", choices=LR_SCHEDULES,
+                    help="learning rate after the warm-up (cosine)")
     ap.add_argument("--kl-dyn", type=float, default=ModelConfig.kl_dyn, help="KL balancing: dynamics weight")
     ap.add_argument("--kl-rep", type=float, default=ModelConfig.kl_rep, help="KL balancing: representation weight")
     ap.add_argument("--false-alarm-rate", type=float, default=0.01)
@@ -163,15 +173,17 @@ def main() -> None:
               f"{run_cfg.train.steps} steps on {len(data.train)} normal runs")
         train(data, ckpt.parent, run_cfg)
     model, state = load_model(ckpt)
-    data = load([out / "normal"], DataConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                for k, v in state["config"]["data"].items()}),
-                state["config"]["train"]["seq"])
+    data_cfg = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"]["data"].items()})
+    data = load([out / "normal"], data_cfg, state["config"]["train"]["seq"])
     describe, columns = state["data"], state["data"]["columns"]
 
     mcfg = MonitorConfig(smoothing=args.smoothing, alpha=args.alpha, warmup=args.warmup, combine=args.combine,
                          false_alarm_rate=args.false_alarm_rate, seed=args.seed, terms=tuple(args.terms),
                          shift_lambda=args.shift_lambda)
     val = data.val  # the calibration runs: normal, held out of training
+    if paths["normal-calibration"]:  # and more normal runs that only calibrate
+        extra = load([out / "normal-calibration"], dataclasses.replace(data_cfg, validation_fraction=0.5), 1)
+        val = val + extra.train + extra.val
     bar = tqdm(total=len(val), desc="calibrate", file=sys.stderr, delay=1.0)
     cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
     bar.close()
