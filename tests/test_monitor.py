@@ -167,6 +167,12 @@ def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
     back = MS.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
     np.testing.assert_array_equal(MS.score_run(faulty, back, fields)["smoothed"],
                                   MS.score_run(faulty, cal, fields)["smoothed"])
+    scored = MS.score_run(faulty, cal, fields)  # the alarm names the reading whose running mean moved
+    found = MS.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"], [n for n, _ in fields],
+                      np.arange(600) * 0.1, merge_gap=20, shift_z=scored["shift_z"])
+    late = [a for a in found if a["end_step"] > 330]
+    assert late and late[-1]["channels"][0] == "/a/x", late
+    assert late[-1]["shift_contributions"]["/a/x"] > 3 * late[-1]["shift_contributions"]["/a/y"]
     tracker = S.ShiftTracker(cal.shift, 10)  # in chunks, as online monitoring feeds it
     chunks = np.concatenate([tracker.update(faulty.resid[a:a + 77]) for a in range(0, 600, 77)])
     np.testing.assert_allclose(chunks, S.statistic(cal.shift, faulty.resid, 10), rtol=1e-12)

@@ -164,13 +164,23 @@ def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration) -> np.n
     return np.maximum(smoothed, lifted) if _surprise_terms(cal.config) else lifted
 
 
+def shift_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """(g (n,) or None, the fields' parts of it (n, F), NaN without the shift term) from EWMA states (n, d)."""
+    if states is None:
+        return None, np.full((n, len(cal.fields)), np.nan)
+    return cal.shift.statistic(states), cal.shift.field_scores(states, len(cal.fields))
+
+
 def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
     """One whole run's {"score" x (T,), "z" (T, F + 1), "smoothed" (T,) the reported score, "shift" g (T,) (NaN
-    without that term)}: what ``monitor_stream.OnlineMonitor`` gives step by step."""
+    without that term), "shift_z" (T, F) the fields' parts of it}: what ``monitor_stream.OnlineMonitor``
+    gives step by step."""
     x, z = standardised(trace, cal, fields)
-    g = None if cal.shift is None else S.statistic(cal.shift, corrected(trace, cal.gain), cal.config.warmup)
+    states = None if cal.shift is None else \
+        S.ShiftTracker(cal.shift, cal.config.warmup).states(corrected(trace, cal.gain))
+    g, shift_z = shift_terms(states, cal, len(x))
     return {"score": x, "z": z, "smoothed": merged(smooth(x, cal.config), g, cal),
-            "shift": np.full(len(x), np.nan) if g is None else g}
+            "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z}
 
 
 def _joint_rate(s: np.ndarray | None, g: np.ndarray, rate: float) -> float:
@@ -264,12 +274,15 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
 
 
 def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_min: np.ndarray,
-           merge_gap: int = 0, top: int = 3, open_end: bool = False) -> list[dict]:
+           merge_gap: int = 0, top: int = 3, open_end: bool = False, shift_z: np.ndarray | None = None) -> list[dict]:
     """Alarms from per-step flags (T,): {"start_step", "end_step" (inclusive), "start_min", "end_min", "score"
-    (highest smoothed score), "channels" (the ``top`` fields by mean standardised surprise over the alarm),
-    "contributions" {field: mean standardised surprise, "kl" too}, "open" (still on at the last step)}.
+    (highest smoothed score), "channels" (the ``top`` fields by their mean over the alarm of the standardised
+    surprise, or of their part of the shift statistic where that is larger), "contributions" {field: mean
+    standardised surprise, "kl" too}, "shift_contributions" {field: mean part of the shift statistic} (with
+    ``shift_z``), "open" (still on at the last step)}.
 
-    z: (T, F + 1) standardised terms; names: the F field names; t_min: (T,) step times, minutes.
+    z: (T, F + 1) standardised terms; names: the F field names; t_min: (T,) step times, minutes; shift_z: (T, F)
+    each field's part of the shift statistic (``ShiftModel.field_scores``).
     """
     on = np.flatnonzero(flags)
     if not len(on):
@@ -282,9 +295,16 @@ def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[s
             mean_z = np.nanmean(np.where(np.isfinite(z[a:b + 1]), z[a:b + 1], np.nan), 0) \
                 if np.isfinite(z[a:b + 1]).any() else np.full(z.shape[1], np.nan)
         contrib = {n: round(float(v), 3) for n, v in zip([*names, "kl"], mean_z) if np.isfinite(v)}
-        ranked = sorted((n for n in names if n in contrib), key=lambda n: -contrib[n])
-        out.append({"start_step": a, "end_step": b, "start_min": float(t_min[a]), "end_min": float(t_min[b]),
-                    "score": float(np.max(smoothed[a:b + 1])), "channels": ranked[:top],
-                    "contributions": contrib, "open": bool(open_end and b == len(flags) - 1)})
+        by_field = {n: contrib[n] for n in names if n in contrib}
+        alarm = {"start_step": a, "end_step": b, "start_min": float(t_min[a]), "end_min": float(t_min[b]),
+                 "score": float(np.max(smoothed[a:b + 1])), "channels": [], "contributions": contrib}
+        if shift_z is not None:
+            parts = {n: round(float(v), 3) for n, v in zip(names, shift_z[a:b + 1].mean(0)) if np.isfinite(v)}
+            for n, v in parts.items():
+                by_field[n] = max(by_field.get(n, -math.inf), v)
+            alarm["shift_contributions"] = parts
+        alarm["channels"] = sorted(by_field, key=lambda n: -by_field[n])[:top]
+        alarm["open"] = bool(open_end and b == len(flags) - 1)
+        out.append(alarm)
     return out
 

@@ -21,7 +21,7 @@ from plants.recording.follow import Aligner, Follower, matrix
 from .errors import DataError
 from .model import WorldModel
 from .monitor import SurpriseFilter, fields_of
-from .monitor_score import Calibration, Smoother, alarms, corrected, merged, standardised
+from .monitor_score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
 from .shift import ShiftTracker
 
 
@@ -36,7 +36,7 @@ class OnlineMonitor:
         self.smoother = Smoother(cal.config)
         self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
         self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_min", "kl", "score", "smoothed", "shift",
-                                                                      "flag", "z", "pred")}
+                                                                      "shift_z", "flag", "z", "pred")}
 
     @property
     def names(self) -> list[str]:
@@ -47,18 +47,21 @@ class OnlineMonitor:
         """Score n more steps: obs (n, O), action (n, A), t_min (n,) minutes, present (n, O) bool.
 
         Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
-        ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "flag" (n,) bool, "z" (n, F + 1)
-        standardised terms, "pred" (n, O) predicted observations (physical)}.
+        ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
+        parts of it, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
+        observations (physical)}.
         """
         t0 = self.filter.t
         trace = self.filter.extend(obs, action, present)
         x, z = standardised(trace, self.cal, self.fields)
-        g = None if self.shift is None else self.shift.update(corrected(trace, self.cal.gain))
+        states = None if self.shift is None else self.shift.states(corrected(trace, self.cal.gain))
+        g, shift_z = shift_terms(states, self.cal, len(x))
         s = merged(self.smoother.update(x), g, self.cal)
         steps = t0 + np.arange(len(x))
         flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
         out = {"t_min": np.asarray(t_min, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
-               "shift": np.full(len(x), np.nan) if g is None else g, "flag": flag, "z": z, "pred": trace.pred}
+               "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z, "flag": flag, "z": z,
+               "pred": trace.pred}
         for k, v in out.items():
             self.history[k].append(v)
         return out
@@ -72,7 +75,8 @@ class OnlineMonitor:
         if not self.history["flag"]:
             return []
         return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
-                      self.series("t_min"), self.cal.config.merge_gap, top, open_end)
+                      self.series("t_min"), self.cal.config.merge_gap, top, open_end,
+                      None if self.shift is None else self.series("shift_z"))
 
 
 class RunMonitor:

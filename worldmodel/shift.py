@@ -46,6 +46,8 @@ class ShiftModel:
     """(d,) mean of m on the calibration runs."""
     whiten: np.ndarray
     """(d, r) whitening of m: (m - center) @ whiten has unit covariance."""
+    feature_field: np.ndarray
+    """(d,) index of the field each feature comes from."""
 
     def features(self, resid: np.ndarray) -> np.ndarray:
         """(T, d) from residuals (T, O); a missing (NaN) column counts as no evidence (0)."""
@@ -55,15 +57,30 @@ class ShiftModel:
         """g (T,) from EWMA states m (T, d)."""
         return np.log(np.sum(((m - self.center) @ self.whiten) ** 2, 1) + 1e-12)
 
+    def field_scores(self, m: np.ndarray, fields: int) -> np.ndarray:
+        """(T, F): each field's part of the statistic, sqrt(max(0, sum over its features j of (m - c)_j
+        [W W^T (m - c)]_j)): the contribution decomposition of a T^2 (the parts add up to exp(g)), whose running
+        mean moved in a direction that normal runs do not take."""
+        dev = m - self.center
+        part = dev * ((dev @ self.whiten) @ self.whiten.T)
+        out = np.zeros((len(m), fields))
+        for f in range(fields):
+            cols = self.feature_field == f
+            if cols.any():
+                out[:, f] = np.sqrt(np.maximum(part[:, cols].sum(1), 0.0))
+        return out
+
     def to_dict(self) -> dict:
         return {"lam": self.lam, "mean": self.mean.tolist(), "basis": self.basis.tolist(),
-                "center": self.center.tolist(), "whiten": self.whiten.tolist()}
+                "center": self.center.tolist(), "whiten": self.whiten.tolist(),
+                "feature_field": self.feature_field.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ShiftModel":
         basis = np.asarray(d["basis"], np.float64)
         return cls(float(d["lam"]), np.asarray(d["mean"], np.float64), basis.reshape(len(d["mean"]), -1),
-                   np.asarray(d["center"], np.float64), np.asarray(d["whiten"], np.float64).reshape(basis.shape[1], -1))
+                   np.asarray(d["center"], np.float64), np.asarray(d["whiten"], np.float64).reshape(basis.shape[1], -1),
+                   np.asarray(d["feature_field"], np.int64))
 
 
 class ShiftTracker:
@@ -90,25 +107,23 @@ class ShiftTracker:
         return self.model.statistic(self.states(resid))
 
 
-def _basis(resid: np.ndarray, fields: list[tuple[str, slice]], components: int) -> np.ndarray:
-    """(O, d): identity columns for narrow fields, top principal directions for wide ones."""
+def _basis(resid: np.ndarray, fields: list[tuple[str, slice]], components: int) -> tuple[np.ndarray, np.ndarray]:
+    """(O, d): identity columns for narrow fields, top principal directions for wide ones; and (d,) their fields."""
     O = resid.shape[1]
-    cols = []
-    for _, sl in fields:
+    cols, owner = [], []
+    for f, (_, sl) in enumerate(fields):
         idx = np.arange(O)[sl]
         if len(idx) <= WIDE:
-            for c in idx:
-                e = np.zeros(O)
-                e[c] = 1.0
-                cols.append(e)
-            continue
-        part = resid[:, idx]
-        _, _, vt = np.linalg.svd(part - part.mean(0), full_matrices=False)
-        for v in vt[:components]:
+            directions = np.eye(len(idx))
+        else:
+            part = resid[:, idx]
+            directions = np.linalg.svd(part - part.mean(0), full_matrices=False)[2][:components]
+        for v in directions:
             e = np.zeros(O)
             e[idx] = v
             cols.append(e)
-    return np.stack(cols, 1)
+            owner.append(f)
+    return np.stack(cols, 1), np.asarray(owner, np.int64)
 
 
 def _whitening(m: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
@@ -139,8 +154,9 @@ def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, c
     if ok.sum() < 10:
         raise ValueError("the shift statistic needs at least 10 complete calibration steps")
     mean = body[ok].mean(0)
-    basis = _basis(body[ok] - mean, fields, components)
-    model = ShiftModel(lam, mean, basis, np.zeros(basis.shape[1]), np.eye(basis.shape[1]))
+    basis, owner = _basis(body[ok] - mean, fields, components)
+    d = basis.shape[1]
+    model = ShiftModel(lam, mean, basis, np.zeros(d), np.eye(d), owner)
     states = np.concatenate([ShiftTracker(model, warmup).states(r)[warmup:] for r in resids])
     model.center, model.whiten = _whitening(states, lam)
     return model
