@@ -228,7 +228,9 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
     median spread_c) with sigma_c the robust scale of the corrected residual;
     every term and the combined score are standardised by their median and robust scale; the threshold is the
-    (1 - rate) quantile of the smoothed score over all steps after the warm-up.
+    (1 - rate) quantile of the smoothed score over all steps after the warm-up. With the 'shift' term, its model is
+    fitted on the same steps' corrected residuals, and both thresholds are (1 - q) quantiles, q from
+    ``_joint_rate`` so that the steps over either are the target rate.
     """
     fields = fields_of(columns)
     if not traces:
