@@ -159,6 +159,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if args.calibration_runs == 1:
+        ap.error("--calibration-runs must be 0 or at least 2")
     started = time.perf_counter()
     out = args.out
     paths = simulate_all(args, out)
