@@ -1,7 +1,7 @@
 """One run through the online monitor, from the bytes of its recording to scored steps and events.
 
-:class:`OnlineMonitor` scores steps as they come (filter, standardised terms, smoother, threshold) and keeps the
-history for the alarms. :class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also
+:class:`OnlineMonitor` scores steps as they come (filter, standardised terms, smoother, the shift term's EWMA
+state, threshold) and keeps the history for the alarms. :class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also
 for a finished file), checks the channels against the model's, aligns them into steps
 (:class:`plants.recording.follow.Aligner`), notes gaps as events (a channel that stops or comes back, NaN
 readings, a file that ends mid-record, damage), holds the last action where one is missing, scores the steps

@@ -58,9 +58,9 @@ class ShiftModel:
         return np.log(np.sum(((m - self.center) @ self.whiten) ** 2, 1) + 1e-12)
 
     def field_scores(self, m: np.ndarray, fields: int) -> np.ndarray:
-        """(T, F): each field's part of the statistic, sqrt(max(0, sum over its features j of (m - c)_j
-        [W W^T (m - c)]_j)): the contribution decomposition of a T^2 (the parts add up to exp(g)), whose running
-        mean moved in a direction that normal runs do not take."""
+        """(T, F): each field's part of the statistic, sqrt(max(0, p_f)) with p_f = sum over its features j of
+        (m - c)_j [W W^T (m - c)]_j, the contribution decomposition of a T^2 (the p_f add up to exp(g)): whose
+        running mean moved in a direction that normal runs do not take."""
         dev = m - self.center
         part = dev * ((dev @ self.whiten) @ self.whiten.T)
         out = np.zeros((len(m), fields))
