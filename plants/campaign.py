@@ -97,6 +97,19 @@ def config_dict(cfg: ReactorCampaign) -> dict:
     return json.loads(json.dumps(asdict(cfg)))
 
 
+def config_from_dict(d: dict) -> ReactorCampaign:
+    """Inverse of ``config_dict``: a recording's metadata ``config`` -> the campaign that recorded it."""
+    from . import cstr, disturbances, policies
+    from .simulate import InitialStateConfig
+
+    tup = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return ReactorCampaign(
+        **{k: v for k, v in tup.items() if k not in ("plant", "policy", "disturbances", "sensors", "initial")},
+        plant=cstr.CSTRParams(**d["plant"]), policy=policies.PolicyConfig(**d["policy"]),
+        disturbances=disturbances.DisturbanceConfig(**d["disturbances"]), sensors=sensors.SensorConfig(**d["sensors"]),
+        initial=InitialStateConfig(**{k: tuple(v) for k, v in d["initial"].items()}))
+
+
 def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> dict:
     chans = channels(cfg)
     pl = run.plan

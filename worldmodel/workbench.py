@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plants import campaign, policies, simulate
+from plants import campaign, simulate
 from plants.recording import Recording, read
 
 from .errors import DataError
@@ -114,18 +114,6 @@ class Candidate:
     """(H, A) float32 planned actions a'_0 .. a'_{H-1}, the policy's commanded coolant input."""
 
 
-def campaign_from_dict(d: dict) -> simulate.ReactorCampaign:
-    """Inverse of ``plants.campaign.config_dict``: a recording's metadata ``config`` -> the campaign."""
-    from plants import cstr, disturbances, sensors
-
-    tup = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-    return simulate.ReactorCampaign(
-        **{k: v for k, v in tup.items() if k not in ("plant", "policy", "disturbances", "sensors", "initial")},
-        plant=cstr.CSTRParams(**d["plant"]), policy=policies.PolicyConfig(**d["policy"]),
-        disturbances=disturbances.DisturbanceConfig(**d["disturbances"]), sensors=sensors.SensorConfig(**d["sensors"]),
-        initial=simulate.InitialStateConfig(**{k: tuple(v) for k, v in d["initial"].items()}))
-
-
 def readings(rec: Recording, columns, action_topics) -> tuple[np.ndarray, np.ndarray]:
     """A recording's observations (T, O) in the model's ``columns`` [(topic, field, size)] and actions (T, A)."""
     obs = []
@@ -148,7 +136,7 @@ def start_from_recording(path, columns, action_topics, context: int) -> Start:
         raise DataError(f"{path}: explore runs reactor (cstr) experiments; this recording is of "
                         f"{rec.metadata.get('plant')!r}")
     try:
-        base = campaign_from_dict(rec.metadata["config"])
+        base = campaign.config_from_dict(rec.metadata["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"{path}: its campaign configuration is not readable by this version "
                         f"({type(exc).__name__})") from None
