@@ -101,9 +101,10 @@ def table(report: dict, horizons=(1, 5, 10, 20, 40, 50)) -> str:
     """A plain-text table: normalised MSE at a few horizons and the Lab horizon of every model."""
     H = report["config"]["horizon"]
     hs = [h for h in horizons if h <= H]
-    lines = [f"{'model':<22}" + "".join(f"{'h' + str(h):>9}" for h in hs) + f"{'Lab h':>8}"]
+    w = max([22] + [len(name) + 2 for name in report["models"]])
+    lines = [f"{'model':<{w}}" + "".join(f"{'h' + str(h):>9}" for h in hs) + f"{'Lab h':>8}"]
     for name, m in report["models"].items():
         mean = m["nmse"]["mean"]
         cells = "".join(f"{mean[h - 1]:>9.4f}" if mean[h - 1] is not None else f"{'-':>9}" for h in hs)
-        lines.append(f"{name:<22}{cells}{str(m['lab_horizon'] or '>' + str(H)):>8}")
+        lines.append(f"{name:<{w}}{cells}{str(m['lab_horizon'] or '>' + str(H)):>8}")
     return "\n".join(lines)

@@ -27,3 +27,43 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     again = subprocess.run(args + ["--reuse"], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "training" not in again.stdout, again.stderr[-2000:]
     assert json.loads((out / "fault_detection.json").read_text())["faults"] == report["faults"]
+
+
+def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_path):
+    """A tiny evaluation of a tiny model, then the physics forecast on its windows: with known disturbances its
+    one-step error is the instruments' noise over the training spread, computed here from the sensor sigmas."""
+
+    import numpy as np
+
+    from plants import campaign, sensors, simulate
+    from worldmodel.cli import main
+    from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+    from worldmodel.data import load
+    from worldmodel.train import load_model, train
+
+    data = tmp_path / "reactor"
+    scfg = sensors.SensorConfig(n_wavelengths=64)
+    campaign.run_campaign(simulate.ReactorCampaign(steps=100, sensors=scfg), data, runs=6, seed=3)
+    cfg = RunConfig(ModelConfig(deter=16, hidden=16, embed=16, stoch=4, classes=4, encoder_units=16,
+                                decoder_units=16), DataConfig(validation_fraction=0.34),
+                    TrainConfig(steps=10, batch=4, seq=16, warmup=2, context=8, horizons=(1,), validate_every=10,
+                                checkpoint_every=10))
+    train(load([data], cfg.data, cfg.train.seq), tmp_path / "m", cfg, progress=False, log=lambda s: None)
+    report = tmp_path / "report"
+    assert main(["evaluate", str(tmp_path / "m"), str(data), "--context", "8", "--horizon", "30", "--out",
+                 str(report), "--quiet"]) == 0
+    res = subprocess.run([sys.executable, str(EXAMPLES / "prediction_floor.py"), str(report)], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    floor = json.loads((report / "floor.json").read_text())
+    known = floor["models"]["physics, known disturbances"]["nmse"]["mean"]
+    assert {"persistence", "physics, held disturbances"} <= set(floor["models"])
+    std = load_model(tmp_path / "m" / "checkpoint.pt")[0].obs_std.numpy()
+    sigma = np.array([scfg.sigma(n) for n in sensors.SCALARS] + [scfg.spectrum_sigma_AU] * 64)
+    noise = float(np.mean(sigma ** 2 / std ** 2))
+    assert 0.7 * noise < known[0] < 1.6 * noise, (known[0], noise)
+    assert known[0] < floor["models"]["persistence"]["nmse"]["mean"][0]
+    assert (report / "floor.png").stat().st_size > 10_000 and "physics, known disturbances" in res.stdout
+    bad = subprocess.run([sys.executable, str(EXAMPLES / "prediction_floor.py"), str(data / "run-00000.mcap")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
