@@ -12,7 +12,9 @@ import json
 import math
 import os
 import platform
+import signal
 import time
+from contextlib import contextmanager, nullcontext
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from functools import partial
@@ -161,7 +163,10 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
             log.timestamp.FromNanoseconds(t)
             w.write_message("/log", t, log)
 
-    with RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w:
+    # live: Ctrl-C lands between samples, never inside a message, and the file is finished with what it holds
+    live = _deferred_interrupt() if pace_s is not None else nullcontext(_Flag())
+    with live as interrupted, RecordingWriter(path, run_metadata(cfg, run, seed, runs),
+                                              library=f"plants {__version__}") as w:
         for spec, cols in columns:
             if pace_s is None:  # all at once, channel by channel (a file cut short holds those it got to)
                 w.write_columns(spec, t_ns, cols)
@@ -173,21 +178,42 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
             write_events(w, run.events)
             return
         step = np.searchsorted(t_ns, [int(round(e["t_min"] * 60e9)) for e in run.events], side="right") - 1
-        start, interrupted = time.monotonic(), False
+        start = time.monotonic()
         for k in range(len(t_ns)):
-            try:
-                for spec, cols in columns:
-                    w.write_columns(spec, t_ns[k:k + 1], {n: v[k:k + 1] for n, v in cols.items()})
-                write_events(w, [e for e, s in zip(run.events, step) if max(s, 0) == k])
-                w.flush()
-                wait = start + (k + 1) * pace_s - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-            except KeyboardInterrupt:  # a live recording keeps what it recorded: the file is finished as it is
-                interrupted = True
+            for spec, cols in columns:
+                w.write_columns(spec, t_ns[k:k + 1], {n: v[k:k + 1] for n, v in cols.items()})
+            write_events(w, [e for e, s in zip(run.events, step) if max(s, 0) == k])
+            w.flush()
+            while not interrupted and (wait := start + (k + 1) * pace_s - time.monotonic()) > 0:
+                time.sleep(min(wait, 0.05))
+            if interrupted:
                 break
     if interrupted:
         raise KeyboardInterrupt
+
+
+class _Flag:
+    def __init__(self) -> None:
+        self.set = False
+
+    def __bool__(self) -> bool:
+        return self.set
+
+
+@contextmanager
+def _deferred_interrupt():
+    """A flag that Ctrl-C (SIGINT) sets instead of raising, for the duration. Off the main thread, where no handler
+    can be installed, SIGINT raises as usual."""
+    flag = _Flag()
+    try:
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: setattr(flag, "set", True))
+    except ValueError:  # not the main thread
+        yield flag
+        return
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_path(out_dir: Path, index: int) -> Path:
