@@ -71,3 +71,42 @@ def test_precision_is_checked():
         TrainConfig(precision="float16")
     with pytest.raises(ValueError, match="precision"):
         _pair()[0].set_precision("half")
+
+
+def test_auto_is_bfloat16_only_on_a_cpu_with_amx():
+    from worldmodel.model import _cpu_has_amx, resolve_precision
+
+    assert TrainConfig().precision == "auto"
+    assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("auto", "cuda:1") == "float32"
+    assert resolve_precision("auto", "cpu") == ("bfloat16" if _cpu_has_amx() else "float32")  # the default size
+    assert resolve_precision("auto", "cpu", ModelConfig(**SIZES)) == "float32"  # too small to gain
+    assert resolve_precision("float32", "cpu") == "float32" and resolve_precision("bfloat16", "cuda") == "bfloat16"
+    m = WorldModel(ModelConfig(), DataSpec((("a", 3),), 2)).set_precision("auto")
+    assert m.precision == resolve_precision("auto") and m.matmul_dtype == getattr(torch, m.precision)
+    assert _pair()[0].set_precision("auto").precision == "float32"
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16", "auto"])
+def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
+    """train records the precision it used (config.json, checkpoint); load_model gives the model that one, so
+    evaluate, rollout and monitor predict with the numerics the model was trained under."""
+    import json
+
+    from plants import campaign, sensors, simulate
+    from worldmodel.config import DataConfig, RunConfig
+    from worldmodel.data import load
+    from worldmodel.model import resolve_precision
+    from worldmodel.train import load_model, train
+
+    data = tmp_path / "reactor"
+    campaign.run_campaign(simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=64)), data,
+                          runs=3, seed=2)
+    cfg = RunConfig(ModelConfig(**{**SIZES, "deter": 256}), DataConfig(validation_fraction=0.34),
+                    TrainConfig(steps=2, batch=2, seq=8, warmup=1, context=4, horizons=(1,), validate_every=2,
+                                checkpoint_every=2, precision=precision))
+    train(load([data], cfg.data, cfg.train.seq), tmp_path / "m", cfg, progress=False, log=lambda s: None)
+    used = resolve_precision(precision, "cpu", cfg.model)
+    assert json.loads((tmp_path / "m" / "config.json").read_text())["matmul_precision"] == used
+    model, state = load_model(tmp_path / "m" / "checkpoint.pt")
+    assert state["matmul_precision"] == used and model.precision == used
+    assert model.matmul_dtype == getattr(torch, used)

@@ -26,12 +26,12 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, precision: str = "float32") -> dict:
+def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, precision: str = "auto") -> dict:
     """Medians of ``repeats`` timed training steps and imaginations (after ``warmup``), with matmul operands of
-    type ``precision`` (see ``WorldModel.set_precision``)."""
+    type ``precision`` (see ``WorldModel.set_precision``; 'auto' is reported as the one it chose)."""
     keep_freed_memory()
     torch.manual_seed(0)
-    model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).set_precision(precision).to(device)
+    model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).set_precision(precision, device).to(device)
     opt = make_optimizer(model, lr=1e-4)
     B, T = 16, 50
     batch = {"obs": torch.randn(B, T, 8, device=device), "action": torch.randn(B, T, 2, device=device),
@@ -70,7 +70,7 @@ def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, preci
         "imagine_s": round(statistics.median(imag), 4),
         "train_step_ms_all": [round(1e3 * s, 2) for s in steps],
         "imagine_s_all": [round(s, 4) for s in imag],
-        "precision": precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "precision": model.precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
         "cpu": platform.processor() or platform.machine(), "worldmodel": __version__,
         "parameters": sum(p.numel() for p in model.parameters()),
     }

@@ -70,8 +70,8 @@ def add_train(sub) -> None:
                    help="also checkpoint after this many minutes (10)")
     p.add_argument("--device", default=None, help="cpu (default) or cuda")
     p.add_argument("--precision", choices=PRECISIONS, default=None,
-                   help="matmul operands: float32 (default) or bfloat16 (mixed precision, faster on CPUs with AMX "
-                        "and on GPUs)")
+                   help="matmul operands: auto (default: bfloat16 for models 256 wide or more on CPUs with AMX, "
+                        "else float32), float32, or bfloat16 (mixed precision)")
     p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -94,6 +94,7 @@ def cmd_train(args) -> int:
     from . import checkpoint
     from .config import run_config_from_dict
     from .data import load
+    from .model import resolve_precision
     from .train import train
 
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
@@ -120,7 +121,8 @@ def cmd_train(args) -> int:
         print(f"worldmodel train: warning: {w}", file=sys.stderr)
     print(f"training on {len(data.train)} runs ({sum(len(e) for e in data.train)} steps), validating on "
           f"{len(data.val)}; observations {data.spec.obs_size} ({', '.join(data.obs_topics)}), actions "
-          f"{data.spec.action_size} ({', '.join(data.action_topics)})")
+          f"{data.spec.action_size} ({', '.join(data.action_topics)}); matmul precision "
+          f"{resolve_precision(cfg.train.precision, cfg.train.device, cfg.model)}")
     result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
     print(f"done: {args.out / 'checkpoint.pt'}; validation open-loop normalised MSE {nmse}")
@@ -136,8 +138,9 @@ def add_bench(sub) -> None:
     p.add_argument("--repeats", type=_positive_int, default=20,
                    help="timed training steps, after 5 untimed (default 20; half as many imaginations)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    p.add_argument("--precision", choices=PRECISIONS, default="float32",
-                   help="matmul operands (default float32; bfloat16: mixed precision, see 'train --precision')")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="matmul operands, as 'train --precision' (default auto: bfloat16 on CPUs with AMX, else "
+                        "float32, for this 256-wide model)")
 
 
 def cmd_bench(args) -> int:

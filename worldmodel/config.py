@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("auto", "float32", "bfloat16")
 RECON_WEIGHTINGS = ("dims", "groups")
 OBS_LOSSES = ("symlog_mse", "gaussian_nll")
 LR_SCHEDULES = ("constant", "cosine")
@@ -124,9 +124,10 @@ class TrainConfig:
     checkpoint_minutes: float = 10.0
     """Also checkpoint when this much wall time passed since the last one."""
     device: str = "cpu"
-    precision: str = "float32"
-    """Operand type of the batched matmuls: 'float32' or 'bfloat16' (mixed precision; see
-    ``WorldModel.set_precision``)."""
+    precision: str = "auto"
+    """Operand type of the batched matmuls: 'float32', 'bfloat16' (mixed precision; see
+    ``WorldModel.set_precision``) or 'auto' (bfloat16 for models 256 wide or more on CPUs with AMX, else float32:
+    ``model.resolve_precision``)."""
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:

@@ -20,6 +20,36 @@ from .rssm import RSSM, LinearNormAct, categorical_kl_terms, mlp_apply, one_hot_
 from .rssm_fused import _bag
 
 
+AUTO_BFLOAT16_WIDTH = 256
+"""'auto' picks bfloat16 for models at least this wide (deter or hidden units)."""
+
+
+def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelConfig | None = None) -> str:
+    """'auto' -> 'bfloat16' on a CPU with AMX tile units for a model of ``cfg`` with deter or hidden >=
+    AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
+    been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
+
+    Measured on this project's 2-core AMX CPU (training step, batch 16 x 64, a reactor's 133 observations):
+    bfloat16 takes 0.76x float32's time at width 256, 0.95x at 128 and 1.2x at 32 (the casts cost more than
+    the small matmuls save); three seeds of a reactor model trained either way predicted equally well (README,
+    "Speed")."""
+    if name not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    if name != "auto":
+        return name
+    cfg = cfg or ModelConfig()
+    wide = max(cfg.deter, cfg.hidden) >= AUTO_BFLOAT16_WIDTH
+    return "bfloat16" if wide and torch.device(device).type == "cpu" and _cpu_has_amx() else "float32"
+
+
+def _cpu_has_amx() -> bool:
+    """Whether this CPU's AMX tile units are usable (torch enables them on first use; Linux needs a permission)."""
+    try:
+        return bool(torch._C._cpu._init_amx())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def symlog(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.log1p(x.abs())
 
@@ -136,7 +166,7 @@ class WorldModel(nn.Module):
     def __init__(self, cfg: ModelConfig, spec: DataSpec):
         super().__init__()
         self.cfg, self.spec = cfg, spec
-        self.matmul_dtype = torch.float32
+        self.matmul_dtype, self.precision = torch.float32, "float32"
         O, A = spec.obs_size, spec.action_size
         for name, size in (("obs_mean", O), ("obs_std", O), ("act_mean", A), ("act_std", A)):
             self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
@@ -154,14 +184,15 @@ class WorldModel(nn.Module):
         self.reward_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_reward else None
         self.cont_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_continue else None
 
-    def set_precision(self, name: str) -> "WorldModel":
+    def set_precision(self, name: str, device: str | torch.device = "cpu") -> "WorldModel":
         """The operand type of the matmuls that run on many rows at once: encoder, decoders, heads, the prior on
         all steps, the weight gradients of the filtering loop, and every step of categorical ``imagine``.
-        'float32' (default) or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile
-        units) and on GPUs; weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering
-        loop's own per-step matmuls (batch-sized, latency-bound) stay float32."""
-        if name not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+        'float32' or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile units);
+        weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering loop's own per-step
+        matmuls (batch-sized, latency-bound) stay float32. 'auto': see ``resolve_precision`` for ``device``;
+        ``self.precision`` names the one chosen."""
+        name = resolve_precision(name, device, self.cfg)
+        self.precision = name
         self.matmul_dtype = getattr(torch, name)
         if hasattr(self.dynamics, "matmul_dtype"):
             self.dynamics.matmul_dtype = self.matmul_dtype

@@ -49,7 +49,7 @@ def _distributed(device: str) -> tuple[int, int, str]:
 
 def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
     torch.manual_seed(cfg.train.seed)
-    model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision)
+    model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision, device)
     model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
     return model.to(device)
 
@@ -119,7 +119,8 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions()})
+        _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions(),
+                                          "matmul_precision": model.precision})
 
     def save() -> None:
         samplers = [sampler.state_dict()]
@@ -131,7 +132,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             checkpoint.save(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "sampler": samplers, "torch_rng": torch.get_rng_state(), "step": step, "config": to_dict(cfg),
-                "data": data.describe(), "versions": _versions(),
+                "data": data.describe(), "versions": _versions(), "matmul_precision": model.precision,
                 "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
                                                                           "act_std")}})
 
@@ -266,7 +267,7 @@ def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel
     try:
         cfg = run_config_from_dict(state["config"])
         spec = DataSpec.from_dict(state["data"]["spec"])
-        model = WorldModel(cfg.model, spec)
+        model = WorldModel(cfg.model, spec).set_precision(cfg.train.precision, device)
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "
