@@ -78,7 +78,8 @@ def nmse_overlay(report: dict, path: Path, title: str, names: list[str] | None =
             continue
         mean = m["nmse"]["mean"]
         h = range(1, len(mean) + 1)
-        line, = ax.plot(h, mean, label=f"{name} (Lab horizon {m['lab_horizon'] or '> ' + str(len(mean))})")
+        line, = ax.plot(h, mean, ls="--" if m.get("kind") == "physics" else "-",
+                        label=f"{name} (Lab horizon {m['lab_horizon'] or '> ' + str(len(mean))})")
         ax.fill_between(h, m["nmse"]["q25"], m["nmse"]["q75"], color=line.get_color(), alpha=0.15)
     ax.axhline(report["config"]["lab_threshold"], color="k", ls=":", lw=0.8, label="Lab threshold")
     ax.set_yscale("log")
