@@ -1,5 +1,6 @@
 """The seed chapter's Try It on cartpole-swingup: collect episodes, train an RSSM, imagine 40 steps from 5
-observed ones, plot four state dimensions, report the normalised MSE at horizons 5, 10, 20 and 40.
+observed ones, plot four state dimensions, report the normalised MSE at horizons 5, 10, 20 and 40, and whether the
+world model beats persistence and ARX at every horizon from 5 on.
 
     python examples/try_it_cartpole.py [--episodes 40] [--steps 2000] [--out recordings/try-it]
 
@@ -45,6 +46,10 @@ def main() -> None:
     ap.add_argument("--episode-steps", type=int, default=500)
     ap.add_argument("--policy", default="ou", help="uniform, repeat or ou (smooth, explores more of the swing)")
     ap.add_argument("--steps", type=int, default=2000, help="optimiser steps")
+    ap.add_argument("--obs-loss", default="gaussian_nll", choices=("gaussian_nll", "symlog_mse"),
+                    help="reconstruction loss; the Gaussian NLL learns each dimension's spread and fits the first "
+                         "horizons of this noise-free plant more closely than symlog MSE, train's default (at 2000 "
+                         "steps h5 0.013 against 0.020, h20 0.076 against 0.069)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--again", action="store_true", help="retrain even if a finished run is there")
     ap.add_argument("--out", type=Path, default=Path("recordings/try-it"))
@@ -54,7 +59,7 @@ def main() -> None:
                            "--policy", args.policy)
     run = common.train(data, args.out / "model", args.steps, args.seed, "--deter", 128, "--hidden", 128,
                        "--stoch", 16, "--classes", 16, "--seq", 64, "--context", CONTEXT, "--validation-fraction", 0.2,
-                       again=args.again)
+                       "--obs-loss", args.obs_loss, again=args.again)
     report = common.evaluate(("rssm", run), data, args.out / "evaluation", "--context", CONTEXT, "--horizon",
                              HORIZON, "--samples", 16, "--seed", args.seed)
 
@@ -83,6 +88,10 @@ def main() -> None:
 
     print("\nnormalised MSE (1 = training mean) after 5 observed steps:")
     print(common.table(report, horizons=(5, 10, 20, 40)))
+    worse = [h for h in range(5, HORIZON + 1) if report["models"]["rssm"]["nmse"]["mean"][h - 1]
+             >= min(report["models"][b]["nmse"]["mean"][h - 1] for b in report["models"] if b != "rssm")]
+    print("the RSSM beats persistence and ARX at every horizon >= 5" if not worse else
+          f"the RSSM does not beat both baselines at horizons {worse}")
     print(f"\nplots: {args.out / 'tryit.png'}, {args.out / 'evaluation' / 'nmse_vs_horizon.png'}, "
           f"{args.out / 'evaluation' / 'traces.png'}; numbers: {args.out / 'evaluation' / 'metrics.json'}")
 
