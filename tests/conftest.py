@@ -5,6 +5,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,13 @@ BIN = Path(sys.executable).parent
 def _isolated_cache(tmp_path, monkeypatch):
     """Each test gets its own decoded-array cache folder."""
     monkeypatch.setenv("WORLDMODEL_CACHE", str(tmp_path / "cache"))
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` of a child process that a test interrupts: SIGINT back to its default action. A shell's
+    background job (``cmd &``, nohup) starts with SIGINT ignored and passes that down to every child, where
+    Python then leaves it ignored and Ctrl-C does nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def rerun_cli() -> str:

@@ -6,7 +6,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from conftest import rerun_cli, worldmodel
+from conftest import default_sigint, rerun_cli, worldmodel
 from plants.recording import read
 
 
@@ -57,7 +57,8 @@ def test_ctrl_c_during_a_live_recording_keeps_what_it_recorded(tmp_path):
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "worldmodel.cli"]
     out = tmp_path / "live"
     proc = subprocess.Popen(cmd + ["simulate", "cstr", "--runs", "1", "--steps", "600", "--live", "0.01", "--out",
-                                   str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                   str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint)
     deadline = time.monotonic() + 60
     while not list(out.glob("run-00000.mcap.tmp-*")) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -179,7 +180,7 @@ def test_ctrl_c_keeps_complete_recordings_only(tmp_path):
     exe = Path(sys.executable).parent / "worldmodel"
     proc = subprocess.Popen([str(exe), "simulate", "cstr", "--runs", "300", "--workers", "2", "--out", str(tmp_path),
                              "--quiet"], start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=default_sigint)
     deadline = time.time() + 120
     while not list(tmp_path.glob("run-*.mcap")) and time.time() < deadline:
         time.sleep(0.2)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import worldmodel
+from conftest import default_sigint, worldmodel
 from plants import campaign, simulate, sensors
 from worldmodel import checkpoint, data as D, train as T
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
@@ -159,7 +159,7 @@ def test_ctrl_c_writes_a_checkpoint(reactor_runs, tmp_path):
     proc = subprocess.Popen([str(exe), "train", str(reactor_runs), "--out", str(out), "--steps", "100000",
                              "--batch", "2", "--seq", "16", "--deter", "16", "--hidden", "16", "--stoch", "4",
                              "--classes", "4", "--quiet"], start_new_session=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     deadline = time.time() + 120
     while not (out / "metrics.jsonl").exists() and time.time() < deadline:
         time.sleep(0.2)
