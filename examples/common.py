@@ -16,6 +16,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from plants.recording import RecordingError, read  # noqa: E402
 from worldmodel.atomic import write_atomic  # noqa: E402
 from worldmodel.cli import main as worldmodel  # noqa: E402
 
@@ -30,11 +31,23 @@ def run(*argv) -> None:
 
 
 def simulate(plant: str, out: Path, runs: int, steps: int, seed: int, *extra) -> Path:
-    """Record a campaign into ``out`` unless a complete one with that many runs is already there."""
-    if len(list(out.glob("run-*.mcap"))) != runs:
+    """Record a campaign into ``out`` unless a complete one of this plant, seed, run count and length is already
+    there (recorded in a format this version reads)."""
+    if not _recorded(out, plant, runs, steps, seed):
         run("simulate", plant, "--runs", runs, "--steps", steps, "--seed", seed, "--out", out, "--overwrite",
             "--workers", min(2, os.cpu_count() or 1), "--quiet", *extra)
     return out
+
+
+def _recorded(out: Path, plant: str, runs: int, steps: int, seed: int) -> bool:
+    files = sorted(out.glob("run-*.mcap"))
+    if len(files) != runs:
+        return False
+    try:
+        meta = read(files[0], topics=[]).metadata
+    except RecordingError:  # an older format version, or a damaged file: record again
+        return False
+    return (meta.get("plant"), meta.get("seed"), meta.get("steps_requested", meta.get("steps"))) == (plant, seed, steps)
 
 
 def train(data: Path, out: Path, steps: int, seed: int, *flags, again: bool = False) -> Path:
