@@ -110,3 +110,8 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
     model, state = load_model(tmp_path / "m" / "checkpoint.pt")
     assert state["matmul_precision"] == used and model.precision == used
     assert model.matmul_dtype == getattr(torch, used)
+    if precision == "float32":  # the stored precision wins over the configured one (auto resolves per machine)
+        from worldmodel import checkpoint
+
+        checkpoint.save(tmp_path / "other.pt", {**state, "matmul_precision": "bfloat16"})
+        assert load_model(tmp_path / "other.pt")[0].precision == "bfloat16"

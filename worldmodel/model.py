@@ -31,8 +31,8 @@ def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelC
 
     Measured on this project's 2-core AMX CPU (training step, batch 16 x 64, a reactor's 133 observations):
     bfloat16 takes 0.76x float32's time at width 256, 0.95x at 128 and 1.2x at 32 (the casts cost more than
-    the small matmuls save); three seeds of a reactor model trained either way predicted equally well (README,
-    "Speed")."""
+    the small matmuls save); reactor models trained either way, five seed pairs at widths 128 and 256, predicted
+    equally well (README, "Speed")."""
     if name not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
     if name != "auto":

@@ -267,7 +267,8 @@ def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel
     try:
         cfg = run_config_from_dict(state["config"])
         spec = DataSpec.from_dict(state["data"]["spec"])
-        model = WorldModel(cfg.model, spec).set_precision(cfg.train.precision, device)
+        # the precision it was trained under (checkpoints before it was stored: the configured one)
+        model = WorldModel(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "
