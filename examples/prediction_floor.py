@@ -29,6 +29,7 @@ import common
 from plants.forecast import DISTURBANCES, forecast
 from plants.recording import RecordingError, read
 from worldmodel.atomic import write_text_atomic
+from worldmodel.checkpoint import CheckpointError
 from worldmodel.evaluate import score
 from worldmodel.train import load_model
 
@@ -86,7 +87,7 @@ def main() -> int:
         model, _ = load_model(report["checkpoints"][0]["path"])
         std = model.obs_std.numpy().astype(np.float64)
         preds, truth, runs = physics_forecasts(report)
-    except (OSError, ValueError, KeyError, RecordingError) as exc:
+    except (OSError, ValueError, KeyError, RuntimeError, RecordingError, CheckpointError) as exc:
         print(f"prediction_floor: {path}: {exc}", file=sys.stderr)
         return 2
     channels = report["data"]["channels"]

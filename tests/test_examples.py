@@ -67,3 +67,13 @@ def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_p
     bad = subprocess.run([sys.executable, str(EXAMPLES / "prediction_floor.py"), str(data / "run-00000.mcap")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "bad.pt").write_bytes(b"not a checkpoint")
+    edited = json.loads((report / "metrics.json").read_text())
+    edited["checkpoints"][0]["path"] = str(corrupt / "bad.pt")
+    (corrupt / "metrics.json").write_text(json.dumps(edited))
+    bad = subprocess.run([sys.executable, str(EXAMPLES / "prediction_floor.py"), str(corrupt)], capture_output=True,
+                         text=True, timeout=300)
+    assert bad.returncode == 2 and "not a readable checkpoint" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (corrupt / "floor.json").exists()
