@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
@@ -33,38 +32,26 @@ from worldmodel.checkpoint import CheckpointError
 from worldmodel.evaluate import score
 from worldmodel.train import load_model
 
-LABEL = re.compile(r"^(?P<topic>/[^.]+)\.(?P<field>[A-Za-z0-9_]+)(\[(?P<index>\d+)\])?$")
 NAMES = {"known": "physics, known disturbances", "held": "physics, held disturbances"}
 
 
-def columns(labels: list[str]) -> list[tuple[str, str, int | None]]:
-    """The report's dimension labels ('/cstr/sensors.T_K', '/cstr/spectrum.absorbance[3]') as (topic, field,
-    index or None)."""
-    out = []
-    for label in labels:
-        m = LABEL.match(label)
-        if m is None:
-            raise ValueError(f"dimension label {label!r} is not TOPIC.FIELD or TOPIC.FIELD[INDEX]")
-        out.append((m["topic"], m["field"], None if m["index"] is None else int(m["index"])))
-    return out
+def pick(channels: dict[str, dict], columns, rows=slice(None)) -> np.ndarray:
+    """(T, O) from {topic: {field: (T,) or (T, n)}} in the order of a checkpoint's columns [(topic, field, size)],
+    the order of the report's dimensions."""
+    parts = [np.asarray(channels[topic][field])[rows] for topic, field, _ in columns]
+    return np.concatenate([p.reshape(len(p), -1) for p in parts], -1).astype(np.float64)
 
 
-def pick(channels: dict[str, dict], cols, rows=slice(None)) -> np.ndarray:
-    """(T, O) from {topic: {field: (T,) or (T, n)}} in the order of ``cols``."""
-    return np.stack([np.asarray(channels[t][f])[rows] if i is None else np.asarray(channels[t][f])[rows, i]
-                     for t, f, i in cols], -1).astype(np.float64)
-
-
-def physics_forecasts(report: dict) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """({mode: (N, H, O)} forecasts, truth (N, H, O), run id (N,)) over the report's windows."""
+def physics_forecasts(report: dict, cols) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """({mode: (N, H, O)} forecasts, truth (N, H, O), run id (N,)) over the report's windows; ``cols`` the first
+    checkpoint's columns."""
     C, H = report["config"]["context"], report["config"]["horizon"]
-    cols = columns(report["data"]["dimensions"])
     recs, preds, truth, runs = {}, {m: [] for m in DISTURBANCES}, [], []
     for w in report["data"]["windows"]:
         if w["run"] not in recs:
             recs[w["run"]] = read(w["run"])
         rec, s = recs[w["run"]], w["start"] + C - 1  # the last observed sample
-        recorded = {t: rec.channel(t).data for t in {t for t, _, _ in cols}}
+        recorded = {t: rec.channel(t).data for t, _, _ in cols}
         truth.append(pick(recorded, cols, slice(s + 1, s + 1 + H)))
         for mode in DISTURBANCES:
             preds[mode].append(pick(forecast(rec, s, H, mode), cols))
@@ -84,9 +71,9 @@ def main() -> int:
             raise ValueError("not a worldmodel evaluate report")
         if report["data"]["plant"] != "cstr":
             raise ValueError(f"the physics forecast is the reactor's; this report is on {report['data']['plant']!r}")
-        model, _ = load_model(report["checkpoints"][0]["path"])
+        model, state = load_model(report["checkpoints"][0]["path"])
         std = model.obs_std.numpy().astype(np.float64)
-        preds, truth, runs = physics_forecasts(report)
+        preds, truth, runs = physics_forecasts(report, state["data"]["columns"])
     except (OSError, ValueError, KeyError, RuntimeError, RecordingError, CheckpointError) as exc:
         print(f"prediction_floor: {path}: {exc}", file=sys.stderr)
         return 2
