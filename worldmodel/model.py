@@ -29,10 +29,10 @@ def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelC
     AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
     been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
 
-    Measured on this project's 2-core AMX CPU (training step, batch 16 x 64, a reactor's 133 observations):
-    bfloat16 takes 0.76x float32's time at width 256, 0.95x at 128 and 1.2x at 32 (the casts cost more than
-    the small matmuls save); reactor models trained either way, five seed pairs at widths 128 and 256, predicted
-    equally well (README, "Speed")."""
+    Measured on this project's 2-core AMX CPU by benchmarks/bench_precision.py (training step, batch 16 x 64, a
+    reactor's 133 observations): bfloat16 takes 0.84-0.86x float32's time at width 256, 0.86-1.02x at 128, and
+    1.07-1.19x at 32 in four of five runs (the casts cost more than the small matmuls save). Reactor models
+    trained either way, five seed pairs at widths 128 and 256, predicted equally well (README, "Speed")."""
     if name not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
     if name != "auto":
