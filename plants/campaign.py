@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, sensors
+from . import __version__, cstr, disturbances, policies, sensors
 from .recording import ChannelSpec, FieldSpec, RecordingWriter
-from .simulate import ReactorCampaign, RunResult, measure, simulate
+from .simulate import InitialStateConfig, ReactorCampaign, RunResult, measure, simulate
 
 PLANT = "cstr"
 
@@ -101,9 +101,6 @@ def config_dict(cfg: ReactorCampaign) -> dict:
 
 def config_from_dict(d: dict) -> ReactorCampaign:
     """Inverse of ``config_dict``: a recording's metadata ``config`` -> the campaign that recorded it."""
-    from . import cstr, disturbances, policies
-    from .simulate import InitialStateConfig
-
     tup = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
     return ReactorCampaign(
         **{k: v for k, v in tup.items() if k not in ("plant", "policy", "disturbances", "sensors", "initial")},
