@@ -21,11 +21,14 @@ that no model was trained on: with the 20 alone, the false-alarm rate on one see
 1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
    and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
    onsets (drawn with the seed, uniform in 20-70 % of the run); stuck_valve has no magnitude: 2 x onsets runs.
+   Every fault run also gets a fault-free twin (OUT/fault-free: the same run without the fault, same noise).
 2. Trains a world model on the normal training runs (or reuses ``--checkpoint``), calibrates the monitor on the
    held-out normal runs and the calibration runs (stored in the checkpoint), and fits the baselines on the
    training runs; every threshold is set on the same calibration runs to the same false-alarm rate.
 3. Scores every test run, prints the table (detection rate, mean delay, false-alarm rate) and the targets, and
-   writes OUT/fault_detection.json and OUT/fault_detection.png.
+   writes OUT/fault_detection.json and OUT/fault_detection.png. The table's last column is the detectability
+   bound (``detection.detectability``): from each fault run and its twin, the share of post-onset samples that
+   even a detector knowing the fault-free readings could flag at the same false-alarm rate.
 """
 
 from __future__ import annotations
@@ -64,10 +67,16 @@ def scenarios(kinds, onsets: int, duration_min: float, seed: int) -> list[tuple[
     return out
 
 
-def simulate_all(args, out: Path) -> dict[str, list[Path]]:
-    """Record the normal and fault campaigns (skipped where they exist with --reuse)."""
+def campaign_config(args) -> simulate.ReactorCampaign:
+    """Every run's campaign, without faults."""
     policy = policies.PolicyConfig(args.policy, setpoint_low_K=args.setpoint_low, setpoint_high_K=args.setpoint_high)
-    base = simulate.ReactorCampaign(steps=args.steps, policy=policy)
+    return simulate.ReactorCampaign(steps=args.steps, policy=policy)
+
+
+def simulate_all(args, out: Path) -> dict[str, list[Path]]:
+    """Record the normal and fault campaigns, and each fault run's fault-free twin (the same run index and seed:
+    the same disturbances and sensor noise) for the detectability bound; skipped where they exist with --reuse."""
+    base = campaign_config(args)
     plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1),
             "normal-calibration": (args.calibration_runs, args.seed + 3)}
     paths: dict[str, list[Path]] = {}
@@ -79,18 +88,27 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
         if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
             campaign.run_campaign(base, folder, runs, seed, workers=args.workers, overwrite=True)
         paths[name] = sorted(folder.glob("run-*.mcap"))
-    fault_dir = out / "faults"
     specs = scenarios(args.kinds, args.onsets, base.duration_min, args.seed)
-    paths["faults"] = []
+    paths["faults"], paths["fault-free"] = [], []
     for j, (kind, mag, onset) in enumerate(tqdm(specs, desc="fault runs", file=sys.stderr, delay=1.0)):
         spec = f"{kind}{'' if mag is None else f':{mag:g}'}@{onset:g}"
-        path = fault_dir / f"{kind}-{'x' if mag is None else f'{mag:g}'}-{j:03d}.mcap"
-        if not (args.reuse and path.is_file()):
-            cfg = dataclasses.replace(base, faults=(spec,))
-            run = simulate.simulate(cfg, args.seed + 2, [j])[0]
-            campaign.write_run(cfg, run, path, args.seed + 2, len(specs))
-        paths["faults"].append(path)
+        name = f"{kind}-{'x' if mag is None else f'{mag:g}'}-{j:03d}.mcap"
+        for folder, cfg in (("faults", dataclasses.replace(base, faults=(spec,))), ("fault-free", base)):
+            path = out / folder / name
+            if not (args.reuse and path.is_file()):
+                run = simulate.simulate(cfg, args.seed + 2, [j])[0]
+                campaign.write_run(cfg, run, path, args.seed + 2, len(specs))
+            paths[folder].append(path)
     return paths
+
+
+def fault_effect(rec, twin, describe: dict, sensors) -> np.ndarray:
+    """(T, O) what the fault changed in every reading, in units of the reading's noise sigma: the fault run's
+    readings minus its fault-free twin's."""
+    sigma = np.concatenate([np.full(int(size), sensors.sigma(field)) for _, field, size in describe["columns"]])
+    (a, _), (b, _) = arrays(rec, describe), arrays(twin, describe)
+    n = min(len(a), len(b))
+    return (a[:n] - b[:n]) / sigma
 
 
 def model_config(args) -> RunConfig:
@@ -220,7 +238,12 @@ def main() -> None:
         for d, stat in statistics(obs, act, trace).items():
             results[d].append(detection.run_metrics(detection.flags(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
-    tab = detection.table(results, args.false_alarm_rate)
+    sensors, bound = campaign_config(args).sensors, []
+    for f, twin in zip(paths["faults"], paths["fault-free"]):
+        rec = read(f)
+        bound.append(detection.detectability(fault_effect(rec, read(twin), describe, sensors),
+                                             detection.scenario_of(rec), args.warmup, args.false_alarm_rate))
+    tab = detection.table(results, args.false_alarm_rate, bound)
     tab["targets"] = detection.targets(tab, "wm_surprise")
     tab["thresholds"] = thresholds
     tab["setup"] = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
@@ -240,7 +263,8 @@ def main() -> None:
     for name, t in tab["targets"].items():
         value = t.get("value", t.get("ratio"))
         shown = "-" if value is None else f"{value:.3f}"
-        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}")
+        bound = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
+        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{bound}")
     print(f"wrote {out / 'fault_detection.json'} and {out / 'fault_detection.png'} in "
           f"{time.perf_counter() - started:.0f} s")
 

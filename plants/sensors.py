@@ -75,10 +75,10 @@ class SensorConfig:
         return np.linspace(self.wavelength_min_nm, self.wavelength_max_nm, self.n_wavelengths)
 
     def sigma(self, name: str) -> float:
-        """Noise standard deviation of the scalar reading ``name``."""
+        """Noise standard deviation of the reading ``name``: a scalar, or 'absorbance' (per wavelength)."""
         return {"T_K": self.T_sigma_K, "Tj_K": self.Tj_sigma_K, "P_kPa": self.P_sigma_kPa,
                 "coolant_flow_L_per_min": self.flow_sigma_L_per_min,
-                "coolant_inlet_K": self.coolant_inlet_sigma_K}[name]
+                "coolant_inlet_K": self.coolant_inlet_sigma_K, "absorbance": self.spectrum_sigma_AU}[name]
 
 
 def _band(wl, centre_nm, width_nm, peak):

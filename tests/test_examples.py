@@ -24,6 +24,9 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift"]
     assert (out / "fault_detection.png").stat().st_size > 10_000
     assert "targets (wm_surprise):" in res.stdout
+    # every fault run has its fault-free twin; a 1-5 K bias or a 5-20 K coolant step is far beyond the noise
+    assert len(list((out / "fault-free").glob("*.mcap"))) == len(list((out / "faults").glob("*.mcap"))) == 4
+    assert all(b["fdr"] > 0.9 for b in report["bound"]["faults"].values()), report["bound"]["faults"]
     again = subprocess.run(args + ["--reuse"], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "training" not in again.stdout, again.stderr[-2000:]
     assert json.loads((out / "fault_detection.json").read_text())["faults"] == report["faults"]

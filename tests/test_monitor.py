@@ -335,3 +335,31 @@ def test_baselines_and_detection_metrics_against_hand_computations():
     assert tab["faults"]["fouling"]["d"]["fdr"] == pytest.approx(4 / 49)
     assert det.threshold([np.arange(100.0)], 0.1, warmup=0) == 90.0
     assert det.flags(np.arange(10.0), 4.5, warmup=7).tolist() == [False] * 7 + [True] * 3
+
+
+def test_detectability_bound_is_the_neyman_pearson_power_of_the_fault_effect_since_onset():
+    from scipy.stats import norm
+
+    from worldmodel import detection as det
+
+    sc = det.Scenario("f", "sensor_drift", 0.05, 5.0, 100, 0.1)  # onset at sample 50
+    none = det.detectability(np.zeros((100, 3)), sc, warmup=5, rate=0.01)
+    assert none["post_samples"] == 50 and none["post_flagged"] == pytest.approx(0.5)  # the false-alarm rate
+    assert none["delay_min"] is None
+    step = det.detectability(np.r_[np.zeros((50, 3)), np.full((50, 3), 10.0)], sc, warmup=5, rate=0.01)
+    assert step["post_flagged"] > 49.9 and step["delay_min"] == 0.0
+    ramp = np.zeros((100, 2))
+    ramp[50:, 0] = 0.1 * np.arange(50)  # a drift in one column: the evidence grows as the sum of squares
+    r = det.detectability(ramp, sc, warmup=5, rate=0.01)
+    energy = np.cumsum(ramp[50:, 0] ** 2)
+    assert r["post_flagged"] == pytest.approx(norm.cdf(np.sqrt(energy) - norm.ppf(0.99)).sum())
+    first_half = int(np.flatnonzero(np.sqrt(energy) >= norm.ppf(0.99))[0])
+    assert r["delay_min"] == pytest.approx(first_half * 0.1)
+    assert r["post_flagged"] < 0.8 * r["post_samples"]  # a slow drift is out of reach at first
+    pre_fault = np.r_[np.full((50, 2), 5.0), np.zeros((50, 2))]
+    assert det.detectability(pre_fault, sc, 5, 0.01)["post_flagged"] == pytest.approx(0.5)  # only after onset
+    m = det.run_metrics(np.ones(100, bool), sc, warmup=5)
+    tab = det.table({"d": [m]}, 0.01, bound=[r])
+    assert tab["bound"]["faults"]["sensor_drift"]["fdr"] == pytest.approx(r["post_flagged"] / 50)
+    assert det.targets(tab, "d")["fdr:sensor_drift"]["bound"] == pytest.approx(r["post_flagged"] / 50)
+    assert "bound" in det.format_table(tab)

@@ -11,6 +11,18 @@ For a detector with per-step alarm flags:
 Every detector's threshold is the (1 - rate) quantile of its statistic on the same normal calibration runs; the
 first ``warmup`` steps of every run are never flagged and not counted. Ground truth: the fault events of the
 recordings (kind "fault": name, magnitude, onset time on the /events channel).
+
+The detectability bound of a fault run (``detectability``) says how much of its post-onset stretch any detector
+could flag at all. It compares the run with its fault-free twin (the same run simulated without the fault: same
+disturbances, same sensor noise), e_t = (reading with the fault - reading without) / noise sigma per column, and
+takes at each post-onset sample t the power of the Neyman-Pearson test of "this fault" against "no fault" at
+false-alarm rate alpha, for a detector that knows both noise-free trajectories and the onset:
+
+    P_t = Phi(||e_onset..t|| - z_(1 - alpha))         ||.||: the Euclidean norm over all columns and samples
+
+A detector that sees only the readings knows less (not the fault-free trajectory, not the disturbances), so P_t
+is an upper reference for its chance of flagging t; pooled like the FDR, it is the share of post-onset samples at
+which the fault has, by then, changed the readings beyond their noise.
 """
 
 from __future__ import annotations
@@ -21,6 +33,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from scipy.stats import norm
 
 from .atomic import write_atomic, write_text_atomic
 
@@ -94,6 +108,22 @@ def run_metrics(flag: np.ndarray, sc: Scenario, warmup: int) -> dict:
     return out
 
 
+def detectability(effect: np.ndarray, sc: Scenario, warmup: int, rate: float) -> dict:
+    """The bound of one fault run, as ``run_metrics`` counts: effect (T, C), the fault's effect on every reading in
+    units of its noise sigma (reading minus the fault-free twin's, over sigma). post_flagged is the expected
+    number of post-onset samples flagged, sum of P_t; delay_min the time from the onset until P_t reaches 1/2."""
+    e = np.asarray(effect, np.float64)
+    steps = np.arange(len(e))
+    after = steps >= sc.onset_step
+    power = norm.cdf(np.sqrt(np.cumsum(np.where(after[:, None], e, 0.0) ** 2, 0).sum(1)) - norm.ppf(1 - rate))
+    post = after & (steps >= warmup)
+    half = np.flatnonzero(post & (power >= 0.5))
+    return {"name": sc.name, "kind": sc.kind, "magnitude": sc.magnitude, "onset_min": sc.onset_min,
+            "pre_samples": 0, "pre_flagged": 0, "post_samples": int(post.sum()),
+            "post_flagged": float(power[post].sum()),
+            "delay_min": float(max(0.0, half[0] * sc.dt_min - sc.onset_min)) if len(half) else None}
+
+
 def _ratio(a: int, b: int) -> float | None:
     return a / b if b else None
 
@@ -109,14 +139,23 @@ def summarise(rows: list[dict]) -> dict:
             "pre_onset_far": _ratio(sum(r["pre_flagged"] for r in rows), sum(r["pre_samples"] for r in rows))}
 
 
-def table(results: dict[str, list[dict]], rate: float) -> dict:
-    """The comparison: results[detector] = run_metrics of every run (normal and faulted, same runs for all).
+def table(results: dict[str, list[dict]], rate: float, bound: list[dict] | None = None) -> dict:
+    """The comparison: results[detector] = run_metrics of every run (normal and faulted, same runs for all);
+    bound: ``detectability`` of the fault runs (optional).
 
     Returns {"target_false_alarm_rate", "detectors", "false_alarm_rate" {detector: FAR on the normal runs},
-    "faults" {kind: {detector: summary}}, "by_magnitude" {"kind:magnitude": {detector: summary}}, "runs"}.
+    "faults" {kind: {detector: summary}}, "by_magnitude" {"kind:magnitude": {detector: summary}}, "runs"}; with
+    ``bound``, also "bound" {"faults" {kind: summary}, "by_magnitude" {...}, "runs"}.
     """
     out = {"target_false_alarm_rate": rate, "detectors": list(results), "false_alarm_rate": {}, "faults": {},
            "by_magnitude": {}, "runs": results}
+    if bound:
+        out["bound"] = {"faults": {}, "by_magnitude": {}, "runs": bound}
+        for kind in sorted({r["kind"] for r in bound}):
+            these = [r for r in bound if r["kind"] == kind]
+            out["bound"]["faults"][kind] = summarise(these)
+            for mag in sorted({r["magnitude"] for r in these}):
+                out["bound"]["by_magnitude"][f"{kind}:{mag:g}"] = summarise([r for r in these if r["magnitude"] == mag])
     for det, rows in results.items():
         normal = [r for r in rows if r["kind"] == "normal"]
         out["false_alarm_rate"][det] = _ratio(sum(r["pre_flagged"] for r in normal),
@@ -155,6 +194,8 @@ def targets(tab: dict, ours: str, references=("pca_t2", "pca_spe")) -> dict:
         if goal is not None:
             out[f"fdr:{kind}"] = {"value": fdr, "target": goal, "met": fdr is not None and fdr >= goal,
                                   "short_by": None if fdr is None or fdr >= goal else goal - fdr}
+            if "bound" in tab and kind in tab["bound"]["faults"]:
+                out[f"fdr:{kind}"]["bound"] = tab["bound"]["faults"][kind]["fdr"]
     for ref in references:
         if ref in tab["runs"]:
             d = delay_ratio(tab["runs"], ours, ref)
@@ -163,11 +204,14 @@ def targets(tab: dict, ours: str, references=("pca_t2", "pca_spe")) -> dict:
 
 
 def format_table(tab: dict) -> str:
-    """The table as text: one row per fault kind, FDR % / mean delay min per detector; then FAR per detector."""
+    """The table as text: one row per fault kind, FDR % / mean delay min per detector (and the detectability
+    bound, where the table has it); then FAR per detector."""
     dets = tab["detectors"]
+    bound = tab.get("bound", {}).get("faults", {})
     w = max(12, *(len(d) for d in dets))
-    lines = ["fault detection rate % / mean delay min (detected/runs)",
-             f"{'fault':<16}" + "".join(f"{d:>{w + 2}}" for d in dets)]
+    lines = ["fault detection rate % / mean delay min (detected/runs)" + ("; bound: detectability, % / min to 1/2"
+                                                                       if bound else ""),
+             f"{'fault':<16}" + "".join(f"{d:>{w + 2}}" for d in dets) + (f"{'bound':>{w + 2}}" if bound else "")]
     for kind, by in tab["faults"].items():
         cells = []
         for d in dets:
@@ -175,6 +219,10 @@ def format_table(tab: dict) -> str:
             fdr = "-" if s["fdr"] is None else f"{100 * s['fdr']:.0f}"
             delay = "-" if s["delay_min"] is None else f"{s['delay_min']:.1f}"
             cells.append(f"{fdr}/{delay} ({s['detected']}/{s['scenarios']})")
+        if kind in bound:
+            b = bound[kind]
+            delay = "-" if b["delay_min"] is None else f"{b['delay_min']:.1f}"
+            cells.append(f"{100 * b['fdr']:.0f}/{delay}")
         lines.append(f"{kind:<16}" + "".join(f"{c:>{w + 2}}" for c in cells))
     far = tab["false_alarm_rate"]
     lines.append(f"{'FAR % (normal)':<16}" + "".join(
@@ -215,10 +263,14 @@ def write_png(path: Path, tab: dict, title: str = "") -> None:
         delay = [tab["faults"][k][d]["delay_min"] or np.nan for k in kinds]
         axes[0].bar(x + i * width - 0.4 + width / 2, fdr, width, label=d, color=colors[i])
         axes[1].bar(x + i * width - 0.4 + width / 2, delay, width, label=d, color=colors[i])
+    bound = tab.get("bound", {}).get("faults", {})
     for j, k in enumerate(kinds):
         if k in TARGET_FDR:
             axes[0].hlines(100 * TARGET_FDR[k], j - 0.45, j + 0.45, colors="k", linestyles="--", lw=1)
-    for ax, label in ((axes[0], "fault detection rate, % (dashed: target)"),
+        if k in bound:
+            axes[0].hlines(100 * bound[k]["fdr"], j - 0.45, j + 0.45, colors="k", lw=2.5,
+                           label="detectability bound" if j == 0 else None)
+    for ax, label in ((axes[0], "fault detection rate, % (dashed: target; solid: detectability bound)"),
                       (axes[1], "mean detection delay, min (detected runs)")):
         ax.set_xticks(x, [k.replace("_", "\n") for k in kinds], fontsize=8)
         ax.set_ylabel(label)
