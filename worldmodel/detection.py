@@ -270,7 +270,8 @@ def write_png(path: Path, tab: dict, title: str = "") -> None:
         if k in bound:
             axes[0].hlines(100 * bound[k]["fdr"], j - 0.45, j + 0.45, colors="k", lw=2.5,
                            label="detectability bound" if j == 0 else None)
-    for ax, label in ((axes[0], "fault detection rate, % (dashed: target; solid: detectability bound)"),
+    axes[0].set_title("dashed: target" + ("; solid: detectability bound" if bound else ""), fontsize=9)
+    for ax, label in ((axes[0], "fault detection rate, %"),
                       (axes[1], "mean detection delay, min (detected runs)")):
         ax.set_xticks(x, [k.replace("_", "\n") for k in kinds], fontsize=8)
         ax.set_ylabel(label)
