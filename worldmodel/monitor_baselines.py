@@ -109,9 +109,11 @@ def residual_scale(residuals: list[np.ndarray]) -> np.ndarray:
 
 
 def residual_statistic(resid: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(T,) mean over columns of e_c^2 / sigma_c^2 for residuals (T, V); NaN entries (missing) left out."""
-    with np.errstate(invalid="ignore"):
-        return np.nanmean(resid ** 2 / scale, 1)
+    """(T,) mean over columns of e_c^2 / sigma_c^2 for residuals (T, V); NaN entries (missing) left out, NaN
+    where a step has none (an ARX's first steps)."""
+    x = resid ** 2 / scale
+    have = np.isfinite(x).sum(1)
+    return np.where(have > 0, np.nansum(x, 1) / np.maximum(have, 1), np.nan)
 
 
 class ARXDetector:
