@@ -56,10 +56,10 @@ def setup(tmp_path_factory):
 
 def test_report_schema_and_configuration(setup):
     root, data, _, res, report = setup
-    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 1
+    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 2
     assert report["config"] | {"arx": None} == {"context": C, "horizon": H, "samples": K, "seed": 0,
                                                 "windows_per_run": 4, "lab_threshold": 0.1, "min_runs": 2,
-                                                "arx": None, "device": "cpu"}
+                                                "observation_noise": True, "arx": None, "device": "cpu"}
     assert report["config"]["arx"] == {"p": 2, "q": 2, "ridge": 1e-4, "auto": False}
     d = report["data"]
     assert d["files"] == 8 and d["train_runs"] == 6 and len(d["heldout_runs"]) == 2 and d["plant"] == "cstr"
@@ -136,9 +136,18 @@ def test_world_model_scores_are_consistent(setup):
         assert s["overall"]["coverage_90"] >= s["overall"]["coverage_50"]
         assert all(v > 0 for v in s["crps"]["mean"])
         assert set(s["channels"]) == {"/cstr/sensors", "/cstr/spectrum"}
-    # a deterministic state (--stochastic none) gives K equal samples; the categorical RSSM and ARX spread
-    assert max(report["models"]["gru"]["samples"]["sharpness"]["mean"]) < 1e-4  # float rounding only
-    assert min(report["models"]["rssm"]["samples"]["sharpness"]["mean"]) > 1e-3
+    # a deterministic state (--stochastic none) gives K equal latent samples; the categorical RSSM and ARX spread
+    assert max(report["models"]["gru"]["samples"]["latent_sharpness"]["mean"]) < 1e-4  # float rounding only
+    assert min(report["models"]["rssm"]["samples"]["latent_sharpness"]["mean"]) > 1e-3
+    # the samples scored carry each reading's one-step error on the context as noise: the GRU's spread is that
+    # noise alone (a K-sample standard deviation falls short of sigma by a few %), the RSSM's at least as much
+    for name in ("gru", "rssm"):
+        s = report["models"][name]["samples"]
+        noise = np.array(s["observation_noise"])
+        assert noise.shape == (len(report["data"]["dimensions"]),) and (noise > 0).all()
+        assert min(s["sharpness"]["mean"]) > 0.75 * float(np.mean(noise))
+    gru = report["models"]["gru"]["samples"]
+    assert max(gru["sharpness"]["mean"]) < 1.05 * float(np.mean(gru["observation_noise"]))
     assert min(report["models"]["arx(2,2)"]["samples"]["sharpness"]["mean"]) > 1e-3
     assert report["models"]["arx(2,2)"]["rows"] == 6 * (STEPS - 2)
 

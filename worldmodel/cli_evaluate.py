@@ -60,6 +60,9 @@ def add_evaluate(sub) -> None:
                    help="fewest held-out runs long enough for context + horizon (default 2)")
     p.add_argument("--threshold", type=_positive_float, default=0.1,
                    help="normalised MSE that ends the useful horizon (default 0.1, the Lab criterion)")
+    p.add_argument("--no-observation-noise", action="store_true",
+                   help="score world models' latent samples alone: without each reading's one-step error as noise "
+                        "(their intervals then leave out the instruments' noise)")
     p.add_argument("--plot-runs", type=_nonneg_int, default=3, help="runs in the trace figure, 0: none (default 3)")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier report in OUT")
@@ -86,7 +89,7 @@ def cmd_evaluate(args) -> int:
     cfg = EvalConfig(context=args.context, horizon=args.horizon, samples=args.samples,
                      windows_per_run=args.windows_per_run, seed=args.seed, arx_p=args.arx_lags[0],
                      arx_q=args.arx_lags[1], ridge=args.ridge, min_runs=args.min_runs, lab_threshold=args.threshold,
-                     device=args.device)
+                     device=args.device, observation_noise=not args.no_observation_noise)
     checkpoints = [checkpoint_path(args.checkpoint)] + [checkpoint_path(c) for c in args.compare]
     report, arrays = evaluate(checkpoints, args.data, cfg, progress=not args.quiet, cache=not args.no_cache)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -10,15 +10,18 @@ is taken across runs.
 World models give a predictive distribution from K samples: every sample filters the context with its own
 posterior samples and imagines with prior samples (``--seed`` fixes the draws). Their point prediction is the
 predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
-step); the mode rollout is scored as well ("nmse_mode"). ARX samples add its
-Gaussian one-step residual noise; persistence has no distribution.
+step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
+the samples scored (coverage, CRPS, sharpness) add Gaussian noise of each dimension's one-step error on the
+context (``one_step_noise``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
+one-step residual noise; persistence has no distribution.
 
-``metrics.json`` (schema ``worldmodel-evaluation`` version 1; H lists are indexed by horizon h - 1, "spread"
+``metrics.json`` (schema ``worldmodel-evaluation`` version 2: coverage, CRPS and sharpness of world models
+include the observation noise, which version 1 left out; H lists are indexed by horizon h - 1, "spread"
 objects hold ``mean``, ``std`` (across runs, ddof 1), ``q05``, ``q25``, ``median``, ``q75``, ``q95``, each a list
 over horizons 1..H)::
 
     schema, schema_version
-    config:   context, horizon, samples, seed, windows_per_run, lab_threshold, min_runs,
+    config:   context, horizon, samples, seed, windows_per_run, lab_threshold, min_runs, observation_noise,
               arx {p, q, ridge, auto}, device
     data:     paths, files, plant, obs_topics, action_topics, dimensions (label per observation dimension),
               channels {topic: [first, end) dimension range}, train_runs, heldout_runs (names),
@@ -36,7 +39,9 @@ over horizons 1..H)::
         samples:      null, or (K >= 2) {nmse_of_mean: spread (error of the K samples' mean),
                       coverage_50, coverage_90: spread of the share of truths inside the central 50 % / 90 %
                       sample interval, crps: spread of the CRPS in normalised units (fair estimator),
-                      sharpness: spread of the samples' standard deviation (normalised; 0: all samples equal),
+                      sharpness: spread of the samples' standard deviation (normalised),
+                      latent_sharpness: the same of a world model's samples before the observation noise
+                      (0: a deterministic model), observation_noise: null or the noise added, O (normalised),
                       overall {coverage_50, coverage_90, crps}: means over horizons and runs,
                       channels {topic: {crps: list over H, coverage_90: list over H}}}
         arx only:     p, q, ridge, rows, spectral_radius, lag_scores (lag -> score, with auto lags)}}
@@ -65,7 +70,7 @@ from .data import Dataset, load
 from .errors import CheckpointError, DataError
 from .openloop import rollout, window_arrays, windows
 
-SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 1
+SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 2
 _MAX_SAMPLE_BYTES = 2 << 30
 """Largest sample array (K x N x H x O float32) the evaluator holds per model."""
 
@@ -93,6 +98,13 @@ class EvalConfig:
     device: str = "cpu"
     chunk: int = 1024
     """Sequences per forward pass of a world model."""
+    observation_noise: bool = True
+    """Add each dimension's one-step error to a world model's samples as Gaussian noise (``one_step_noise``): its
+    samples then predict readings, instrument noise included, as coverage and CRPS need; the point prediction
+    (their mean before the noise) is unchanged."""
+
+NOISE_STEPS = 3
+"""One-step errors for the observation noise come from the last this many context steps of every window."""
 
 
 @dataclass
@@ -208,14 +220,16 @@ def _spread(per_run_values: np.ndarray) -> dict:
 
 
 def score(point: np.ndarray, samples: np.ndarray | None, truth: np.ndarray, std: np.ndarray, runs: np.ndarray,
-          channels: dict[str, list[int]], threshold: float) -> dict:
+          channels: dict[str, list[int]], threshold: float, latent: np.ndarray | None = None,
+          noise: np.ndarray | None = None) -> dict:
     """The report entry of one predictor: point (N, H, O), samples (K, N, H, O) or None, truth (N, H, O) physical
-    units, std (O,) normalisation, runs (N,) run id of every window, channels {topic: [lo, hi)}."""
+    units, std (O,) normalisation, runs (N,) run id of every window, channels {topic: [lo, hi)}; latent (K, N, H,
+    O): a world model's samples before the observation noise (O,) was added to make ``samples``."""
     with np.errstate(over="ignore", invalid="ignore"):  # a diverging baseline scores inf / NaN, written as null
-        return _score(point, samples, truth, std, runs, channels, threshold)
+        return _score(point, samples, truth, std, runs, channels, threshold, latent, noise)
 
 
-def _score(point, samples, truth, std, runs, channels, threshold) -> dict:
+def _score(point, samples, truth, std, runs, channels, threshold, latent=None, noise=None) -> dict:
     sq = metrics.squared_error(point, truth, std)  # (N, H, O)
     by_run = metrics.per_run(sq, runs)  # (R, H, O)
     overall = by_run.mean(-1)  # (R, H)
@@ -228,14 +242,18 @@ def _score(point, samples, truth, std, runs, channels, threshold) -> dict:
     entry["dimensions"] = {"nmse_mean": _list(by_run.mean(0))}
     entry["samples"] = None
     if samples is not None and samples.shape[0] >= 2:
-        mean_sq = metrics.per_run(metrics.squared_error(samples.mean(0), truth, std), runs).mean(-1)
+        own = samples if latent is None else latent
+        mean_sq = metrics.per_run(metrics.squared_error(own.mean(0), truth, std), runs).mean(-1)
         cov50 = metrics.per_run(metrics.coverage(samples, truth, 0.5), runs)
         cov90 = metrics.per_run(metrics.coverage(samples, truth, 0.9), runs)
         crps = metrics.per_run(metrics.crps(samples / std, truth / std), runs)  # CRPS scales with the units
-        sharpness = metrics.per_run(samples.std(0) / std, runs).mean(-1)  # 0 for a deterministic model
+        sharpness = metrics.per_run(samples.std(0) / std, runs).mean(-1)
+        latent_sharpness = metrics.per_run(own.std(0) / std, runs).mean(-1)  # 0 for a deterministic model
         entry["samples"] = {
             "nmse_of_mean": _spread(mean_sq), "coverage_50": _spread(cov50.mean(-1)),
             "coverage_90": _spread(cov90.mean(-1)), "crps": _spread(crps.mean(-1)), "sharpness": _spread(sharpness),
+            "latent_sharpness": _spread(latent_sharpness),
+            "observation_noise": None if noise is None else _list(noise / std),
             "overall": {"coverage_50": _list(cov50.mean()), "coverage_90": _list(cov90.mean()),
                         "crps": _list(crps.mean())},
             "channels": {t: {"crps": _list(crps[..., lo:hi].mean((0, 2))),
@@ -244,22 +262,40 @@ def _score(point, samples, truth, std, runs, channels, threshold) -> dict:
     return entry
 
 
+def one_step_noise(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: EvalConfig) -> np.ndarray:
+    """(O,) physical units: the RMS error of the model's one-step (mode) prediction of each of the last
+    ``NOISE_STEPS`` context steps of every window, from the context steps before it. What a world model's samples
+    leave out: the instruments' noise (a decoder predicts the noise-free part) and the one-step model error. Only
+    context steps are used, never a step that is scored."""
+    errors = []
+    for c in range(max(1, context - NOISE_STEPS), context):
+        pred = rollout(model, obs, act, c, 1, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0, :, 0]
+        errors.append(pred.astype(np.float64) - obs[:, c])
+    return np.sqrt(np.mean(np.square(np.concatenate(errors)), 0))
+
+
 def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
-    """(point (N, H, O), samples (K, N, H, O) or None, mode rollout (N, H, O)).
+    """(point (N, H, O), samples (K, N, H, O) or None, mode rollout (N, H, O), latent samples or None, the
+    observation noise (O,) or None).
 
     The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
     minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
-    step, which is also what training's validation scores).
+    step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
+    carry Gaussian noise of ``one_step_noise`` (drawn from (seed, 2)); the latent samples are the model's own.
     """
     H = cfg.horizon
     mode = rollout(model, obs, act, context, H, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0]
     if cfg.samples < 2:
-        return mode, None, mode
+        return mode, None, mode, None, None
     with torch.random.fork_rng(devices=[cfg.device] if cfg.device.startswith("cuda") else []):
         torch.manual_seed(cfg.seed)
-        samples = rollout(model, obs, act, context, H, samples=cfg.samples, mode=False, device=cfg.device,
-                          per_sample_posterior=True, chunk=cfg.chunk)
-    return samples.mean(0), samples, mode
+        latent = rollout(model, obs, act, context, H, samples=cfg.samples, mode=False, device=cfg.device,
+                         per_sample_posterior=True, chunk=cfg.chunk)
+    if not cfg.observation_noise or context < 2:
+        return latent.mean(0), latent, mode, None, None
+    noise = one_step_noise(model, obs, act, context, cfg)
+    eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
+    return latent.mean(0), latent + eps * noise.astype(np.float32), mode, latent, noise
 
 
 def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: EvalConfig, progress: bool = True,
@@ -331,13 +367,13 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
                          "lag_scores": {str(k): _list(v) for k, v in lag_scores.items()} if lag_scores else None}
     bar.update(1)
     for ck in [main, *others]:
-        point, smp, mode = _model_predictions(ck.model, obs, act, cfg, context)
+        point, smp, mode, latent, noise = _model_predictions(ck.model, obs, act, cfg, context)
         points[ck.name] = point
         if smp is not None:
             samples[ck.name] = smp
         mode_by_run = metrics.per_run(metrics.squared_error(mode, truth, std), runs).mean(-1)
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
-                                                           cfg.lab_threshold),
+                                                           cfg.lab_threshold, latent, noise),
                             "point": "mean of samples" if smp is not None else "mode rollout",
                             "nmse_mode": _spread(mode_by_run)}
         bar.update(1)
@@ -346,7 +382,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
         "config": {"context": context, "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed,
                    "windows_per_run": cfg.windows_per_run, "lab_threshold": cfg.lab_threshold,
-                   "min_runs": cfg.min_runs, "arx": {"p": arx.p, "q": arx.q, "ridge": cfg.ridge,
+                   "min_runs": cfg.min_runs, "observation_noise": cfg.observation_noise, "arx": {"p": arx.p, "q": arx.q, "ridge": cfg.ridge,
                                                      "auto": cfg.arx_p is None}, "device": cfg.device},
         "data": {"paths": [str(p) for p in data_paths], "files": len(find(data_paths)),
                  "plant": _plant(data), "obs_topics": list(data.obs_topics), "action_topics": list(data.action_topics),
