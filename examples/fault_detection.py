@@ -263,8 +263,8 @@ def main() -> None:
     for name, t in tab["targets"].items():
         value = t.get("value", t.get("ratio"))
         shown = "-" if value is None else f"{value:.3f}"
-        bound = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
-        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{bound}")
+        beside = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
+        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
     print(f"wrote {out / 'fault_detection.json'} and {out / 'fault_detection.png'} in "
           f"{time.perf_counter() - started:.0f} s")
 
