@@ -33,7 +33,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
 from scipy.stats import norm
 
 from .atomic import write_atomic, write_text_atomic

@@ -103,6 +103,7 @@ class EvalConfig:
     samples then predict readings, instrument noise included, as coverage and CRPS need; the point prediction
     (their mean before the noise) is unchanged."""
 
+
 NOISE_STEPS = 3
 """One-step errors for the observation noise come from the last this many context steps of every window."""
 
@@ -382,8 +383,9 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
         "config": {"context": context, "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed,
                    "windows_per_run": cfg.windows_per_run, "lab_threshold": cfg.lab_threshold,
-                   "min_runs": cfg.min_runs, "observation_noise": cfg.observation_noise, "arx": {"p": arx.p, "q": arx.q, "ridge": cfg.ridge,
-                                                     "auto": cfg.arx_p is None}, "device": cfg.device},
+                   "min_runs": cfg.min_runs, "observation_noise": cfg.observation_noise,
+                   "arx": {"p": arx.p, "q": arx.q, "ridge": cfg.ridge, "auto": cfg.arx_p is None},
+                   "device": cfg.device},
         "data": {"paths": [str(p) for p in data_paths], "files": len(find(data_paths)),
                  "plant": _plant(data), "obs_topics": list(data.obs_topics), "action_topics": list(data.action_topics),
                  "dimensions": labels, "channels": channels, "train_runs": len(data.train),
