@@ -102,13 +102,13 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
     return paths
 
 
-def fault_effect(rec, twin, describe: dict, sensors) -> np.ndarray:
+def fault_effect(obs: np.ndarray, twin, describe: dict, sensors) -> np.ndarray:
     """(T, O) what the fault changed in every reading, in units of the reading's noise sigma: the fault run's
-    readings minus its fault-free twin's."""
+    readings obs (T, O) minus those of its fault-free twin (a recording)."""
     sigma = np.concatenate([np.full(int(size), sensors.sigma(field)) for _, field, size in describe["columns"]])
-    (a, _), (b, _) = arrays(rec, describe), arrays(twin, describe)
-    n = min(len(a), len(b))
-    return (a[:n] - b[:n]) / sigma
+    other = arrays(twin, describe)[0]
+    n = min(len(obs), len(other))
+    return (obs[:n] - other[:n]) / sigma
 
 
 def model_config(args) -> RunConfig:
@@ -230,19 +230,19 @@ def main() -> None:
     thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
     results: dict[str, list[dict]] = {d: [] for d in thresholds}
     test = paths["normal-test"] + paths["faults"]
+    twin_of = dict(zip(paths["faults"], paths["fault-free"]))
+    sensors, bound = campaign_config(args).sensors, []
     for path in tqdm(test, desc="score", file=sys.stderr, delay=1.0):
         rec = read(path)
         sc = detection.scenario_of(rec)
         obs, act = arrays(rec, describe)
+        if path in twin_of:
+            bound.append(detection.detectability(fault_effect(obs, read(twin_of[path]), describe, sensors), sc,
+                                                 args.warmup, args.false_alarm_rate))
         trace = trace_run(model, obs, act, mcfg)
         for d, stat in statistics(obs, act, trace).items():
             results[d].append(detection.run_metrics(detection.flags(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
-    sensors, bound = campaign_config(args).sensors, []
-    for f, twin in zip(paths["faults"], paths["fault-free"]):
-        rec = read(f)
-        bound.append(detection.detectability(fault_effect(rec, read(twin), describe, sensors),
-                                             detection.scenario_of(rec), args.warmup, args.false_alarm_rate))
     tab = detection.table(results, args.false_alarm_rate, bound)
     tab["targets"] = detection.targets(tab, "wm_surprise")
     tab["thresholds"] = thresholds
