@@ -43,12 +43,13 @@ import numpy as np
 from tqdm import tqdm
 
 from plants import campaign, faults, policies, simulate
-from plants.recording import read
+from plants.recording import RecordingError, read
 from worldmodel import detection, monitor_baselines as B
 from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.data import load
+from worldmodel.errors import CheckpointError, DataError, TrainError
 from worldmodel.monitor import TERMS, MonitorConfig, fields_of, trace_run
 from worldmodel.monitor_score import corrected, score_run
 from worldmodel.train import load_model, train
@@ -179,6 +180,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.calibration_runs == 1:
         ap.error("--calibration-runs must be 0 or at least 2")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        ap.error(f"--checkpoint {args.checkpoint}: no such file (train one, or leave the flag out to train here)")
     started = time.perf_counter()
     out = args.out
     paths = simulate_all(args, out)
@@ -270,4 +273,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (RecordingError, DataError, TrainError, CheckpointError, OSError) as exc:
+        sys.exit(f"fault_detection: error: {exc}")

@@ -30,6 +30,21 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     again = subprocess.run(args + ["--reuse"], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "training" not in again.stdout, again.stderr[-2000:]
     assert json.loads((out / "fault_detection.json").read_text())["faults"] == report["faults"]
+    # a corrupt checkpoint: one line, exit 1, and the report already written stays as it was
+    written = (out / "fault_detection.json").read_bytes()
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    bad = subprocess.run(args + ["--reuse", "--checkpoint", str(corrupt)], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+    assert bad.stderr.strip().splitlines()[-1].startswith("fault_detection: error: ")
+    assert (out / "fault_detection.json").read_bytes() == written
+
+
+def test_fault_detection_example_refuses_a_missing_checkpoint_before_simulating(tmp_path):
+    res = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection.py"), "--out", str(tmp_path / "fd"),
+                          "--checkpoint", str(tmp_path / "none.pt")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "--checkpoint" in res.stderr.strip().splitlines()[-1] and not (tmp_path / "fd").exists()
 
 
 def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_path):
