@@ -178,6 +178,33 @@ def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
     np.testing.assert_allclose(chunks, S.statistic(cal.shift, faulty.resid, 10), rtol=1e-12)
 
 
+def test_shift_term_watches_a_spectrum_along_the_directions_its_readings_take():
+    """A 12-column field whose readings vary along u while the model's residuals are largest along v: the shift
+    features follow u when the readings are given (the residuals' own directions otherwise, or when the readings do
+    not vary), and an offset of the residuals along u is seen sooner than with v's features."""
+    rng = np.random.default_rng(3)
+    fields = M.fields_of([("/a", "x", 1), ("/b", "spectrum", 12)])
+    u, v = np.zeros(13), np.zeros(13)
+    u[1:] = np.hanning(14)[1:-1]
+    u /= np.linalg.norm(u)
+    v[1:] = np.cos(np.linspace(0, 4 * np.pi, 12))
+    v -= u * (u @ v)
+    v /= np.linalg.norm(v)
+    resids = [rng.normal(0, 0.05, (400, 13)) + rng.normal(0, 1.0, (400, 1)) * v for _ in range(5)]
+    signals = [np.cumsum(rng.normal(0, 0.3, (400, 1)), 0) * u + rng.normal(0, 0.01, (400, 13)) for _ in range(5)]
+    along_signal = S.fit(resids, fields, 0.1, 1, 10, signals)
+    along_resid = S.fit(resids, fields, 0.1, 1, 10)
+    flat = S.fit(resids, fields, 0.1, 1, 10, [np.ones((400, 13))] * 5)
+    assert abs(along_signal.basis[:, 1] @ u) > 0.99 and abs(along_resid.basis[:, 1] @ v) > 0.99
+    np.testing.assert_allclose(np.abs(flat.basis), np.abs(along_resid.basis))
+    faulty = rng.normal(0, 0.05, (400, 13)) + rng.normal(0, 1.0, (400, 1)) * v
+    faulty[200:] += 0.1 * u
+    for model, seen in ((along_signal, True), (along_resid, False)):
+        g = S.statistic(model, faulty, 10)
+        threshold = np.quantile(np.concatenate([S.statistic(model, r, 10)[10:] for r in resids]), 0.99)
+        assert (np.mean(g[230:] > threshold) > 0.9) == seen
+
+
 def _write_reactor(path, seed: int, delay: float = 0.0, steps: int = 400, nan_steps=range(40, 45),
                    stop_spectrum: int = 300):
     """A reactor run written step by step (as a live recorder would: several chunks), its T_K reading NaN at
@@ -221,9 +248,13 @@ def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_p
     assert stored["threshold"] == report["threshold"] and stored["config"]["false_alarm_rate"] == 0.01
     assert sorted(Path(r).name for r in stored["runs"]) == sorted(Path(e.name).name for e in trained["data"].val)
     fault, g, c = report["runs"]
-    # the cooling failure (+20 K coolant at 8 min) is flagged within a minute of its onset
+    # the cooling failure (+20 K coolant at 8 min) is flagged within a minute of its onset (its first flag from the
+    # onset on: a chance false alarm just before it would join the alarm), and the run before it is quiet
     after = [a for a in fault["alarms"] if a["end_min"] >= 8.0]
-    assert after and 8.0 <= after[0]["start_min"] <= 9.0, fault
+    fault_rows = _rows(out / f"{fault['name']}.scores.csv")
+    first = next(float(r["t_min"]) for r in fault_rows if float(r["t_min"]) >= 8.0 and r["flag"] == "1")
+    assert after and first <= 9.0, fault
+    assert np.mean([r["flag"] == "1" for r in fault_rows if float(r["t_min"]) < 8.0]) <= 0.05
     truth = [(g["name"], g["t_min"]) for g in fault["ground_truth"] if g["kind"] == "fault"]
     assert truth == [("cooling_failure", 8.0)]
     assert all(set(a) >= {"start_step", "end_step", "start_min", "end_min", "score", "channels"} for a in after)

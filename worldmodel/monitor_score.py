@@ -260,7 +260,7 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
         cal.achieved_rate = float(np.mean(s > cal.threshold))
         return cal
     resids = [corrected(t, gain) for t in body]
-    cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w)
+    cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
     g = np.concatenate([S.statistic(cal.shift, r, w)[w:] for r in resids])
     both = _surprise_terms(cfg)
     q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)

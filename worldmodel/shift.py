@@ -6,9 +6,15 @@ the prior's predictive mean, normalised units) while each single step stays unre
 averages it away, a running mean keeps it.
 
     x_t = (r_t - mean) B                  features (d,): every field of up to ``WIDE`` columns whole, a wider one
-                                          (a spectrum) by its top ``components`` principal directions on normal runs
+                                          (a spectrum) by the top ``components`` principal directions of what it
+                                          reads on normal runs (the model's predictions of it)
     m_t = (1 - lam) m_{t-1} + lam x_t     m = 0 during the warm-up
     g_t = log |(m_t - c) W|^2             c, W: centre and whitening of m itself on normal runs
+
+A spectrum's features are the directions in which the spectrum itself varies, not those in which its residuals
+vary most: those are where the model errs most, which the whitening discounts anyway, while a fault that moves the
+chemistry shows along the first. On the reactor the first direction is the concentrations (R^2 0.99 on Ca, Cb),
+the second mostly the baseline's offset; together 95 % of the spectrum's variance.
 
 W comes from the covariance of m (not from that of x scaled by lam / (2 - lam)), so the residuals' slow errors
 (the model's error depends on the operating point) count as normal spread, and directions in which normal
@@ -107,16 +113,17 @@ class ShiftTracker:
         return self.model.statistic(self.states(resid))
 
 
-def _basis(resid: np.ndarray, fields: list[tuple[str, slice]], components: int) -> tuple[np.ndarray, np.ndarray]:
-    """(O, d): identity columns for narrow fields, top principal directions for wide ones; and (d,) their fields."""
-    O = resid.shape[1]
+def _basis(signal: np.ndarray, fields: list[tuple[str, slice]], components: int) -> tuple[np.ndarray, np.ndarray]:
+    """(O, d): identity columns for narrow fields, the top principal directions of ``signal`` (N, O) for wide ones;
+    and (d,) their fields."""
+    O = signal.shape[1]
     cols, owner = [], []
     for f, (_, sl) in enumerate(fields):
         idx = np.arange(O)[sl]
         if len(idx) <= WIDE:
             directions = np.eye(len(idx))
         else:
-            part = resid[:, idx]
+            part = signal[:, idx]
             directions = np.linalg.svd(part - part.mean(0), full_matrices=False)[2][:components]
         for v in directions:
             e = np.zeros(O)
@@ -147,14 +154,22 @@ def _whitening(m: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, components: int,
-        warmup: int) -> ShiftModel:
-    """The shift model of normal runs' residuals [(T_i, O)] (their steps after the warm-up)."""
+        warmup: int, signals: list[np.ndarray] | None = None) -> ShiftModel:
+    """The shift model of normal runs' residuals [(T_i, O)] (their steps after the warm-up); a wide field's
+    directions come from ``signals`` [(T_i, O)] (the readings, or the model's predictions of them), or from the
+    residuals themselves where None or where the signal does not vary."""
     body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in resids])
     ok = np.isfinite(body).all(1)
     if ok.sum() < 10:
         raise ValueError("the shift statistic needs at least 10 complete calibration steps")
     mean = body[ok].mean(0)
-    basis, owner = _basis(body[ok] - mean, fields, components)
+    signal = body[ok] - mean
+    if signals is not None:
+        sig = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
+        sig = sig[np.isfinite(sig).all(1)]
+        if len(sig) >= 10 and np.ptp(sig, 0).max() > 0:
+            signal = sig
+    basis, owner = _basis(signal, fields, components)
     d = basis.shape[1]
     model = ShiftModel(lam, mean, basis, np.zeros(d), np.eye(d), owner)
     states = np.concatenate([ShiftTracker(model, warmup).states(r)[warmup:] for r in resids])
