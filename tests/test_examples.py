@@ -95,3 +95,37 @@ def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_p
                          text=True, timeout=300)
     assert bad.returncode == 2 and "not a readable checkpoint" in bad.stderr and "Traceback" not in bad.stderr
     assert not (corrupt / "floor.json").exists()
+
+
+def test_parameter_reference_flags_the_true_multipliers_deficit(tmp_path):
+    import numpy as np
+
+    from worldmodel.cli import main
+
+    out = tmp_path / "fd"
+    common = ["--steps", "150", "--policy", "pi", "--quiet"]
+    assert main(["simulate", "cstr", "--runs", "3", "--seed", "0", "--out", str(out / "normal"), *common]) == 0
+    (out / "faults").mkdir()
+    for spec in ("catalyst_decay:0.05@5", "fouling:0.05@5"):
+        kind = spec.split(":")[0]
+        assert main(["simulate", "cstr", "--runs", "1", "--seed", "1", "--fault", spec, "--out", str(tmp_path / kind),
+                     *common]) == 0
+        (tmp_path / kind / "run-00000.mcap").rename(out / "faults" / f"{kind}.mcap")
+    script = [sys.executable, str(EXAMPLES / "parameter_reference.py")]
+    res = subprocess.run(script + [str(out), "--persist", "1", "10"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads((out / "parameter_reference.json").read_text())
+    assert set(report["faults"]) == {"catalyst_decay", "fouling"} and report["normal_runs"] == 3
+    for kind, factor in (("catalyst_decay", "k_factor"), ("fouling", "UA_factor")):
+        ref = report["faults"][kind]
+        assert ref["factor"] == factor and set(ref["by_persistence"]) == {"1", "10"}
+        # the factor decays as exp(-0.05 t) from the onset (5 min; 10 min follow): flagged from the time it passes
+        # the deepest normal deficit on (normal deactivation spikes; mixing bursts only raise UA: threshold 0)
+        one = ref["by_persistence"]["1"]
+        t_star = -np.log(1 - one["threshold"]) / 0.05
+        assert one["threshold"] >= 0 and (kind == "catalyst_decay" or one["threshold"] == 0), one
+        assert one["delay_min"] <= t_star + 0.11 and one["fdr"] >= (10 - t_star - 0.1) / 10, (one, t_star)
+        assert ref["by_persistence"]["10"]["threshold"] <= one["threshold"]  # a lasting deficit is a rarer one
+    bad = subprocess.run(script + [str(tmp_path / "none")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and bad.stderr.strip().startswith("parameter_reference: error: ")
+    assert "Traceback" not in bad.stderr
