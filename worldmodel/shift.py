@@ -113,17 +113,19 @@ class ShiftTracker:
         return self.model.statistic(self.states(resid))
 
 
-def _basis(signal: np.ndarray, fields: list[tuple[str, slice]], components: int) -> tuple[np.ndarray, np.ndarray]:
-    """(O, d): identity columns for narrow fields, the top principal directions of ``signal`` (N, O) for wide ones;
-    and (d,) their fields."""
-    O = signal.shape[1]
+def _basis(resid: np.ndarray, signal: np.ndarray | None, fields: list[tuple[str, slice]],
+           components: int) -> tuple[np.ndarray, np.ndarray]:
+    """(O, d): identity columns for narrow fields; for wide ones, the top principal directions of ``signal`` (N', O)
+    there, or of ``resid`` (N, O) where there is no signal or it does not vary in that field; and (d,) their
+    fields."""
+    O = resid.shape[1]
     cols, owner = [], []
     for f, (_, sl) in enumerate(fields):
         idx = np.arange(O)[sl]
         if len(idx) <= WIDE:
             directions = np.eye(len(idx))
         else:
-            part = signal[:, idx]
+            part = signal[:, idx] if signal is not None and np.ptp(signal[:, idx], 0).max() > 0 else resid[:, idx]
             directions = np.linalg.svd(part - part.mean(0), full_matrices=False)[2][:components]
         for v in directions:
             e = np.zeros(O)
@@ -156,20 +158,19 @@ def _whitening(m: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
 def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, components: int,
         warmup: int, signals: list[np.ndarray] | None = None) -> ShiftModel:
     """The shift model of normal runs' residuals [(T_i, O)] (their steps after the warm-up); a wide field's
-    directions come from ``signals`` [(T_i, O)] (the readings, or the model's predictions of them), or from the
-    residuals themselves where None or where the signal does not vary."""
+    directions come from ``signals`` [(T_i, O)] (the readings, or the model's predictions of them: the columns of a
+    wide field share one unit), or from the residuals themselves where None or where the signal does not vary."""
     body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in resids])
     ok = np.isfinite(body).all(1)
     if ok.sum() < 10:
         raise ValueError("the shift statistic needs at least 10 complete calibration steps")
     mean = body[ok].mean(0)
-    signal = body[ok] - mean
+    signal = None
     if signals is not None:
-        sig = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
-        sig = sig[np.isfinite(sig).all(1)]
-        if len(sig) >= 10 and np.ptp(sig, 0).max() > 0:
-            signal = sig
-    basis, owner = _basis(signal, fields, components)
+        signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
+        signal = signal[np.isfinite(signal).all(1)]
+        signal = signal if len(signal) >= 10 else None
+    basis, owner = _basis(body[ok] - mean, signal, fields, components)
     d = basis.shape[1]
     model = ShiftModel(lam, mean, basis, np.zeros(d), np.eye(d), owner)
     states = np.concatenate([ShiftTracker(model, warmup).states(r)[warmup:] for r in resids])
