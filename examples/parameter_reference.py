@@ -24,7 +24,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import minimum_filter1d
 
 from plants.recording import RecordingError, read
 from worldmodel import detection
@@ -36,11 +35,8 @@ FACTORS = {"catalyst_decay": "k_factor", "fouling": "UA_factor"}
 def persistent_deficit(factor: np.ndarray, m: int) -> np.ndarray:
     """(T,) min over samples t - m + 1 .. t of 1 - factor (fewer at the start of the run)."""
     deficit = 1.0 - np.asarray(factor, np.float64)
-    if m <= 1:
-        return deficit
-    out = minimum_filter1d(deficit, m, origin=(m - 1) // 2, mode="nearest")
-    out[:m - 1] = [deficit[:t + 1].min() for t in range(min(m - 1, len(deficit)))]
-    return out
+    padded = np.r_[np.full(m - 1, np.inf), deficit]
+    return np.lib.stride_tricks.sliding_window_view(padded, m).min(1)
 
 
 def reference(normal: list[np.ndarray], faults: list[tuple[detection.Scenario, np.ndarray]], m: int, rate: float,
