@@ -64,7 +64,8 @@ class MonitorConfig:
     """EWMA weight of the newest residual in the 'shift' term."""
     shift_components: int = 2
     """Principal directions of a wide field (a spectrum) in which the 'shift' term watches its residuals: those of
-    the field's own readings on normal runs (on the reactor, the concentrations and the baseline's offset)."""
+    the field's readings on normal runs, as the model predicts them (on the reactor, the concentrations and the
+    baseline's offset)."""
     false_alarm_rate: float = 0.01
     """Target share of normal steps flagged; the threshold is the (1 - rate) quantile on the calibration runs."""
     warmup: int = 30
