@@ -1,11 +1,11 @@
 #!/usr/bin/env python
 """Speed figures for the reactor campaign, each timing the median of --repeats runs where affordable.
 
-1. Batch integration: plants.simulate.simulate() over all runs (planning + integration, no sensors), reactor-steps/s,
+1. Batch integration: plants.reactor.simulate.simulate() over all runs (planning + integration, no sensors), reactor-steps/s,
    and the share of runs that ignite (max T > 370 K) or run away.
 2. Accuracy of that batch path against a tight DOP853 reference, on a few igniting and a few quiet runs.
 3. Plain-loop baseline: per-run, per-interval solve_ivp (Radau and LSODA), timed on a few runs, extrapolated.
-4. End to end: plants.campaign.run_campaign() with 2 workers into a temp folder under /tmp; size on disk.
+4. End to end: plants.reactor.campaign.run_campaign() with 2 workers into a temp folder under /tmp; size on disk.
 5. Loading: plants.recording.read_many() cold (fresh cache folder; the OS page cache stays warm) and from cache.
 
     python benchmarks/bench_cstr.py [--runs 1000] [--steps 600] [--repeats 3] [--json] [--skip-baseline] ...
@@ -115,9 +115,9 @@ def main() -> None:
     args = ap.parse_args()
 
     import plants
-    from plants.campaign import run_campaign
+    from plants.reactor.campaign import run_campaign
     from plants.recording import read_many
-    from plants.simulate import ReactorCampaign, simulate
+    from plants.reactor.simulate import ReactorCampaign, simulate
 
     rep = Report(args.json)
     rep.info("machine", f"{os.cpu_count()} CPUs, {cpu_model()}, {platform.platform()}")

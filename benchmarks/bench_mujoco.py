@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Speed figures for the rigid-body plants (plants.mujoco_plants): what recording costs on top of the physics.
+"""Speed figures for the rigid-body plants (plants.mujoco.plants): what recording costs on top of the physics.
 
 Per plant, each figure the median over --repeats episodes of --steps samples, the three timings interleaved:
 
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plants import mujoco_plants as mp
-from plants.mujoco_recording import write_episode
+from plants.mujoco import plants as mp
+from plants.mujoco.recording import write_episode
 
 
 class Report:

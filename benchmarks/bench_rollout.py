@@ -25,10 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldmodel import cli_rollout, rollout
+from worldmodel.cli import rollout as cli_rollout
+from worldmodel.rerun import rollout
 from worldmodel.config import DataConfig, RunConfig
-from worldmodel.data import load
-from worldmodel.train import build_model
+from worldmodel.training.data import load
+from worldmodel.training.trainer import build_model
 
 TARGET_S = 5.0
 """'A few seconds'."""
@@ -65,11 +66,11 @@ def _setup(kind: str, folder: Path):
     from plants.recording import read_many
 
     if kind == "cstr":
-        from plants import campaign, simulate
+        from plants.reactor import campaign, simulate
 
         campaign.run_campaign(simulate.ReactorCampaign(steps=1000), folder, runs=2, seed=1)
     else:
-        from plants import mujoco_plants
+        from plants.mujoco import plants as mujoco_plants
 
         mujoco_plants.run_campaign("dmc:walker-walk", folder, runs=2, steps=1000, seed=1)
     ds = load([folder], DataConfig(), seq=64, cache=False)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from worldmodel.bench import standard_work
+from worldmodel.training.bench import standard_work
 
 TARGETS = {"train_step_ms": 80.0, "imagine_s": 0.5}
 

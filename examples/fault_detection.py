@@ -42,17 +42,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from plants import campaign, faults, policies, simulate
+from plants.reactor import campaign, faults, policies, simulate
 from plants.recording import RecordingError, read
-from worldmodel import detection, monitor_baselines as B
-from worldmodel.cli_monitor import calibrate_model, store_calibration, versions
+from worldmodel.monitoring import detection, detectors as B
+from worldmodel.cli.monitor import calibrate_model, store_calibration, versions
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
-from worldmodel.data import load
+from worldmodel.training.data import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitor import TERMS, MonitorConfig, fields_of, trace_run
-from worldmodel.monitor_score import corrected, score_run
-from worldmodel.train import load_model, train
+from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
+from worldmodel.monitoring.score import corrected, score_run
+from worldmodel.training.trainer import load_model, train
 
 
 def scenarios(kinds, onsets: int, duration_min: float, seed: int) -> list[tuple[str, float | None, float]]:

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from plants.recording import RecordingError, read
-from worldmodel import detection
+from worldmodel.monitoring import detection
 
 FACTORS = {"catalyst_decay": "k_factor", "fouling": "UA_factor"}
 """Fault kind -> the /cstr/state field it scales."""

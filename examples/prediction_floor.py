@@ -3,7 +3,7 @@
     python examples/prediction_floor.py REPORT [--out DIR]
 
 REPORT is the folder of a ``worldmodel evaluate`` report on reactor recordings. On the same held-out windows, the
-physics forecast (plants/forecast.py) starts from the true state recorded at the end of each context and
+physics forecast (plants/reactor/forecast.py) starts from the true state recorded at the end of each context and
 integrates the reactor's equations under the recorded coolant, with the unmeasured disturbances known (their
 true future values) or held at their present values. It is scored exactly as the report scores its models
 (normalised by the first checkpoint's training statistics), so the table shows how far each model is from the
@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 
 import common
-from plants.forecast import DISTURBANCES, forecast
+from plants.reactor.forecast import DISTURBANCES, forecast
 from plants.recording import RecordingError, read
 from worldmodel.atomic import write_text_atomic
-from worldmodel.checkpoint import CheckpointError
-from worldmodel.evaluate import score
-from worldmodel.train import load_model
+from worldmodel.training.checkpoint import CheckpointError
+from worldmodel.evaluation.evaluate import score
+from worldmodel.training.trainer import load_model
 
 NAMES = {"known": "physics, known disturbances", "held": "physics, held disturbances"}
 

@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from plants import campaign, faults, simulate  # noqa: E402
+from plants.reactor import campaign, faults, simulate  # noqa: E402
 from plants.recording import read  # noqa: E402
 
 

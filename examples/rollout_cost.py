@@ -26,7 +26,7 @@ import torch  # noqa: E402
 from worldmodel import __version__  # noqa: E402
 from worldmodel.atomic import write_atomic, write_text_atomic  # noqa: E402
 from worldmodel.config import ModelConfig  # noqa: E402
-from worldmodel.model import DataSpec, WorldModel  # noqa: E402
+from worldmodel.model.world_model import DataSpec, WorldModel  # noqa: E402
 
 
 def time_imagine(model: WorldModel, start: dict, actions: torch.Tensor, repeats: int, **kw) -> float:

@@ -22,12 +22,12 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # small models: more threads only spin
 
-from plants import campaign, sensors, simulate  # noqa: E402
+from plants.reactor import campaign, sensors, simulate  # noqa: E402
 from plants.recording import read  # noqa: E402
 from worldmodel.cli import main  # noqa: E402
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig  # noqa: E402
-from worldmodel.data import load  # noqa: E402
-from worldmodel.train import train  # noqa: E402
+from worldmodel.training.data import load  # noqa: E402
+from worldmodel.training.trainer import train  # noqa: E402
 
 
 def main_example() -> int:

@@ -9,11 +9,11 @@ import pytest
 # are printed (a median, so that one step disturbed by the rest of the machine does not decide the test).
 SCRIPT = """
 import resource, statistics, sys, torch
-from worldmodel.allocator import keep_freed_memory
+from worldmodel.training.allocator import keep_freed_memory
 from worldmodel.config import ModelConfig
-from worldmodel.loss import world_model_loss
-from worldmodel.model import DataSpec, WorldModel
-from worldmodel.train import make_optimizer
+from worldmodel.model.loss import world_model_loss
+from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.training.trainer import make_optimizer
 torch.set_num_threads(1)
 applied = keep_freed_memory() if sys.argv[1] == "tuned" else False
 torch.manual_seed(0)

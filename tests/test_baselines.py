@@ -6,9 +6,9 @@ from math import erf, pi, sqrt
 import numpy as np
 import pytest
 
-from worldmodel import metrics
-from worldmodel.baselines import ARX, persistence, select_lags
-from worldmodel.data import Episode
+from worldmodel.evaluation import metrics
+from worldmodel.evaluation.baselines import ARX, persistence, select_lags
+from worldmodel.training.data import Episode
 
 O, A = 3, 2
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from plants import policies, simulate
-from plants.batch_solver import integrate_sampled
+from plants.reactor import policies, simulate
+from plants.reactor.batch_solver import integrate_sampled
 
 STATE = ("Ca_mol_per_L", "Cb_mol_per_L", "T_K", "Tj_K")
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from plants import cstr
+from plants.reactor import cstr
 
 
 def test_one_stable_low_state_at_290():

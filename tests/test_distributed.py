@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from plants import campaign, sensors, simulate
+from plants.reactor import campaign, sensors, simulate
 
 
 def test_two_process_ddp_keeps_replicas_identical(tmp_path):

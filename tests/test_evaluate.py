@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from conftest import worldmodel
-from plants import campaign, sensors, simulate
+from plants.reactor import campaign, sensors, simulate
 from plants.recording import read
-from worldmodel import checkpoint
+from worldmodel.training import checkpoint
 from worldmodel.cli import main
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.data import load
-from worldmodel.openloop import horizon_nmse
-from worldmodel.train import load_model, train
+from worldmodel.training.data import load
+from worldmodel.evaluation.openloop import horizon_nmse
+from worldmodel.training.trainer import load_model, train
 
 C, H, K, STEPS = 12, 30, 8, 100
 SENSOR_FIELDS = ["T_K", "Tj_K", "P_kPa", "coolant_flow_L_per_min", "coolant_inlet_K"]

@@ -53,11 +53,11 @@ def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_p
 
     import numpy as np
 
-    from plants import campaign, sensors, simulate
+    from plants.reactor import campaign, sensors, simulate
     from worldmodel.cli import main
     from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-    from worldmodel.data import load
-    from worldmodel.train import load_model, train
+    from worldmodel.training.data import load
+    from worldmodel.training.trainer import load_model, train
 
     data = tmp_path / "reactor"
     scfg = sensors.SensorConfig(n_wavelengths=64)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from plants import faults, policies, simulate
+from plants.reactor import faults, policies, simulate
 
 ONSET = 3.0  # min
 

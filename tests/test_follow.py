@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from plants import campaign, simulate, sensors
+from plants.reactor import campaign, simulate, sensors
 from plants.recording import ChannelSpec, FieldSpec, RecordingError, RecordingWriter, read
 from plants.recording.follow import Aligner, Follower
 

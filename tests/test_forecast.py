@@ -1,11 +1,11 @@
-"""The reactor's own forecast (plants/forecast.py) against the runs it forecasts: real simulated and recorded
+"""The reactor's own forecast (plants/reactor/forecast.py) against the runs it forecasts: real simulated and recorded
 campaigns, read back from their MCAP files."""
 
 import numpy as np
 import pytest
 
-from plants import campaign, sensors, simulate
-from plants.forecast import forecast
+from plants.reactor import campaign, sensors, simulate
+from plants.reactor.forecast import forecast
 from plants.recording import read
 
 S, H = 20, 40

@@ -9,11 +9,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from scipy.integrate import solve_ivp
 
-import plants.gym_env
-from plants import cstr, sensors
-from plants.cstr import CSTRParams
-from plants.disturbances import DisturbanceConfig
-from plants.gym_env import ENV_ID, CSTREnv
+import plants.reactor.gym_env
+from plants.reactor import cstr, sensors
+from plants.reactor.cstr import CSTRParams
+from plants.reactor.disturbances import DisturbanceConfig
+from plants.reactor.gym_env import ENV_ID, CSTREnv
 
 QUIET = sensors.SensorConfig(T_sigma_K=0.0, Tj_sigma_K=0.0, P_sigma_kPa=0.0, flow_sigma_L_per_min=0.0,
                              coolant_inlet_sigma_K=0.0, spectrum_sigma_AU=0.0, baseline_drift_AU_per_sqrt_min=0.0)
@@ -94,7 +94,7 @@ def test_runaway_observation_finite_in_space_and_penalised():
 
 
 def test_steps_integrate_the_disturbed_four_state_model():
-    # each step against an independent reference: Radau on plants.cstr.rhs with that step's disturbances
+    # each step against an independent reference: Radau on plants.reactor.cstr.rhs with that step's disturbances
     env = CSTREnv(max_steps=60, include_spectrum=False, disturbances=DisturbanceConfig(mixing_rate_per_min=1.0))
     actions = np.random.default_rng(1).uniform(280.0, 300.0, 60)
     _, infos, _, _ = run(env, actions, seed=4)
@@ -159,7 +159,7 @@ def test_spectrum_beer_lambert_and_baseline_walk():
     increments = np.diff(np.concatenate([np.zeros((2, 1)), coef], axis=1), axis=1)  # walk starts from 0
     ratio = increments.std(axis=1) / (drift * np.sqrt(env.dt) * np.array([1.0, 0.5]))
     assert np.all(np.abs(ratio - 1.0) < 0.2), ratio
-    # what remains is the noise-free Beer-Lambert absorbance of plants.sensors.spectrum for the same concentrations
+    # what remains is the noise-free Beer-Lambert absorbance of plants.reactor.sensors.spectrum for the same concentrations
     clean = sensors.spectrum(Ca, Cb, QUIET, env.dt, np.random.default_rng(0))
     np.testing.assert_allclose(obs[:, 5:] - (design @ coef).T, clean, atol=1e-5)
 
@@ -167,10 +167,10 @@ def test_spectrum_beer_lambert_and_baseline_walk():
 def test_registered_and_made_both_ways():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        importlib.reload(plants.gym_env)  # re-registration is guarded: no error, and no "Overriding environment"
+        importlib.reload(plants.reactor.gym_env)  # re-registration is guarded: no error, and no "Overriding environment"
     assert not [w for w in caught if "Overriding" in str(w.message)]
     assert ENV_ID in gymnasium.registry
-    for env_id in (ENV_ID, "plants.gym_env:plants/CSTR-v0"):
+    for env_id in (ENV_ID, "plants.reactor.gym_env:plants/CSTR-v0"):
         env = gymnasium.make(env_id, include_spectrum=False)
         obs, info = env.reset(seed=0)
         assert obs.shape == (5,) and set(info) >= {"Ca_mol_per_L", "Cb_mol_per_L", "T_K", "Tj_K", "runaway"}

@@ -15,9 +15,10 @@ from mcap.reader import make_reader
 from scipy import stats
 
 from conftest import rerun_cli, worldmodel
-from plants import campaign, policies, sensors, simulate
+from plants.reactor import campaign, policies, sensors, simulate
 from plants.recording import RecordingWriter, read
-from worldmodel import checkpoint, data as D, monitor as M, monitor_score as MS, shift as S, train as T
+from worldmodel.training import checkpoint, data as D, trainer as T
+from worldmodel.monitoring import filter as M, score as MS, shift as S
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 WAVELENGTHS, STEPS = 64, 150
@@ -326,8 +327,8 @@ def test_monitor_cli_bad_input_is_one_line(trained, tmp_path):
 
 
 def test_baselines_and_detection_metrics_against_hand_computations():
-    from worldmodel import detection as det
-    from worldmodel import monitor_baselines as B
+    from worldmodel.monitoring import detection as det
+    from worldmodel.monitoring import detectors as B
 
     rng = np.random.default_rng(1)
     latent = rng.normal(size=(2000, 2))
@@ -371,7 +372,7 @@ def test_baselines_and_detection_metrics_against_hand_computations():
 def test_detectability_bound_is_the_neyman_pearson_power_of_the_fault_effect_since_onset():
     from scipy.stats import norm
 
-    from worldmodel import detection as det
+    from worldmodel.monitoring import detection as det
 
     sc = det.Scenario("f", "sensor_drift", 0.05, 5.0, 100, 0.1)  # onset at sample 50
     none = det.detectability(np.zeros((100, 3)), sc, warmup=5, rate=0.01)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, rerun_cli
-from plants import exploration, mujoco_plants as mp, mujoco_scene
+from plants.mujoco import exploration, plants as mp, scene as mujoco_scene
 from plants.recording import foxglove
 from plants.recording import read
 
-from dm_control import suite  # noqa: E402  (after plants.mujoco_plants, which picks MUJOCO_GL)
+from dm_control import suite  # noqa: E402  (after plants.mujoco.plants, which picks MUJOCO_GL)
 import gymnasium  # noqa: E402
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
@@ -333,7 +333,7 @@ def test_pixels_without_an_opengl_backend_fail_before_writing(tmp_path):
     code = f"""
 import ctypes.util
 ctypes.util.find_library = lambda name: None      # a machine without libEGL and libOSMesa
-from plants import mujoco_plants as mp
+from plants.mujoco import plants as mp
 try:
     mp.run_campaign("dmc:cartpole-swingup", {str(tmp_path / 'px')!r}, runs=2, steps=5, seed=0, pixels=True)
 except RuntimeError as exc:
@@ -351,7 +351,7 @@ except RuntimeError as exc:
 def test_proprioception_needs_no_opengl_and_prints_no_glfw_warning(tmp_path):
     code = f"""
 import os
-from plants import mujoco_plants as mp
+from plants.mujoco import plants as mp
 mp.run_campaign("dmc:cheetah-run", {str(tmp_path)!r}, runs=1, steps=3, seed=0)
 print("MUJOCO_GL", os.environ["MUJOCO_GL"])
 """
@@ -363,7 +363,7 @@ print("MUJOCO_GL", os.environ["MUJOCO_GL"])
 
 def test_pixels_are_recorded_where_opengl_works(tmp_path):
     code = f"""
-from plants import mujoco_plants as mp
+from plants.mujoco import plants as mp
 try:
     mp.run_campaign("dmc:cartpole-swingup", {str(tmp_path)!r}, runs=1, steps=4, seed=0, pixels=True, image_size=32)
     print("OK")

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from worldmodel.config import ModelConfig, TrainConfig
-from worldmodel.loss import world_model_loss
-from worldmodel.model import DataSpec, WorldModel
+from worldmodel.model.loss import world_model_loss
+from worldmodel.model.world_model import DataSpec, WorldModel
 
 SIZES = dict(deter=64, hidden=64, embed=64, stoch=8, classes=8, encoder_units=64, decoder_units=64)
 
@@ -74,7 +74,7 @@ def test_precision_is_checked():
 
 
 def test_auto_is_bfloat16_only_on_a_cpu_with_amx():
-    from worldmodel.model import _cpu_has_amx, resolve_precision
+    from worldmodel.model.world_model import _cpu_has_amx, resolve_precision
 
     assert TrainConfig().precision == "auto"
     assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("auto", "cuda:1") == "float32"
@@ -92,11 +92,11 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
     evaluate, rollout and monitor predict with the numerics the model was trained under."""
     import json
 
-    from plants import campaign, sensors, simulate
+    from plants.reactor import campaign, sensors, simulate
     from worldmodel.config import DataConfig, RunConfig
-    from worldmodel.data import load
-    from worldmodel.model import resolve_precision
-    from worldmodel.train import load_model, train
+    from worldmodel.training.data import load
+    from worldmodel.model.world_model import resolve_precision
+    from worldmodel.training.trainer import load_model, train
 
     data = tmp_path / "reactor"
     campaign.run_campaign(simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=64)), data,
@@ -111,7 +111,7 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
     assert state["matmul_precision"] == used and model.precision == used
     assert model.matmul_dtype == getattr(torch, used)
     if precision == "float32":  # the stored precision wins over the configured one (auto resolves per machine)
-        from worldmodel import checkpoint
+        from worldmodel.training import checkpoint
 
         checkpoint.save(tmp_path / "other.pt", {**state, "matmul_precision": "bfloat16"})
         assert load_model(tmp_path / "other.pt")[0].precision == "bfloat16"

@@ -9,7 +9,7 @@ import pytest
 from mcap.writer import Writer
 
 from conftest import rerun_cli
-from plants import campaign, simulate
+from plants.reactor import campaign, simulate
 from plants.recording import (FORMAT_VERSION, ChannelSpec, FieldSpec, RecordingError, RecordingWriter, codec, read,
                               read_many)
 

@@ -9,10 +9,13 @@ import torch
 from rerun.chunk import RrdReader
 
 from conftest import rerun_cli, worldmodel
-from plants import campaign, mujoco_plants, simulate
+from plants.reactor import campaign, simulate
+from plants.mujoco import plants as mujoco_plants
 from plants.recording import read
-from plants.sensors import SensorConfig
-from worldmodel import cli, data as D, rerun_writer as W, rollout, train as T
+from plants.reactor.sensors import SensorConfig
+from worldmodel import cli
+from worldmodel.training import data as D, trainer as T
+from worldmodel.rerun import writer as W, rollout
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)

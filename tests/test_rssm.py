@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from worldmodel.config import ModelConfig
-from worldmodel.loss import world_model_loss
-from worldmodel.model import DataSpec, WorldModel
+from worldmodel.model.loss import world_model_loss
+from worldmodel.model.world_model import DataSpec, WorldModel
 
 SMALL = dict(deter=32, hidden=32, embed=32, stoch=4, classes=5, encoder_units=32, decoder_units=32)
 
@@ -80,7 +80,7 @@ def test_kl_balancing_sends_each_term_to_its_own_side():
 
     One step, so that h does not depend on earlier posterior samples (through which kl_dyn rightly reaches them).
     """
-    from worldmodel.loss import sg
+    from worldmodel.model.loss import sg
 
     for term, trained, frozen in (("kl_dyn", "prior_net", "post_net"), ("kl_rep", "post_net", "prior_net")):
         m = _model(free_nats=0.0)

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from conftest import default_sigint, worldmodel
-from plants import campaign, simulate, sensors
-from worldmodel import checkpoint, data as D, train as T
+from plants.reactor import campaign, simulate, sensors
+from worldmodel.training import checkpoint, data as D, trainer as T
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 from worldmodel.errors import CheckpointError, DataError, TrainError
 

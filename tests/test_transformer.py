@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from worldmodel.config import ModelConfig
-from worldmodel.data import Episode
-from worldmodel.loss import world_model_loss
-from worldmodel.model import DataSpec, WorldModel
-from worldmodel.openloop import predict
-from worldmodel.transformer import TransformerDynamics
+from worldmodel.training.data import Episode
+from worldmodel.model.loss import world_model_loss
+from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.evaluation.openloop import predict
+from worldmodel.model.transformer import TransformerDynamics
 
 E, A = 6, 2
 

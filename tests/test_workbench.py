@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from conftest import worldmodel
-from plants import campaign, sensors, simulate
+from plants.reactor import campaign, sensors, simulate
 from plants.recording import read
-from worldmodel import train as T
+from worldmodel.training import trainer as T
 from worldmodel import workbench as W
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.data import load
+from worldmodel.training.data import load
 
 TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)
 SMALL = ["--candidates", 5, "--horizon", 12, "--context", 8, "--samples", 4, "--policy", "open-loop", "--quiet"]
@@ -227,7 +227,7 @@ def test_bad_input_is_one_line(setup, tmp_path):
 
 
 def test_parser_families_match_the_workbench():
-    from worldmodel import cli_explore
+    from worldmodel.cli import explore as cli_explore
 
     assert cli_explore.FAMILIES == W.FAMILIES
     res = worldmodel("explore", "--help")

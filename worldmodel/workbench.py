@@ -3,7 +3,7 @@ where the model is unsure of its answer.
 
     start        the plant's present: C real readings o_0 .. o_{C-1} (a reference recording, or a short run
                  simulated here) and the true state x_{C-1}, from which every candidate experiment starts
-    candidate    an open-loop coolant schedule a'_0 .. a'_{H-1} of the reactor's policy family (plants.policies),
+    candidate    an open-loop coolant schedule a'_0 .. a'_{H-1} of the reactor's policy family (plants.reactor.policies),
                  run i of a campaign whose initial state is pinned to x_{C-1}: (seed, i) draws the schedule, the
                  feed disturbances and the sensor noise
     imagine      K trajectories per candidate (per checkpoint of an ensemble): filter the context (a posterior
@@ -19,7 +19,7 @@ where the model is unsure of its answer.
 ``threshold=None`` calibrates it first, on ``calibration`` extra candidates of the same family (real runs,
 counted) or on windows of held-out recordings that exist already (not counted): the largest calibration
 uncertainty at which at most a share ``risk`` of the accepted calibration cases has a normalised MSE above
-``tolerance``. Every real run goes through plants.campaign's MCAP recording and is read back with
+``tolerance``. Every real run goes through plants.reactor.campaign's MCAP recording and is read back with
 plants.recording, as a user's data would be.
 """
 
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plants import campaign, simulate
+from plants.reactor import campaign, simulate
 from plants.recording import Recording, read
 
 from .errors import DataError
@@ -152,7 +152,7 @@ def simulated_start(columns, action_topics, context: int, seed: int, out_dir) ->
     """A start of our own: run 0 of a ``context``-sample campaign at one constant coolant input, recorded to
     out_dir/run-00000.mcap: the reactor's default configuration with the checkpoint's spectrometer size and a
     nominal feed (no disturbances), which the candidates inherit."""
-    from plants import disturbances, sensors
+    from plants.reactor import disturbances, sensors
 
     sizes = {(t, f): n for t, f, n in columns}
     if ("/cstr/spectrum", "absorbance") not in sizes:

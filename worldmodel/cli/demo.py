@@ -1,0 +1,104 @@
+"""``worldmodel demo``: the whole pipeline as far as it exists, on small defaults, in a few minutes on 2 cores.
+
+Simulate a reactor campaign with faults, describe it, train a small world model on it and print its validation
+figures. Everything goes under ``recordings/`` (the demo replaces its own earlier output).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+from . import REACTOR_DEFAULTS, _nonneg_int, _positive_int, cmd_info, cmd_simulate
+
+
+def add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the whole pipeline on small defaults",
+                       description="Simulate a small reactor campaign with faults into recordings/demo, describe "
+                                   "it, train a small world model on it (recordings/demo-model), evaluate it against "
+                                   "persistence and ARX on the held-out runs (recordings/demo-model/evaluation), "
+                                   "write its rollout of one held-out run to recordings/demo.rrd and monitor the "
+                                   "held-out runs for faults (recordings/demo-model/monitor).",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
+    p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
+                   help="training run folder (replaced)")
+    p.add_argument("--runs", type=_positive_int, default=48, help="runs to simulate")
+    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
+    p.add_argument("--rrd", type=Path, default=Path("recordings/demo.rrd"), help="Rerun recording (replaced)")
+    p.add_argument("--train-steps", type=_positive_int, default=2000, help="optimiser steps of the small model")
+    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign and training seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def demo_config(train_steps: int, seed: int):
+    """A small model that learns the reactor in minutes on a laptop CPU."""
+    from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
+
+    model = ModelConfig(deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
+                        decoder_units=128)
+    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=5e-4, warmup=100, seed=seed,
+                        validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
+                        horizons=(1, 5, 10, 20))
+    return RunConfig(model, DataConfig(validation_fraction=0.15), train)
+
+
+def cmd_demo(args) -> int:
+    from worldmodel.training.data import load
+    from worldmodel.errors import DataError
+    from worldmodel.training.trainer import train
+
+    started = time.perf_counter()
+    ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
+                            policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
+                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet, live=None)
+    print(f"[1/6] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
+    cmd_simulate(ns)
+    print("[2/6] what was recorded:")
+    cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
+    cfg = demo_config(args.train_steps, args.seed)
+    print(f"[3/6] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
+          f"categorical) for {args.train_steps} steps into {args.model_out}")
+    data = load([args.out], cfg.data, cfg.train.seq)
+    if args.model_out.exists():
+        shutil.rmtree(args.model_out)
+    result = train(data, args.model_out, cfg, progress=not args.quiet)
+    nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
+    print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE {nmse} "
+          f"(1.0 = no better than the training mean)")
+    ckpt, report = args.model_out / "checkpoint.pt", args.model_out / "evaluation"
+    quiet = ["--quiet"] if args.quiet else []
+    print(f"[4/6] evaluating against persistence and ARX on the held-out runs into {report}")
+    horizon = min(50, args.steps - cfg.train.context)
+    _run(["evaluate", str(ckpt), str(args.out), "--out", str(report), "--horizon", str(horizon), "--samples", "8",
+          "--seed", str(args.seed), "--overwrite", *quiet])
+    print(f"[5/6] writing the rollout of a held-out run (real vs imagined, KL surprise) to {args.rrd}")
+    _run(["rollout", str(ckpt), str(args.out), "--out", str(args.rrd), "--seed", str(args.seed), "--overwrite",
+          *quiet])
+    monitored = args.model_out / "monitor"
+    print(f"[6/6] monitoring the {len(data.val)} held-out runs for faults (alarms into {monitored}/alarms.json and "
+          f"{args.rrd})")
+    try:
+        _run(["monitor", str(ckpt), *(ep.name for ep in data.val), "--out", str(monitored), "--calibration-data",
+              str(args.out), "--rrd", str(args.rrd), "--seed", str(args.seed), *quiet])
+    except DataError as exc:  # e.g. every held-out run has a fault: nothing to calibrate the alarms on
+        print(f"skipped monitoring: {exc}")
+    print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'rerun {args.rrd}' opens the rollout; "
+          f"{report}/nmse_vs_horizon.png and traces.png show the evaluation, {monitored}/alarms.json the "
+          f"alarms; 'worldmodel info "
+          f"{args.out}/run-00000.mcap' describes a recording; the model is {ckpt}, its metrics "
+          f"{args.model_out}/metrics.jsonl")
+    return 0
+
+
+def _run(argv: list[str]) -> None:
+    """One worldmodel subcommand, in this process, with its flags parsed as on the command line."""
+    from . import COMMANDS, build_parser
+
+    args = build_parser().parse_args(argv)
+    code = COMMANDS[args.command](args)
+    if code:
+        raise RuntimeError(f"'worldmodel {' '.join(argv)}' failed with exit code {code}")

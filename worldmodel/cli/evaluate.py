@@ -1,0 +1,135 @@
+"""``worldmodel evaluate``: open-loop prediction of world models against baselines on held-out runs.
+
+The flags map onto :class:`worldmodel.evaluation.evaluate.EvalConfig`; the report's schema is in :mod:`worldmodel.evaluation.evaluate`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from . import UsageError, _nonneg_int, _positive_float, _positive_int
+
+
+def _lags(text: str) -> tuple[int | None, int | None]:
+    """'auto', 'P' (q = p) or 'P,Q' -> (p, q)."""
+    if text == "auto":
+        return None, None
+    try:
+        parts = [int(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts *= 2
+    if len(parts) != 2 or parts[0] < 1 or parts[1] < 0:
+        raise argparse.ArgumentTypeError(f"expected auto, P or P,Q with P >= 1 and Q >= 0, got {text!r}")
+    return parts[0], parts[1]
+
+
+def add_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate", help="score open-loop prediction of world models against baselines on held-out runs",
+        description="On the checkpoint's held-out runs, observe --context steps, imagine --horizon steps under "
+                    "the recorded actions and compare with what was recorded: normalised MSE per horizon and "
+                    "channel (mean and spread across runs), the first horizon where it exceeds --threshold, and "
+                    "the calibration of --samples samples (50 % / 90 % interval coverage, CRPS). Persistence "
+                    "and ARX baselines (fitted on the training runs) and the --compare checkpoints are scored on "
+                    "the same windows. Writes OUT/metrics.json, OUT/nmse_vs_horizon.png and OUT/traces.png and "
+                    "prints a table.")
+    p.add_argument("checkpoint", metavar="CKPT",
+                   help="checkpoint file or run folder, optionally NAME=CKPT; its split defines the held-out runs")
+    p.add_argument("data", nargs="+", type=Path, metavar="DATA",
+                   help="the recordings it was trained on (.mcap files or folders)")
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--context", type=_positive_int, default=None,
+                   help="observed steps before imagining (default: the checkpoint's training context)")
+    p.add_argument("--horizon", type=_positive_int, default=50, help="imagined steps, all scored (default 50)")
+    p.add_argument("--samples", type=_positive_int, default=16,
+                   help="samples of the predictive distribution; 1: point predictions only (default 16)")
+    p.add_argument("--windows-per-run", type=_positive_int, default=4,
+                   help="evenly spaced windows per held-out run (default 4)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the sampling (default 0)")
+    p.add_argument("--compare", nargs="+", action="extend", default=[], metavar="[NAME=]CKPT",
+                   help="further checkpoints trained on the same data and split, scored in the same report "
+                        "(give it after DATA)")
+    p.add_argument("--arx-lags", type=_lags, default=(2, 2), metavar="P[,Q]|auto",
+                   help="ARX output and input lags, or auto: p = q chosen on the training runs (default 2,2)")
+    p.add_argument("--ridge", type=float, default=1e-4,
+                   help="ARX ridge penalty per training row on standardised regressors (default 1e-4)")
+    p.add_argument("--min-runs", type=_positive_int, default=2,
+                   help="fewest held-out runs long enough for context + horizon (default 2)")
+    p.add_argument("--threshold", type=_positive_float, default=0.1,
+                   help="normalised MSE that ends the useful horizon (default 0.1, the Lab criterion)")
+    p.add_argument("--no-observation-noise", action="store_true",
+                   help="score world models' latent samples alone: without each reading's one-step error as noise "
+                        "(their intervals then leave out the instruments' noise)")
+    p.add_argument("--plot-runs", type=_nonneg_int, default=3, help="runs in the trace figure, 0: none (default 3)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier report in OUT")
+    p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cmd_evaluate(args) -> int:
+    from worldmodel.evaluation import plots
+    from worldmodel.evaluation.evaluate import EvalConfig, checkpoint_path, evaluate, write_json
+
+    if not (args.ridge >= 0 and args.ridge < float("inf")):
+        raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
+    if args.device not in ("cpu", "cuda") and not args.device.startswith("cuda:"):
+        raise UsageError(f"worldmodel evaluate: error: --device must be cpu or cuda, got {args.device!r}")
+    if args.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("worldmodel evaluate: error: --device cuda asked for, but torch sees no CUDA device")
+    metrics_path = args.out / "metrics.json"
+    if metrics_path.exists() and not args.overwrite:
+        raise FileExistsError(f"{metrics_path} exists: pass --overwrite to replace it, or choose another --out")
+    cfg = EvalConfig(context=args.context, horizon=args.horizon, samples=args.samples,
+                     windows_per_run=args.windows_per_run, seed=args.seed, arx_p=args.arx_lags[0],
+                     arx_q=args.arx_lags[1], ridge=args.ridge, min_runs=args.min_runs, lab_threshold=args.threshold,
+                     device=args.device, observation_noise=not args.no_observation_noise)
+    checkpoints = [checkpoint_path(args.checkpoint)] + [checkpoint_path(c) for c in args.compare]
+    report, arrays = evaluate(checkpoints, args.data, cfg, progress=not args.quiet, cache=not args.no_cache)
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = [args.out / "nmse_vs_horizon.png"]
+    plots.nmse_vs_horizon(report, written[0])
+    if args.plot_runs:
+        written.append(args.out / "traces.png")
+        plots.traces(report, arrays, written[-1], runs=args.plot_runs)
+    write_json(metrics_path, report)  # last: a metrics.json means the report is complete
+    print(table(report))
+    print(f"wrote {', '.join(str(p) for p in [metrics_path, *written])}")
+    return 0
+
+
+def _fmt(value, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}g}"
+
+
+def table(report: dict) -> str:
+    """A compact text table: per model, nmse at a few horizons, Lab horizon, calibration."""
+    cfg, data = report["config"], report["data"]
+    H = cfg["horizon"]
+    shown = sorted({h for h in (1, 5, 10, 20, 50) if h <= H} | {H})
+    head = (f"{'model':<18}" + "".join(f"{'nmse@' + str(h):>10}" for h in shown) + f"{'lab h':>7}"
+            + f"{'mean@' + str(H):>10}{'cov50':>7}{'cov90':>7}{'crps':>8}")
+    lines = [f"open-loop prediction on {data['runs_evaluated']} held-out runs ({len(data['windows'])} windows), "
+             f"context {cfg['context']}, horizon {H}, {cfg['samples']} samples (seed {cfg['seed']}); normalised "
+             f"MSE of the point prediction, 1 = training mean; lab h = first horizon above {cfg['lab_threshold']:g}",
+             head]
+    for name, m in report["models"].items():
+        lab = m["lab_horizon"]
+        row = f"{name:<18}" + "".join(f"{_fmt(m['nmse']['mean'][h - 1]):>10}" for h in shown)
+        row += f"{(str(lab) if lab is not None else '>' + str(H)):>7}"
+        s = m["samples"]
+        if s is None:
+            row += f"{'-':>10}{'-':>7}{'-':>7}{'-':>8}"
+        else:
+            row += (f"{_fmt(s['nmse_of_mean']['mean'][H - 1]):>10}{_fmt(s['overall']['coverage_50'], 2):>7}"
+                    f"{_fmt(s['overall']['coverage_90'], 2):>7}{_fmt(s['overall']['crps']):>8}")
+        lines.append(row)
+    if not data["training_split_matches_checkpoint"]:
+        lines.append("note: the data's training split differs from the checkpoint's (see the warning above)")
+    return "\n".join(lines)

@@ -1,0 +1,254 @@
+"""``worldmodel rollout`` and ``worldmodel whatif``: a trained model's forecasts and counterfactuals as Rerun files.
+
+The computation is worldmodel/rerun/rollout.py, the file worldmodel/rerun/writer.py, the layout docs/rerun-layout.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import sys
+import time
+from pathlib import Path
+
+from . import UsageError, _nonneg_int, _positive_float, _positive_int
+
+ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork step held; const:V: V held; "
+                "step:D[@K]: the action at the fork step, plus D from imagined step K on (default 0); offset:D: the "
+                "recorded actions plus D; ramp:D: the action at the fork step plus D per step. V and D are in the "
+                "action's units, one value for every action dimension or one per dimension, comma-separated "
+                "(const:295, step:+5@3, offset:-2,0.1).")
+"""The --actions grammar (worldmodel.rerun.rollout.parse_actions)."""
+THRESHOLD_PERCENTILE = 99.0
+MAX_THRESHOLD_RUNS = 32
+"""The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
+
+
+def _common(p, what: str) -> None:
+    p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
+    p.add_argument("--out", type=Path, required=True, help=f"the {what} to write, e.g. recordings/NAME.rrd")
+    p.add_argument("--horizon", type=_positive_int, default=20, help="imagined steps H (default 20)")
+    p.add_argument("--samples", type=_positive_int, default=16, help="imagined trajectories K (default 16)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the imagined samples (default 0)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_rollout(sub) -> None:
+    p = sub.add_parser(
+        "rollout", help="real vs imagined runs, surprise (KL) and 3D poses, as a Rerun recording",
+        description="Filter runs with a trained model and write a Rerun recording (.rrd): every sensor channel real "
+                    "vs imagined, forecasts re-anchored every --every steps (observe up to t, imagine t .. t+H, K "
+                    "samples as median, quantile band and mean +- std), KL(posterior || prior) per step with its "
+                    "per-variable heat map and the alarm threshold, ground-truth fault and runaway intervals, the "
+                    "spectrum as images (real, reconstructed) and, for dm_control plants, the bodies in 3D (imagined "
+                    "ones as ghosts when the model was trained with --obs /obs /physics). Open with 'rerun OUT'. "
+                    "Threshold: --threshold, else the checkpoint's monitor threshold, else the 99th percentile of "
+                    "KL on the validation runs. Layout: docs/rerun-layout.md.")
+    _common(p, "recording")
+    p.add_argument("data", nargs="+", type=Path, help="recordings (.mcap files or folders); the validation runs "
+                                                      "are the ones training held out of the same data")
+    p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
+                   help="runs to draw: indices into DATA's recordings (sorted by path) or names (run-00003); "
+                        "default the first validation run")
+    p.add_argument("--context", type=_positive_int, default=None,
+                   help="steps observed before the first forecast (default: the checkpoint's validation context)")
+    p.add_argument("--every", type=_positive_int, default=10,
+                   help="re-anchor a forecast every this many steps, at most --horizon (default 10)")
+    p.add_argument("--threshold", type=_positive_float, default=None, help="KL alarm threshold, nats")
+
+
+def add_whatif(sub) -> None:
+    p = sub.add_parser(
+        "whatif", help="imagine alternative action sequences from one step of a run, as a Rerun recording",
+        description="Observe RUN up to step --at, then imagine --horizon steps under each --actions SPEC (K "
+                    "samples, the same random numbers for every SPEC) and write them beside what actually happened "
+                    "to a Rerun recording. SPEC grammar: " + ACTION_SPECS)
+    _common(p, "recording")
+    p.add_argument("run", type=Path, help="one recording (.mcap)")
+    p.add_argument("--at", type=_nonneg_int, required=True, help="the fork step: observed up to and including it")
+    p.add_argument("--actions", action="append", default=None, metavar="SPEC",
+                   help="an action sequence (repeatable; default: recorded and hold)")
+    p.add_argument("--before", type=_nonneg_int, default=100, help="recorded steps shown before --at (default 100)")
+
+
+def _usage(cmd: str, message: str) -> UsageError:
+    return UsageError(f"worldmodel {cmd}: error: {message} (see 'worldmodel {cmd} --help')")
+
+
+def _check_out(cmd: str, args) -> None:
+    if args.out.suffix != ".rrd":
+        raise _usage(cmd, f"--out must name an .rrd file, got {args.out}")
+    if args.out.exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it")
+
+
+def _load(checkpoint: Path, device: str):
+    from worldmodel.training.trainer import load_model
+
+    path = checkpoint / "checkpoint.pt" if checkpoint.is_dir() else checkpoint
+    model, state = load_model(path, device)
+    return path, model, state
+
+
+def _versions() -> dict:
+    import numpy
+    import rerun
+    import torch
+
+    from worldmodel import __version__
+
+    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": numpy.__version__,
+            "rerun-sdk": rerun.__version__, "python": platform.python_version()}
+
+
+def _select(tokens, files: list[Path], validation: list[str] | None, cmd: str) -> list[Path]:
+    if tokens is None:
+        if validation:
+            return [Path(validation[0])]
+        return files[:1]
+    out = []
+    for tok in tokens:
+        if tok.isdigit():
+            if int(tok) >= len(files):
+                raise _usage(cmd, f"--runs {tok}: DATA holds {len(files)} recordings (indices 0-{len(files) - 1})")
+            out.append(files[int(tok)])
+            continue
+        match = [f for f in files if tok in (f.stem, f.name, str(f))]
+        if not match:
+            raise _usage(cmd, f"--runs {tok}: no such run in DATA (it has {', '.join(f.stem for f in files[:5])}"
+                              + (", ..." if len(files) > 5 else "") + ")")
+        out.append(match[0])
+    return out
+
+
+def _config(args, context: int):
+    from worldmodel.rerun.rollout import RolloutConfig
+
+    try:
+        return RolloutConfig(context=context, every=args.every, horizon=args.horizon, samples=args.samples,
+                             seed=args.seed)
+    except ValueError as exc:
+        raise _usage("rollout", str(exc)) from None
+
+
+def cmd_rollout(args) -> int:
+    import numpy as np
+
+    from plants.recording import find, read
+
+    from worldmodel.rerun import rollout
+    from worldmodel.config import run_config_from_dict
+    from worldmodel.training.data import load
+    from worldmodel.errors import CheckpointError
+
+    _check_out("rollout", args)
+    start = time.perf_counter()
+    _config(args, args.context or 1)  # usage errors before the model loads
+    ckpt, model, state = _load(args.checkpoint, args.device)
+    run_cfg = run_config_from_dict(state["config"])
+    cfg = _config(args, args.context or run_cfg.train.context)
+    files = find(args.data)
+    threshold, source = args.threshold, "--threshold"
+    monitor = state.get("monitor")
+    if threshold is None and isinstance(monitor, dict) and "kl_threshold" in monitor:
+        # the KL (nats) that the monitor's calibration finds at its false-alarm rate; its "threshold" is on the
+        # smoothed monitor score, another scale
+        threshold, source = float(monitor["kl_threshold"]), "the checkpoint's monitor calibration"
+    validation = None
+    if (args.runs is None or threshold is None) and len(files) >= 2:
+        ds = load(args.data, run_cfg.data, run_cfg.train.seq)
+        if ds.describe() != state["data"]:
+            raise CheckpointError(f"{ckpt}: the data's channels differ from the checkpoint's")
+        validation = [e.name for e in ds.val]
+        if threshold is None:
+            kl = [rollout.filter_run(model, e.obs, e.action, [])["kl"] for e in ds.val[:MAX_THRESHOLD_RUNS]]
+            threshold = float(np.percentile(np.concatenate(kl), THRESHOLD_PERCENTILE))
+            source = f"99th percentile of KL on {len(kl)} validation runs"
+    selected = _select(args.runs, files, validation, "rollout")
+    recs = [read(p) for p in selected]
+    arrays = [rollout.run_arrays(rec, state["data"]) for rec in recs]
+    anchors = [rollout.anchors_of(len(obs), cfg) for obs, _ in arrays]
+    if threshold is None:
+        kl = [rollout.filter_run(model, obs, act, [])["kl"] for obs, act in arrays]
+        threshold = float(np.percentile(np.concatenate(kl), THRESHOLD_PERCENTILE))
+        source = "99th percentile of KL on the drawn runs (no validation split: one recording)"
+    from tqdm import tqdm
+
+    bar = tqdm(total=sum(len(a) for a in anchors), desc="rollout", unit="forecast", disable=args.quiet,
+               file=sys.stderr, dynamic_ncols=True, delay=1.0)
+    results, notes = compute(model, state["data"], recs, arrays, cfg, threshold, source, progress=bar.update)
+    bar.close()
+    props = {"command": "rollout", "checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
+             "runs": [r.name for r in results], "config": dataclasses.asdict(cfg), "threshold_nats": threshold,
+             "threshold_source": source, "seed": cfg.seed, "versions": _versions()}
+    write(args.out, results, props, cfg)
+    for n in notes:
+        print(f"worldmodel rollout: note: {n}", file=sys.stderr)
+    steps = sum(len(r.t_ns) for r in results)
+    print(f"wrote {args.out}: {len(results)} run(s) ({', '.join(Path(r.name).stem for r in results)}; {steps} "
+          f"steps, {sum(len(a) for a in anchors)} forecasts x {cfg.samples} samples, horizon {cfg.horizon}), KL "
+          f"threshold {threshold:.4g} nats ({source}) in {time.perf_counter() - start:.1f} s; open it with "
+          f"'rerun {args.out}'")
+    return 0
+
+
+def compute(model, describe: dict, recs, arrays, cfg, threshold: float, source: str, progress=None):
+    """RunRollout of every recording (arrays: their (obs, action)) and one-line notes for the user."""
+    from worldmodel.rerun import rollout
+
+    results, notes = [], []
+    columns = tuple(tuple(c) for c in describe["columns"])
+    for rec, (obs, act) in zip(recs, arrays):
+        anchors = rollout.anchors_of(len(obs), cfg)
+        filtered = rollout.filter_run(model, obs, act, anchors)
+        fc = rollout.forecast(model, filtered, act, anchors, cfg, progress=progress)
+        t_ns = rec.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
+        units = {(t, f.name): f.unit for t in describe["obs_topics"] for f in rec.channel(t).spec.fields}
+        bodies = rollout.body_poses(rec, columns, fc.latest()[0])
+        if bodies is not None and bodies["ghost_xpos"] is None:
+            notes.append(f"{Path(rec.path).stem}: the model does not predict /physics qpos (train with --obs /obs "
+                         "/physics for imagined bodies); drawing the real bodies only")
+        results.append(rollout.RunRollout(
+            rec.path, str(rec.metadata.get("plant", "")), t_ns, columns, units, obs, filtered["pred"],
+            filtered["kl"], filtered["kl_terms"], fc, rollout.event_intervals(rec, t_ns), bodies, threshold, source))
+    return results, notes
+
+
+def write(path, results, props: dict, cfg) -> None:
+    from worldmodel.rerun import writer as rerun_writer
+
+    with rerun_writer.recording(path, props) as (rec, layout):
+        for r in results:
+            layout["runs"].append(rerun_writer.log_run(rec, r, cfg.every, cfg.quantiles))
+
+
+def cmd_whatif(args) -> int:
+    from plants.recording import read
+
+    from worldmodel.rerun import writer as rerun_writer, rollout
+
+    _check_out("whatif", args)
+    specs = args.actions or ["recorded", "hold"]
+    ckpt, model, state = _load(args.checkpoint, args.device)
+    rec = read(args.run)
+    obs, act = rollout.run_arrays(rec, state["data"])
+    if args.at > len(obs) - 1:
+        raise _usage("whatif", f"--at {args.at} is past the run's last step {len(obs) - 1}")
+    for s in specs:
+        try:
+            rollout.parse_actions(s, act, args.at, args.horizon)
+        except ValueError as exc:
+            raise _usage("whatif", str(exc)) from None
+    cfg = rollout.RolloutConfig(context=1, every=1, horizon=args.horizon, samples=args.samples, seed=args.seed)
+    w = rollout.whatif(model, obs, act, args.at, specs, cfg, name=rec.path)
+    t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
+    props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
+             "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}
+    with rerun_writer.recording(args.out, props) as (stream, layout):
+        layout["runs"].append(rerun_writer.log_whatif(stream, w, obs, act, t_ns, state["data"]["columns"],
+                                                      args.before, cfg.quantiles))
+    print(f"wrote {args.out}: {len(specs)} action sequences ({', '.join(specs)}) from step {args.at} of "
+          f"{Path(rec.path).stem}, horizon {cfg.horizon}, {cfg.samples} samples; open it with 'rerun {args.out}'")
+    return 0

@@ -1,0 +1,155 @@
+"""``worldmodel train`` and ``worldmodel bench``: the flags map onto :mod:`worldmodel.config` dataclasses."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from . import UsageError, _nonneg_int, _positive_float, _positive_int
+from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
+                               DataConfig, ModelConfig, RunConfig, TrainConfig)
+
+# flag -> (config section, field); every one defaults to None so that --resume can tell what was given
+_FLAGS = {
+    "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
+    "hidden": ("model", "hidden"), "stoch": ("model", "stoch"), "classes": ("model", "classes"),
+    "obs_loss": ("model", "obs_loss"), "kl_dyn": ("model", "kl_dyn"), "kl_rep": ("model", "kl_rep"),
+    "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
+    "obs": ("data", "obs"), "action": ("data", "action"), "validation_fraction": ("data", "validation_fraction"),
+    "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
+    "warmup": ("train", "warmup"), "lr_schedule": ("train", "lr_schedule"), "seed": ("train", "seed"),
+    "validate_every": ("train", "validate_every"),
+    "checkpoint_every": ("train", "checkpoint_every"), "checkpoint_minutes": ("train", "checkpoint_minutes"),
+    "context": ("train", "context"), "device": ("train", "device"), "precision": ("train", "precision"),
+}
+
+
+def add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a world model on recordings",
+                       description="Train a DreamerV3-style world model on MCAP recordings. Writes OUT/checkpoint.pt, "
+                                   "OUT/metrics.jsonl and OUT/config.json. Runs under torchrun for data-parallel "
+                                   "training.")
+    p.add_argument("data", nargs="+", type=Path, help="recordings: .mcap files or folders")
+    p.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/cstr")
+    p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt (flags must not change it)")
+    p.add_argument("--obs", nargs="+", default=None, metavar="TOPIC",
+                   help="observation channels (default: the recordings' observation_channels)")
+    p.add_argument("--action", nargs="+", default=None, metavar="TOPIC",
+                   help="action channels (default: the recordings' action_channels)")
+    p.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default 2000)")
+    p.add_argument("--batch", type=_positive_int, default=None, help="sequences per batch (default 16)")
+    p.add_argument("--seq", type=_positive_int, default=None, help="sequence length T (default 64)")
+    p.add_argument("--lr", type=_positive_float, default=None, help="peak learning rate (default 3e-4)")
+    p.add_argument("--warmup", type=_nonneg_int, default=None, help="warm-up steps (default 200)")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
+                   help="after the warm-up: constant (default, as DreamerV3) or cosine (decays to 5%% of --lr by "
+                        "the last step; finer reconstructions)")
+    p.add_argument("--seed", type=_nonneg_int, default=None, help="seed of weights and batches (default 0)")
+    p.add_argument("--model", choices=MODEL_KINDS, default=None, help="latent dynamics (default rssm)")
+    p.add_argument("--stochastic", choices=STOCHASTIC_KINDS, default=None,
+                   help="stochastic state: categorical (default), gaussian, none")
+    p.add_argument("--deter", type=_positive_int, default=None, help="deterministic state size (default 256)")
+    p.add_argument("--hidden", type=_positive_int, default=None, help="hidden units (default 256)")
+    p.add_argument("--stoch", type=_positive_int, default=None, help="categorical variables (default 32)")
+    p.add_argument("--classes", type=_positive_int, default=None, help="classes per variable (default 32)")
+    p.add_argument("--obs-loss", choices=OBS_LOSSES, default=None,
+                   help="reconstruction loss (default symlog_mse)")
+    p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
+                   help="how the channels share the reconstruction loss: dims (default, every dimension alike) "
+                        "or groups (every channel alike: a spectrum does not drown the scalar readings)")
+    p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
+    p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
+    p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")
+    p.add_argument("--validation-fraction", type=float, default=None, help="runs held out (default 0.1)")
+    p.add_argument("--context", type=_positive_int, default=None, help="validation context steps (default 16)")
+    p.add_argument("--validate-every", type=_positive_int, default=None, help="steps between validations (250)")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None, help="steps between checkpoints (500)")
+    p.add_argument("--checkpoint-minutes", type=_positive_float, default=None,
+                   help="also checkpoint after this many minutes (10)")
+    p.add_argument("--device", default=None, help="cpu (default) or cuda")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="matmul operands: auto (default: bfloat16 for models 256 wide or more on CPUs with AMX, "
+                        "else float32), float32, or bfloat16 (mixed precision)")
+    p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _config(args, base: RunConfig) -> RunConfig:
+    sections = {"model": {}, "data": {}, "train": {}}
+    for flag, (section, name) in _FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            sections[section][name] = tuple(value) if isinstance(value, list) else value
+    try:
+        return RunConfig(model=dataclasses.replace(base.model, **sections["model"]),
+                         data=dataclasses.replace(base.data, **sections["data"]),
+                         train=dataclasses.replace(base.train, **sections["train"]))
+    except ValueError as exc:
+        raise UsageError(f"worldmodel train: error: {exc} (see 'worldmodel train --help')") from None
+
+
+def cmd_train(args) -> int:
+    from worldmodel.training import checkpoint
+    from worldmodel.config import run_config_from_dict
+    from worldmodel.training.data import load
+    from worldmodel.model.world_model import resolve_precision
+    from worldmodel.training.trainer import train
+
+    base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
+    if args.resume:
+        saved = checkpoint.load(args.out / "checkpoint.pt")
+        try:
+            base = run_config_from_dict(saved["config"])
+        except (KeyError, TypeError, ValueError):
+            raise checkpoint.CheckpointError(f"{args.out / 'checkpoint.pt'}: its configuration is not readable "
+                                             "by this version") from None
+    cfg = _config(args, base)
+    if cfg.train.device not in ("cpu", "cuda") and not cfg.train.device.startswith("cuda:"):
+        raise UsageError(f"worldmodel train: error: --device must be cpu or cuda, got {cfg.train.device!r}")
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="read recordings", unit="file", file=sys.stderr, delay=1.0)
+    data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache,
+                progress=bar.update if bar is not None else None)
+    if bar is not None:
+        bar.close()
+    for w in data.warnings:
+        print(f"worldmodel train: warning: {w}", file=sys.stderr)
+    print(f"training on {len(data.train)} runs ({sum(len(e) for e in data.train)} steps), validating on "
+          f"{len(data.val)}; observations {data.spec.obs_size} ({', '.join(data.obs_topics)}), actions "
+          f"{data.spec.action_size} ({', '.join(data.action_topics)}); matmul precision "
+          f"{resolve_precision(cfg.train.precision, cfg.train.device, cfg.model)}")
+    result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
+    nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
+    print(f"done: {args.out / 'checkpoint.pt'}; validation open-loop normalised MSE {nmse}")
+    return 0
+
+
+def add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="time the world model's standard work (training step, imagination)",
+                       description="Standard work: obs 8, action 2, deter 256, hidden 256, 32 x 32 categorical, "
+                                   "MLP decoder 2 x 256; a training step on batch 16 x 50 steps, and imagination "
+                                   "of 1000 trajectories x 50 steps with decoding. Medians of --repeats.")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--repeats", type=_positive_int, default=20,
+                   help="timed training steps, after 5 untimed (default 20; half as many imaginations)")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="matmul operands, as 'train --precision' (default auto: bfloat16 on CPUs with AMX, else "
+                        "float32, for this 256-wide model)")
+
+
+def cmd_bench(args) -> int:
+    from worldmodel.training.bench import standard_work
+
+    figures = standard_work(repeats=args.repeats, device=args.device, precision=args.precision)
+    if args.json:
+        print(json.dumps(figures))
+    else:
+        for key, value in figures.items():
+            print(f"{key:<22} {value}")
+    return 0

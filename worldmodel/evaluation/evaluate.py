@@ -1,0 +1,442 @@
+"""Evaluation of world models: open-loop prediction on held-out runs against baselines, in one report.
+
+On the held-out runs of the first checkpoint's split (its DataConfig and sequence length reproduce the split of the
+same files), every model observes C steps of up to ``windows_per_run`` evenly spaced windows per run and imagines
+H steps under the recorded actions; persistence and ARX (fitted on the training split only, see
+:mod:`worldmodel.evaluation.baselines`) predict the same windows. Errors are normalised by the training split's standard
+deviation (the model's ``obs_std`` buffer). Each window is scored, windows are averaged per run, and the spread
+is taken across runs.
+
+World models give a predictive distribution from K samples: every sample filters the context with its own
+posterior samples and imagines with prior samples (``--seed`` fixes the draws). Their point prediction is the
+predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
+step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
+the samples scored (coverage, CRPS, sharpness) add Gaussian noise of each dimension's one-step error on the
+context (``one_step_noise``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
+one-step residual noise; persistence has no distribution.
+
+``metrics.json`` (schema ``worldmodel-evaluation`` version 2: coverage, CRPS and sharpness of world models
+include the observation noise, which version 1 left out; H lists are indexed by horizon h - 1, "spread"
+objects hold ``mean``, ``std`` (across runs, ddof 1), ``q05``, ``q25``, ``median``, ``q75``, ``q95``, each a list
+over horizons 1..H)::
+
+    schema, schema_version
+    config:   context, horizon, samples, seed, windows_per_run, lab_threshold, min_runs, observation_noise,
+              arx {p, q, ridge, auto}, device
+    data:     paths, files, plant, obs_topics, action_topics, dimensions (label per observation dimension),
+              channels {topic: [first, end) dimension range}, train_runs, heldout_runs (names),
+              runs_evaluated, windows [{run, start}], training_split_matches_checkpoint
+    checkpoints: [{name, path, step, model {kind, stochastic, deter, stoch, classes}, train_steps}]
+    versions: worldmodel, plants, torch, numpy, matplotlib, python
+    models:   {name: {
+        kind:         "world_model" | "persistence" | "arx"
+        world models: point ("mean of samples" | "mode rollout"), nmse_mode (spread of the mode rollout's)
+        nmse:         spread of the point prediction's normalised MSE (mean over dimensions), plus
+                      per_run (R x H)
+        lab_horizon:  first h where nmse.mean exceeds lab_threshold, null if none within H
+        channels:     {topic: {nmse: spread, lab_horizon}}
+        dimensions:   {nmse_mean: H x O, the mean across runs per observation dimension}
+        samples:      null, or (K >= 2) {nmse_of_mean: spread (error of the K samples' mean),
+                      coverage_50, coverage_90: spread of the share of truths inside the central 50 % / 90 %
+                      sample interval, crps: spread of the CRPS in normalised units (fair estimator),
+                      sharpness: spread of the samples' standard deviation (normalised),
+                      latent_sharpness: the same of a world model's samples before the observation noise
+                      (0: a deterministic model), observation_noise: null or the noise added, O (normalised),
+                      overall {coverage_50, coverage_90, crps}: means over horizons and runs,
+                      channels {topic: {crps: list over H, coverage_90: list over H}}}
+        arx only:     p, q, ridge, rows, spectral_radius, lag_scores (lag -> score, with auto lags)}}
+
+Non-finite numbers (a diverging baseline) are written as null.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from worldmodel import __version__
+from . import metrics
+from worldmodel.atomic import write_text_atomic
+from .baselines import ARX, persistence, select_lags
+from worldmodel.config import run_config_from_dict
+from worldmodel.training.data import Dataset, load
+from worldmodel.errors import CheckpointError, DataError
+from .openloop import rollout, window_arrays, windows
+
+SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 2
+_MAX_SAMPLE_BYTES = 2 << 30
+"""Largest sample array (K x N x H x O float32) the evaluator holds per model."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    context: int | None = None
+    """Observed steps C before imagining; None: the first checkpoint's training context."""
+    horizon: int = 50
+    """Imagined steps H; every horizon 1..H is scored."""
+    samples: int = 16
+    """Samples K of each world model's predictive distribution (and of ARX's); 1: point predictions only."""
+    windows_per_run: int = 4
+    seed: int = 0
+    """Seed of the sampling (torch for the models, numpy for ARX's noise)."""
+    arx_p: int | None = 2
+    """ARX output lags p; None: chosen by validation on the training runs (then q = p)."""
+    arx_q: int | None = None
+    """ARX input lags q; None: q = p."""
+    ridge: float = 1e-4
+    """ARX ridge penalty per training row (standardised regressors)."""
+    min_runs: int = 2
+    """Fewest held-out runs long enough for C + H steps that make a spread across runs."""
+    lab_threshold: float = metrics.LAB_THRESHOLD
+    device: str = "cpu"
+    chunk: int = 1024
+    """Sequences per forward pass of a world model."""
+    observation_noise: bool = True
+    """Add each dimension's one-step error to a world model's samples as Gaussian noise (``one_step_noise``): its
+    samples then predict readings, instrument noise included, as coverage and CRPS need; the point prediction
+    (their mean before the noise) is unchanged."""
+
+
+NOISE_STEPS = 3
+"""One-step errors for the observation noise come from the last this many context steps of every window."""
+
+
+@dataclass
+class Loaded:
+    name: str
+    path: str
+    model: torch.nn.Module
+    state: dict
+
+
+def checkpoint_path(text: str) -> tuple[str | None, Path]:
+    """'NAME=PATH' or 'PATH' (a checkpoint file or its run folder) -> (NAME or None, checkpoint file)."""
+    name, sep, rest = text.partition("=")
+    if sep and name and "/" not in name and os.sep not in name:
+        text = rest
+    else:
+        name = None
+    path = Path(text)
+    return name, path / "checkpoint.pt" if path.is_dir() else path
+
+
+def _load_checkpoint(name: str, path: Path, device: str) -> Loaded:
+    from worldmodel.training.trainer import load_model
+
+    model, state = load_model(path, device)
+    try:
+        run_config_from_dict(state["config"])
+        state["data"]["columns"]
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError(f"{path}: its configuration is not readable by this version") from None
+    return Loaded(name, str(path), model, state)
+
+
+def describe_difference(trained: dict, data: dict) -> str:
+    """What differs between a checkpoint's data description and the data's, in words ('' if nothing)."""
+    for key, what in (("obs_topics", "observation channels"), ("action_topics", "action channels")):
+        if list(trained[key]) != list(data[key]):
+            return (f"the data's {what} are {', '.join(data[key]) or 'none'}, the checkpoint's "
+                    f"{', '.join(trained[key]) or 'none'}")
+    cols_t = [tuple(c) for c in trained["columns"]]
+    cols_d = [tuple(c) for c in data["columns"]]
+    for ct, cd in zip(cols_t, cols_d):
+        if ct != cd:
+            return (f"observation field {cd[0]}.{cd[1]} has size {cd[2]} in the data, the checkpoint has "
+                    f"{ct[0]}.{ct[1]} of size {ct[2]}")
+    if len(cols_t) != len(cols_d):
+        return f"the data has {len(cols_d)} observation fields, the checkpoint {len(cols_t)}"
+    for key, value in trained["spec"].items():
+        if data["spec"].get(key) != value:
+            return f"{key} is {data['spec'].get(key)} in the data, {value} in the checkpoint"
+    return ""
+
+
+def _plant(data: Dataset) -> str:
+    from plants.recording import RecordingError, read
+
+    try:
+        return str(read(data.train[0].name, topics=[]).metadata.get("plant", "unknown"))
+    except RecordingError:
+        return "unknown"
+
+
+def _dimension_labels(columns) -> tuple[list[str], dict[str, list[int]]]:
+    labels, ranges, i = [], {}, 0
+    for topic, field, size in columns:
+        labels += [f"{topic}.{field}"] if size == 1 else [f"{topic}.{field}[{k}]" for k in range(size)]
+        lo, _ = ranges.get(topic, [i, i])
+        ranges[topic] = [lo, i + size]
+        i += size
+    return labels, ranges
+
+
+def _check_comparable(main: Loaded, other: Loaded) -> None:
+    diff = describe_difference(main.state["data"], other.state["data"])
+    if diff:
+        raise DataError(f"{other.path} cannot be compared with {main.path}: they were trained on different data "
+                        f"({diff.replace('the data', 'the first').replace('the checkpoint', 'this one')})")
+    if not _same_normalisation(other.model, main.model.obs_mean.cpu().numpy(), main.model.obs_std.cpu().numpy()):
+        raise DataError(f"{other.path} was trained on other runs than {main.path} (its training split's "
+                        f"normalisation differs); models compared in one report need the same split")
+
+
+def _same_normalisation(model, obs_mean: np.ndarray, obs_std: np.ndarray) -> bool:
+    """Whether the model's stored training-split statistics are these (then it was trained on the same runs)."""
+    for buf, ours in (("obs_mean", obs_mean), ("obs_std", obs_std)):
+        theirs = getattr(model, buf).cpu().numpy()
+        if theirs.shape != ours.shape or not np.allclose(theirs, ours, rtol=1e-5,
+                                                         atol=1e-6 * (np.abs(theirs).max() + 1e-12)):
+            return False
+    return True
+
+
+def _versions() -> dict:
+    import matplotlib
+
+    from plants import __version__ as plants_version
+
+    return {"worldmodel": __version__, "plants": plants_version, "torch": str(torch.__version__),
+            "numpy": str(np.__version__), "matplotlib": str(matplotlib.__version__),
+            "python": platform.python_version()}
+
+
+def _list(x) -> list | float | None:
+    """numpy -> JSON lists, non-finite values as None."""
+    a = np.asarray(x, np.float64)
+    if a.ndim == 0:
+        return float(a) if np.isfinite(a) else None
+    return [_list(v) for v in a]
+
+
+def _spread(per_run_values: np.ndarray) -> dict:
+    return {k: _list(v) for k, v in metrics.spread(per_run_values).items()}
+
+
+def score(point: np.ndarray, samples: np.ndarray | None, truth: np.ndarray, std: np.ndarray, runs: np.ndarray,
+          channels: dict[str, list[int]], threshold: float, latent: np.ndarray | None = None,
+          noise: np.ndarray | None = None) -> dict:
+    """The report entry of one predictor: point (N, H, O), samples (K, N, H, O) or None, truth (N, H, O) physical
+    units, std (O,) normalisation, runs (N,) run id of every window, channels {topic: [lo, hi)}; latent (K, N, H,
+    O): a world model's samples before the observation noise (O,) was added to make ``samples``."""
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging baseline scores inf / NaN, written as null
+        return _score(point, samples, truth, std, runs, channels, threshold, latent, noise)
+
+
+def _score(point, samples, truth, std, runs, channels, threshold, latent=None, noise=None) -> dict:
+    sq = metrics.squared_error(point, truth, std)  # (N, H, O)
+    by_run = metrics.per_run(sq, runs)  # (R, H, O)
+    overall = by_run.mean(-1)  # (R, H)
+    entry = {"nmse": {**_spread(overall), "per_run": _list(overall)}}
+    entry["lab_horizon"] = metrics.lab_horizon(overall.mean(0), threshold)
+    entry["channels"] = {}
+    for topic, (lo, hi) in channels.items():
+        ch = by_run[..., lo:hi].mean(-1)
+        entry["channels"][topic] = {"nmse": _spread(ch), "lab_horizon": metrics.lab_horizon(ch.mean(0), threshold)}
+    entry["dimensions"] = {"nmse_mean": _list(by_run.mean(0))}
+    entry["samples"] = None
+    if samples is not None and samples.shape[0] >= 2:
+        own = samples if latent is None else latent
+        mean_sq = metrics.per_run(metrics.squared_error(own.mean(0), truth, std), runs).mean(-1)
+        cov50 = metrics.per_run(metrics.coverage(samples, truth, 0.5), runs)
+        cov90 = metrics.per_run(metrics.coverage(samples, truth, 0.9), runs)
+        crps = metrics.per_run(metrics.crps(samples / std, truth / std), runs)  # CRPS scales with the units
+        sharpness = metrics.per_run(samples.std(0) / std, runs).mean(-1)
+        latent_sharpness = metrics.per_run(own.std(0) / std, runs).mean(-1)  # 0 for a deterministic model
+        entry["samples"] = {
+            "nmse_of_mean": _spread(mean_sq), "coverage_50": _spread(cov50.mean(-1)),
+            "coverage_90": _spread(cov90.mean(-1)), "crps": _spread(crps.mean(-1)), "sharpness": _spread(sharpness),
+            "latent_sharpness": _spread(latent_sharpness),
+            "observation_noise": None if noise is None else _list(noise / std),
+            "overall": {"coverage_50": _list(cov50.mean()), "coverage_90": _list(cov90.mean()),
+                        "crps": _list(crps.mean())},
+            "channels": {t: {"crps": _list(crps[..., lo:hi].mean((0, 2))),
+                             "coverage_90": _list(cov90[..., lo:hi].mean((0, 2)))}
+                         for t, (lo, hi) in channels.items()}}
+    return entry
+
+
+def one_step_noise(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: EvalConfig) -> np.ndarray:
+    """(O,) physical units: the RMS error of the model's one-step (mode) prediction of each of the last
+    ``NOISE_STEPS`` context steps of every window, from the context steps before it. What a world model's samples
+    leave out: the instruments' noise (a decoder predicts the noise-free part) and the one-step model error. Only
+    context steps are used, never a step that is scored."""
+    errors = []
+    for c in range(max(1, context - NOISE_STEPS), context):
+        pred = rollout(model, obs, act, c, 1, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0, :, 0]
+        errors.append(pred.astype(np.float64) - obs[:, c])
+    return np.sqrt(np.mean(np.square(np.concatenate(errors)), 0))
+
+
+def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
+    """(point (N, H, O), samples (K, N, H, O) or None, mode rollout (N, H, O), latent samples or None, the
+    observation noise (O,) or None).
+
+    The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
+    minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
+    step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
+    carry Gaussian noise of ``one_step_noise`` (drawn from (seed, 2)); the latent samples are the model's own.
+    """
+    H = cfg.horizon
+    mode = rollout(model, obs, act, context, H, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0]
+    if cfg.samples < 2:
+        return mode, None, mode, None, None
+    with torch.random.fork_rng(devices=[cfg.device] if cfg.device.startswith("cuda") else []):
+        torch.manual_seed(cfg.seed)
+        latent = rollout(model, obs, act, context, H, samples=cfg.samples, mode=False, device=cfg.device,
+                         per_sample_posterior=True, chunk=cfg.chunk)
+    if not cfg.observation_noise or context < 2:
+        return latent.mean(0), latent, mode, None, None
+    noise = one_step_noise(model, obs, act, context, cfg)
+    eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
+    return latent.mean(0), latent + eps * noise.astype(np.float32), mode, latent, noise
+
+
+def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: EvalConfig, progress: bool = True,
+             cache: bool = True, warn=lambda s: print(f"worldmodel evaluate: warning: {s}", file=sys.stderr)):
+    """Evaluate the checkpoints (name or None, path; the first defines the split) on ``data_paths``.
+
+    Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
+    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}}).
+    """
+    from tqdm import tqdm
+
+    from plants.recording import find
+
+    names = _names(checkpoints)
+    main = _load_checkpoint(names[0], checkpoints[0][1], cfg.device)
+    run_cfg = run_config_from_dict(main.state["config"])
+    data = load(data_paths, run_cfg.data, run_cfg.train.seq, cache=cache)
+    diff = describe_difference(main.state["data"], data.describe())
+    if diff:
+        raise DataError(f"{main.path} was trained on other data than {', '.join(map(str, data_paths))}: {diff} "
+                        f"(data plant {_plant(data)}: a checkpoint and data from different plants?)")
+    for w in data.warnings:
+        warn(w)
+    same_split = _same_normalisation(main.model, data.obs_mean, data.obs_std)
+    if not same_split:
+        warn(f"the data's training split differs from {main.path}'s (other normalisation statistics): these are "
+             "not the files it was trained on, and its held-out runs are not known to be unseen")
+    others = [_load_checkpoint(n, p, cfg.device) for n, (_, p) in zip(names[1:], checkpoints[1:])]
+    for other in others:
+        _check_comparable(main, other)
+    context = cfg.context or run_cfg.train.context
+    length = context + cfg.horizon
+    longest = max(len(ep) for ep in data.val)
+    if length > longest:
+        raise DataError(f"context {context} + horizon {cfg.horizon} = {length} steps is longer than every "
+                        f"held-out run (the longest has {longest} steps); lower --horizon or --context")
+    wins = windows(data.val, length, cfg.windows_per_run)
+    runs = np.array([i for i, _ in wins])
+    n_runs = len(np.unique(runs))
+    if n_runs < cfg.min_runs:
+        raise DataError(f"only {n_runs} held-out run(s) of {len(data.val)} ({len(data.train)} runs trained on) "
+                        f"have {length} steps; a spread across runs needs at least {cfg.min_runs} (--min-runs): "
+                        "evaluate on more runs, or train with a larger --validation-fraction")
+    obs, act = window_arrays(data.val, wins, length)
+    truth = obs[:, context:]
+    need = cfg.samples * obs.shape[0] * cfg.horizon * obs.shape[2] * 4
+    if cfg.samples > 1 and need > _MAX_SAMPLE_BYTES:
+        raise DataError(f"{cfg.samples} samples of {len(wins)} windows x {cfg.horizon} steps x {obs.shape[2]} "
+                        f"dimensions need {need / 2**30:.1f} GiB per model; lower --samples or --windows-per-run")
+    std = main.model.obs_std.cpu().numpy().astype(np.float64)
+    labels, channels = _dimension_labels(main.state["data"]["columns"])
+    bar = tqdm(total=2 + len(names), desc="evaluate", unit="model", disable=not progress, file=sys.stderr,
+               dynamic_ncols=True, delay=1.0)
+    points, samples, entries = {}, {}, {}
+    points["persistence"] = persistence(obs, context, cfg.horizon)
+    entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,
+                                                             channels, cfg.lab_threshold)}
+    bar.update(1)
+    arx, lag_scores = _fit_arx(data, cfg, context)
+    arx_name = f"arx({arx.p},{arx.q})"
+    points[arx_name] = arx.predict(obs, act, context, cfg.horizon)
+    if cfg.samples >= 2:
+        samples[arx_name] = arx.predict(obs, act, context, cfg.horizon, cfg.samples,
+                                        np.random.default_rng([cfg.seed, 1]))
+    entries[arx_name] = {"kind": "arx", **score(points[arx_name], samples.get(arx_name), truth, std, runs, channels,
+                                                cfg.lab_threshold),
+                         "p": arx.p, "q": arx.q, "ridge": arx.ridge, "rows": arx.rows,
+                         "spectral_radius": _list(arx.spectral_radius()),
+                         "lag_scores": {str(k): _list(v) for k, v in lag_scores.items()} if lag_scores else None}
+    bar.update(1)
+    for ck in [main, *others]:
+        point, smp, mode, latent, noise = _model_predictions(ck.model, obs, act, cfg, context)
+        points[ck.name] = point
+        if smp is not None:
+            samples[ck.name] = smp
+        mode_by_run = metrics.per_run(metrics.squared_error(mode, truth, std), runs).mean(-1)
+        entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
+                                                           cfg.lab_threshold, latent, noise),
+                            "point": "mean of samples" if smp is not None else "mode rollout",
+                            "nmse_mode": _spread(mode_by_run)}
+        bar.update(1)
+    bar.close()
+    report = {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
+        "config": {"context": context, "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed,
+                   "windows_per_run": cfg.windows_per_run, "lab_threshold": cfg.lab_threshold,
+                   "min_runs": cfg.min_runs, "observation_noise": cfg.observation_noise,
+                   "arx": {"p": arx.p, "q": arx.q, "ridge": cfg.ridge, "auto": cfg.arx_p is None},
+                   "device": cfg.device},
+        "data": {"paths": [str(p) for p in data_paths], "files": len(find(data_paths)),
+                 "plant": _plant(data), "obs_topics": list(data.obs_topics), "action_topics": list(data.action_topics),
+                 "dimensions": labels, "channels": channels, "train_runs": len(data.train),
+                 "heldout_runs": [ep.name for ep in data.val], "runs_evaluated": n_runs,
+                 "windows": [{"run": data.val[i].name, "start": s} for i, s in wins],
+                 "training_split_matches_checkpoint": same_split},
+        "checkpoints": [_checkpoint_entry(ck) for ck in [main, *others]],
+        "versions": _versions(),
+        "models": entries,
+    }
+    arrays = {"context_obs": obs[:, :context], "truth": truth, "runs": runs, "points": points, "samples": samples,
+              "main": main.name, "arx": arx_name}
+    return report, arrays
+
+
+def _names(checkpoints) -> list[str]:
+    """Given names, else the run folder's name; made unique and distinct from the baselines'."""
+    out = []
+    for name, path in checkpoints:
+        base = name or (path.parent.name if path.name == "checkpoint.pt" and path.parent.name else path.stem)
+        candidate, k = base, 2
+        while candidate in out or candidate == "persistence" or candidate.startswith("arx("):
+            candidate, k = f"{base}-{k}", k + 1
+        out.append(candidate)
+    return out
+
+
+def _fit_arx(data: Dataset, cfg: EvalConfig, context: int) -> tuple[ARX, dict]:
+    stats = dict(obs_mean=data.obs_mean, obs_std=data.obs_std, act_mean=data.act_mean, act_std=data.act_std)
+    lag_scores = {}
+    p, q = cfg.arx_p, cfg.arx_q
+    if p is None:
+        p, lag_scores = select_lags(data.train, context, cfg.horizon, ridge=cfg.ridge,
+                                    per_run=cfg.windows_per_run, **stats)
+    q = p if q is None else q
+    if max(p, q) > context:
+        raise DataError(f"ARX lags ({p}, {q}) need a context of at least {max(p, q)} steps, got {context}")
+    return ARX.fit(data.train, p, q, cfg.ridge, **stats), lag_scores
+
+
+def _checkpoint_entry(ck: Loaded) -> dict:
+    m = ck.state["config"]["model"]
+    return {"name": ck.name, "path": ck.path, "step": int(ck.state.get("step", -1)),
+            "model": {k: m.get(k) for k in ("kind", "stochastic", "deter", "stoch", "classes")},
+            "train_steps": ck.state["config"]["train"].get("steps")}
+
+
+def write_json(path: Path, report: dict) -> None:
+    """Write ``report`` atomically (temporary name in the same folder, then a rename); strict JSON."""
+    text = json.dumps(report, indent=1, allow_nan=False)
+    # lists of numbers on one line each (a matrix: one row per line), the rest indented
+    text = re.sub(r"\[\s+([-+0-9.eEnul,\s]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text)
+    write_text_atomic(path, text + "\n")

@@ -1,0 +1,281 @@
+"""The world model: encoder -> latent dynamics (RSSM or transformer) -> decoders per channel group, reward and
+continue heads.
+
+Observations and actions enter in physical units and are normalised with the training split's statistics (stored
+as buffers, so they travel with the checkpoint); the encoder sees symlog of the normalised observation, and each
+decoder predicts symlog of its normalised channel group. ``observe`` and ``imagine`` return predictions in
+physical units again. Shapes: B batch, T time, H horizon, K samples, O observation size, A action size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+from worldmodel.config import PRECISIONS, ModelConfig
+from .rssm import RSSM, LinearNormAct, categorical_kl_terms, mlp_apply, one_hot_index, sg
+from .fused import _bag
+
+
+AUTO_BFLOAT16_WIDTH = 256
+"""'auto' picks bfloat16 for models at least this wide (deter or hidden units)."""
+
+
+def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelConfig | None = None) -> str:
+    """'auto' -> 'bfloat16' on a CPU with AMX tile units for a model of ``cfg`` with deter or hidden >=
+    AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
+    been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
+
+    Measured on this project's 2-core AMX CPU by benchmarks/bench_precision.py (training step, batch 16 x 64, a
+    reactor's 133 observations): bfloat16 takes 0.84-0.86x float32's time at width 256, 0.86-1.02x at 128, and
+    1.07-1.19x at 32 in four of five runs (the casts cost more than the small matmuls save). Reactor models
+    trained either way, five seed pairs at widths 128 and 256, predicted equally well (README, "Speed")."""
+    if name not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    if name != "auto":
+        return name
+    cfg = cfg or ModelConfig()
+    wide = max(cfg.deter, cfg.hidden) >= AUTO_BFLOAT16_WIDTH
+    return "bfloat16" if wide and torch.device(device).type == "cpu" and _cpu_has_amx() else "float32"
+
+
+def _cpu_has_amx() -> bool:
+    """Whether this CPU's AMX tile units are usable (torch enables them on first use; Linux needs a permission)."""
+    try:
+        return bool(torch._C._cpu._init_amx())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def mlp(n_in: int, n_out: int, layers: int, units: int) -> nn.Sequential:
+    mods, n = [], n_in
+    for _ in range(layers):
+        mods.append(LinearNormAct(n, units))
+        n = units
+    mods.append(nn.Linear(n, n_out))
+    return nn.Sequential(*mods)
+
+
+class _LatentLinear(torch.autograd.Function):
+    """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
+    ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
+
+    Backward: the gradient to z is the dense dy @ W_z (the straight-through estimator needs all of it), the weight's
+    [dy^T h, dy^T z] is written into one tensor (no zero-filled slice gradients to add up).
+    """
+
+    @staticmethod
+    def forward(ctx, h, z, index, weight, lo):
+        ctx.save_for_backward(h, z, weight)
+        ctx.lo = lo
+        D = h.shape[-1]
+        x = _bag(index, weight[:, D:].t().contiguous())
+        if lo == h.dtype:
+            return x.addmm_(h, weight[:, :D].t())
+        return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        h, z, weight = ctx.saved_tensors
+        lo, D = ctx.lo, h.shape[-1]
+        mm = torch.mm if lo == dy.dtype else lambda a, b: torch.mm(a.to(lo), b.to(lo)).float()
+        dh = mm(dy, weight[:, :D]) if ctx.needs_input_grad[0] else None
+        dz = mm(dy, weight[:, D:]) if ctx.needs_input_grad[1] else None
+        dw = None
+        if ctx.needs_input_grad[3]:
+            dyt = dy.t()
+            dw = torch.cat([mm(dyt, h), mm(dyt, z)], 1)
+        return dh, dz, None, dw, None
+
+
+_CHUNK = 4096
+"""Rows per chunk when decoding without gradients: the intermediates stay small and in cache."""
+
+
+def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None,
+               lo: torch.dtype = torch.float32) -> torch.Tensor:
+    """``net(cat([h, z], -1))`` for an mlp whose first layer is a LinearNormAct.
+
+    With ``index`` (..., S), the hot rows of a one-hot z, the first matmul is h @ W_h^T plus a sum of rows of W_z^T
+    (no concatenation, no dense matmul over the one-hot part). Without gradients the rows go through in chunks,
+    their matmuls with operands of type ``lo`` (bfloat16: see ``WorldModel.set_precision``).
+    """
+    lead, D = h.shape[:-1], h.shape[-1]
+    h2, z2 = h.reshape(-1, D), z.reshape(-1, z.shape[-1])
+    i2 = None if index is None else index.reshape(-1, index.shape[-1])
+    W = net[0][0].weight if i2 is not None else None
+    if torch.is_grad_enabled():
+        if i2 is None:
+            return mlp_apply(net, torch.cat([h, z], -1), lo)
+        x = _LatentLinear.apply(h2, z2, i2, W, lo)
+        return mlp_apply(net, net[0][2](net[0][1](x)), lo, first=1).unflatten(0, lead)
+    if i2 is not None:
+        table, W_h = W[:, D:].t().contiguous(), W[:, :D].t().to(lo)
+    out = None
+    for start in range(0, h2.shape[0], _CHUNK):
+        rows = slice(start, start + _CHUNK)
+        if i2 is None:
+            x = mlp_apply(net, torch.cat([h2[rows], z2[rows]], -1), lo)
+        else:
+            x0 = _bag(i2[rows], table)
+            x0 = x0.addmm_(h2[rows], W_h) if lo == h.dtype else x0.add_(torch.mm(h2[rows].to(lo), W_h))
+            x = mlp_apply(net, net[0][2](net[0][1](x0)), lo, first=1)
+        if out is None:
+            out = x.new_empty(h2.shape[0], x.shape[-1])
+        out[rows] = x
+    if out is None:  # no rows
+        return net(torch.cat([h, z], -1))
+    return out.unflatten(0, lead)
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """What the model reads: observation groups (name, size) in column order, action size, extra targets."""
+
+    obs_groups: tuple[tuple[str, int], ...]
+    action_size: int
+    has_reward: bool = False
+    has_continue: bool = False
+
+    @property
+    def obs_size(self) -> int:
+        return sum(n for _, n in self.obs_groups)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DataSpec":
+        return cls(tuple((str(g), int(n)) for g, n in d["obs_groups"]), int(d["action_size"]),
+                   bool(d["has_reward"]), bool(d["has_continue"]))
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: ModelConfig, spec: DataSpec):
+        super().__init__()
+        self.cfg, self.spec = cfg, spec
+        self.matmul_dtype, self.precision = torch.float32, "float32"
+        O, A = spec.obs_size, spec.action_size
+        for name, size in (("obs_mean", O), ("obs_std", O), ("act_mean", A), ("act_std", A)):
+            self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
+        self.encoder = mlp(O, cfg.embed, cfg.encoder_layers, cfg.encoder_units)
+        if cfg.kind == "rssm":
+            self.dynamics = RSSM(cfg, cfg.embed, A)
+        else:
+            from .transformer import TransformerDynamics
+
+            self.dynamics = TransformerDynamics(cfg, cfg.embed, A)
+        feat = cfg.deter + cfg.z_size
+        out = 2 if cfg.obs_loss == "gaussian_nll" else 1
+        self.decoders = nn.ModuleDict({name: mlp(feat, size * out, cfg.decoder_layers, cfg.decoder_units)
+                                       for name, size in spec.obs_groups})
+        self.reward_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_reward else None
+        self.cont_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_continue else None
+
+    def set_precision(self, name: str, device: str | torch.device = "cpu") -> "WorldModel":
+        """The operand type of the matmuls that run on many rows at once: encoder, decoders, heads, the prior on
+        all steps, the weight gradients of the filtering loop, and every step of categorical ``imagine``.
+        'float32' or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile units);
+        weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering loop's own per-step
+        matmuls (batch-sized, latency-bound) stay float32. 'auto': see ``resolve_precision`` for ``device``;
+        ``self.precision`` names the one chosen."""
+        name = resolve_precision(name, device, self.cfg)
+        self.precision = name
+        self.matmul_dtype = getattr(torch, name)
+        if hasattr(self.dynamics, "matmul_dtype"):
+            self.dynamics.matmul_dtype = self.matmul_dtype
+        return self
+
+    def set_normalisation(self, obs_mean, obs_std, act_mean, act_std) -> None:
+        for name, value in (("obs_mean", obs_mean), ("obs_std", obs_std), ("act_mean", act_mean),
+                            ("act_std", act_std)):
+            getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32))
+
+    def norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def norm_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self.act_mean) / self.act_std
+
+    def embed(self, obs: torch.Tensor) -> torch.Tensor:
+        """e_t (..., E) from physical observations (..., O)."""
+        return mlp_apply(self.encoder, symlog(self.norm_obs(obs)), self.matmul_dtype)
+
+    def features(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return torch.cat([h, z], -1)
+
+    def decode(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Raw decoder outputs per group (..., size or 2 * size), in symlog-normalised space."""
+        return {name: dec(feat) for name, dec in self.decoders.items()}
+
+    def _latent_index(self, traj: dict) -> torch.Tensor | None:
+        """The hot rows (..., stoch) of a categorical z (one-hot samples), else None; takes "z_index" out of
+        ``traj`` where the dynamics left it there."""
+        index = traj.pop("z_index", None)
+        if self.cfg.stochastic != "categorical" or self.cfg.decoder_layers < 1:
+            return None
+        return one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
+
+    def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
+        """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
+        return {name: _on_latent(dec, h, z, index, self.matmul_dtype) for name, dec in self.decoders.items()}
+
+    def to_physical(self, raw: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Decoder outputs -> predicted observations (..., O) in physical units (the mean for gaussian_nll)."""
+        means = [raw[name][..., :size] for name, size in self.spec.obs_groups]
+        return symexp(torch.cat(means, -1)) * self.obs_std + self.obs_mean
+
+    def observe(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state=None,
+                mode: bool = False) -> dict:
+        """Filter sequences: obs (B, T, O), action (B, T, A), is_first (B, T).
+
+        Returns {"post": {"h", "z", "post"}, "prior": (B, T, P), "kl": (B, T) KL(posterior || prior) summed over
+        the latent variables, "raw": decoder outputs, "pred": (B, T, O) reconstructions, "state": final state,
+        with a reward head "reward" (physical) and "reward_raw" (symlog space), with a continue head "cont_logit"};
+        categorical latents: also "kl_terms", the KL balancing terms (KL(sg(q) || p), KL(q || sg(p))) that the
+        loss uses (the same values as "kl", computed with it).
+        """
+        post, prior, last = self.dynamics.observe(self.embed(obs), self.norm_action(action), is_first, state, mode)
+        h, z = post["h"], post["z"]
+        index = self._latent_index(post)
+        post_probs = post.pop("post_probs", None)  # the posterior's (softmax, unimix) where the dynamics made them
+        raw = self._decode_latent(h, z, index)
+        out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last}
+        if self.cfg.stochastic == "categorical":
+            to_prior, to_post = out["kl_terms"] = categorical_kl_terms(post["post"], prior, self.cfg, post_probs)
+            out["kl"] = to_prior + (to_post - sg(to_post))  # the value once, the gradient to both sides
+        else:
+            out["kl"] = self.dynamics.kl(post["post"], prior)
+        if self.reward_head is not None:
+            out["reward_raw"] = _on_latent(self.reward_head, h, z, index, self.matmul_dtype).squeeze(-1)  # symlog
+            out["reward"] = symexp(out["reward_raw"])
+        if self.cont_head is not None:
+            out["cont_logit"] = _on_latent(self.cont_head, h, z, index, self.matmul_dtype).squeeze(-1)
+        return out
+
+    @torch.no_grad()
+    def imagine(self, start: dict[str, torch.Tensor], action: torch.Tensor, samples: int = 1,
+                mode: bool = False) -> dict:
+        """Roll the prior from ``start`` (observe's final "state": {"h": (B, D), "z": (B, Z), ...}; the transformer
+        keeps its attention history there too) under actions (B, H, A), K = samples times.
+
+        Returns {"h": (K, B, H, D), "z": (K, B, H, Z), "obs": (K, B, H, O) decoded in physical units}.
+        """
+        B = action.shape[0]
+        rep = {k: v.repeat(samples, *([1] * (v.dim() - 1))) for k, v in start.items()}
+        traj = self.dynamics.imagine(rep, self.norm_action(action).repeat(samples, 1, 1), mode)
+        index = self._latent_index(traj)
+        obs = self.to_physical(self._decode_latent(traj["h"], traj["z"], index))
+        return {k: v.unflatten(0, (samples, B)) for k, v in {**traj, "obs": obs}.items()}

@@ -1,0 +1,312 @@
+"""The monitor's scores, their calibration on normal runs, and alarms (the filter and its trace: ``monitor``).
+
+Calibration on normal runs standardises every term (median, robust scale), combines them into one score x_t (their
+maximum, or their sum over sqrt(n); standardised again) and smooths it (EWMA, or a one-sided CUSUM). A third term,
+'shift', watches the mean of the residuals instead: g_t, their multivariate EWMA whitened on normal runs (see
+``shift``), for offsets smaller than the model's per-step error that persist (a sensor bias the controller hides,
+a drift, fouling). A step is flagged where the smoothed score passes its threshold or g_t passes its own; both
+thresholds are the (1 - q) quantiles of their statistics on the calibration runs, q chosen so that the share of
+those runs' steps flagged by either is the target false-alarm rate. The score reported and plotted is the smoothed
+score, raised to g_t mapped onto its scale where that is higher: max(s_t, threshold + (g_t - g_threshold) k),
+k the ratio of their robust scales, so that one threshold line stands for both. An alarm is a stretch of flagged
+steps (gaps of up to ``merge_gap`` steps joined); the fields whose standardised surprise is highest over it are
+the channels that contribute most.
+
+Shapes: T steps, O observation columns, F fields, A actions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import shift as S
+from .filter import MonitorConfig, Trace, fields_of
+
+CALIBRATION_VERSION = 2
+"""Stored with every calibration; another version is not used (the monitor calibrates again)."""
+
+
+@dataclass
+class Calibration:
+    """Per-column floors, the standardisation of every term and of the score, and the threshold."""
+
+    config: MonitorConfig
+    fields: list[str]
+    floor: np.ndarray
+    """(O,) predictive standard-deviation floor, normalised units."""
+    gain: np.ndarray
+    """(A, O) least-squares response of the residual to the action innovation on normal runs: the part of
+    o_t that the action decided at t explains (near zero where the readings are causal)."""
+    term_mean: np.ndarray
+    """(F + 1,) centre (median) of each field's nll, then of kl, on the calibration runs."""
+    term_std: np.ndarray
+    """(F + 1,) their robust scale (1.4826 x median absolute deviation)."""
+    score_mean: float
+    score_std: float
+    threshold: float
+    """Threshold of the smoothed score."""
+    achieved_rate: float
+    """Share of calibration steps above the threshold (at most the target)."""
+    runs: list[str] = field(default_factory=list)
+    steps: int = 0
+    shift: S.ShiftModel | None = None
+    """The 'shift' term's model (None without that term)."""
+    shift_threshold: float = math.inf
+    """Threshold of g_t."""
+    shift_gain: float = 1.0
+    """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
+
+    def to_dict(self) -> dict:
+        return {"version": CALIBRATION_VERSION, "config": self.config.to_dict(), "fields": list(self.fields),
+                "floor": self.floor.tolist(),
+                "gain": self.gain.tolist(),
+                "term_mean": self.term_mean.tolist(), "term_std": self.term_std.tolist(),
+                "score_mean": self.score_mean, "score_std": self.score_std, "threshold": self.threshold,
+                "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps,
+                "shift": None if self.shift is None else self.shift.to_dict(),
+                "shift_threshold": None if self.shift is None else self.shift_threshold,
+                "shift_gain": self.shift_gain}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        """Inverse of ``to_dict``; ValueError for another calibration version."""
+        if d.get("version") != CALIBRATION_VERSION:
+            raise ValueError(f"monitor calibration version {d.get('version')} (this build uses {CALIBRATION_VERSION})")
+        return cls(MonitorConfig.from_dict(d["config"]), list(d["fields"]), np.asarray(d["floor"]),
+                   np.asarray(d["gain"]).reshape(-1, len(d["floor"])), np.asarray(d["term_mean"]),
+                   np.asarray(d["term_std"]), float(d["score_mean"]), float(d["score_std"]), float(d["threshold"]),
+                   float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]),
+                   None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
+                   math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]), float(d["shift_gain"]))
+
+
+def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
+    """(T, O) residual minus the part the action innovation explains: resid - innovation @ gain."""
+    return trace.resid if gain is None else trace.resid - trace.innovation @ gain
+
+
+def field_nll(trace: Trace, floor: np.ndarray, fields: list[tuple[str, slice]],
+              gain: np.ndarray | None = None) -> np.ndarray:
+    """(T, F) Gaussian -log likelihood of each field (of the residual corrected with ``gain``); a field with
+    missing columns is scaled up to its size, NaN when all its columns are missing."""
+    var = trace.spread + floor ** 2
+    nll = 0.5 * (np.log(2 * np.pi * var) + corrected(trace, gain) ** 2 / var)
+    out = np.empty((len(trace), len(fields)))
+    for j, (_, cols) in enumerate(fields):
+        part = nll[:, cols]
+        have = np.isfinite(part).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, j] = np.where(have > 0, np.nansum(part, 1) * part.shape[1] / np.maximum(have, 1), np.nan)
+    return out
+
+
+def terms(trace: Trace, cal: Calibration, fields: list[tuple[str, slice]]) -> np.ndarray:
+    """(T, F + 1) standardised surprise: every field's nll, then kl (NaN for absent fields or unused terms)."""
+    raw = np.concatenate([field_nll(trace, cal.floor, fields, cal.gain), trace.kl[:, None]], 1)
+    z = (raw - cal.term_mean) / cal.term_std
+    if "nll" not in cal.config.terms:
+        z[:, :-1] = np.nan
+    if "kl" not in cal.config.terms:
+        z[:, -1] = np.nan
+    return z
+
+
+def combine(z: np.ndarray, how: str = "max") -> np.ndarray:
+    """(T,) raw score from standardised terms (T, n) (NaN: not available): their maximum, or their sum over
+    sqrt(their number)."""
+    ok = np.isfinite(z)
+    if how == "max":
+        return np.where(ok.any(1), np.max(np.where(ok, z, -np.inf), 1), 0.0)
+    return np.where(ok, z, 0.0).sum(1) / np.sqrt(np.maximum(ok.sum(1), 1))
+
+
+class Smoother:
+    """EWMA or CUSUM of a standardised score, carried across calls; the first ``warmup`` steps are skipped."""
+
+    def __init__(self, cfg: MonitorConfig):
+        self.cfg, self.s, self.t = cfg, 0.0, 0
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        out = np.empty(len(x))
+        c = self.cfg
+        for i, v in enumerate(np.asarray(x, dtype=np.float64)):
+            if self.t < c.warmup:
+                self.s = 0.0
+            elif c.smoothing == "ewma":
+                self.s = (1 - c.alpha) * self.s + c.alpha * v
+            elif c.smoothing == "cusum":
+                self.s = max(0.0, self.s + v - c.cusum_k)
+            else:
+                self.s = v
+            out[i] = self.s
+            self.t += 1
+        return out
+
+
+def smooth(x: np.ndarray, cfg: MonitorConfig) -> np.ndarray:
+    """The smoothed score (T,) of one run's raw scores (T,)."""
+    return Smoother(cfg).update(x)
+
+
+def _surprise_terms(cfg: MonitorConfig) -> bool:
+    return "kl" in cfg.terms or "nll" in cfg.terms
+
+
+def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration) -> np.ndarray:
+    """The reported score (T,): the smoothed score s, raised to threshold + (g - g_threshold) k where that is
+    higher (g: the shift statistic, None without it). It passes the threshold exactly where s or g passes its own."""
+    if cal.shift is None or g is None:
+        return smoothed
+    lifted = cal.threshold + (g - cal.shift_threshold) * cal.shift_gain
+    return np.maximum(smoothed, lifted) if _surprise_terms(cal.config) else lifted
+
+
+def shift_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """(g (n,) or None, the fields' parts of it (n, F), NaN without the shift term) from EWMA states (n, d)."""
+    if states is None:
+        return None, np.full((n, len(cal.fields)), np.nan)
+    return cal.shift.statistic(states), cal.shift.field_scores(states, len(cal.fields))
+
+
+def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
+    """One whole run's {"score" x (T,), "z" (T, F + 1), "smoothed" (T,) the reported score, "shift" g (T,) (NaN
+    without that term), "shift_z" (T, F) the fields' parts of it}: what ``monitor_stream.OnlineMonitor``
+    gives step by step."""
+    x, z = standardised(trace, cal, fields)
+    states = None if cal.shift is None else \
+        S.ShiftTracker(cal.shift, cal.config.warmup).states(corrected(trace, cal.gain))
+    g, shift_z = shift_terms(states, cal, len(x))
+    return {"score": x, "z": z, "smoothed": merged(smooth(x, cal.config), g, cal),
+            "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z}
+
+
+def _joint_rate(s: np.ndarray | None, g: np.ndarray, rate: float) -> float:
+    """The largest q (<= rate) at which the steps over either statistic's (1 - q) quantile are at most ``rate``."""
+    def union(q: float) -> float:
+        over = g > np.quantile(g, 1 - q, method="higher")
+        if s is not None:
+            over |= s > np.quantile(s, 1 - q, method="higher")
+        return float(np.mean(over))
+
+    lo, hi = 0.0, rate
+    if union(hi) <= rate:
+        return hi
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if union(mid) <= rate else (lo, mid)
+    return lo
+
+
+def standardised(trace: Trace, cal: Calibration, fields) -> tuple[np.ndarray, np.ndarray]:
+    """(score x (T,), terms z (T, F + 1)): the raw score standardised with the calibration's mean and std."""
+    z = terms(trace, cal, fields)
+    return (combine(z, cal.config.combine) - cal.score_mean) / cal.score_std, z
+
+
+def robust_center_scale(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Median and 1.4826 x median absolute deviation (the standard deviation for Gaussian data) along ``axis``,
+    NaN left out: normal runs hold rare, huge surprises (fast transients) that must not set the scale."""
+    center = np.nanmedian(x, axis)
+    scale = 1.4826 * np.nanmedian(np.abs(x - np.expand_dims(center, axis)), axis)
+    return center, np.where(np.isfinite(scale) & (scale > 1e-9), scale, 1.0)
+
+
+def action_gain(innovation: np.ndarray, resid: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
+    """(A, O) least squares resid (N, O) ~ innovation (N, A) @ gain, with a small ridge (zero without innovation)."""
+    gram = innovation.T @ innovation
+    if not np.trace(gram) > 0:
+        return np.zeros((innovation.shape[1], resid.shape[1]))
+    return np.linalg.solve(gram + ridge * np.trace(gram) * np.eye(len(gram)), innovation.T @ resid)
+
+
+def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None) -> Calibration:
+    """Fit floors, standardisation and threshold on the traces of normal runs (``trace_run`` of each).
+
+    gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
+    median spread_c) with sigma_c the robust scale of the corrected residual;
+    every term and the combined score are standardised by their median and robust scale; the threshold is the
+    (1 - rate) quantile of the smoothed score over all steps after the warm-up. With the 'shift' term, its model is
+    fitted on the same steps' corrected residuals, and both thresholds are (1 - q) quantiles, q from
+    ``_joint_rate`` so that the steps over either are the target rate.
+    """
+    fields = fields_of(columns)
+    if not traces:
+        raise ValueError("calibration needs at least one normal run")
+    w = cfg.warmup
+    body = [t for t in traces if len(t) > w]
+    if not body:
+        raise ValueError(f"calibration runs must be longer than the warm-up ({w} steps)")
+    resid = np.concatenate([t.resid[w:] for t in body])
+    innovation = np.concatenate([t.innovation[w:] for t in body])
+    ok = np.isfinite(resid).all(1)
+    gain = action_gain(innovation[ok], resid[ok])
+    spread = np.concatenate([t.spread[w:] for t in body])
+    _, sigma = robust_center_scale(resid - innovation @ gain)
+    unexplained = sigma ** 2 - np.nanmedian(spread, 0)
+    floor = np.sqrt(np.maximum(cfg.floor ** 2, np.nan_to_num(unexplained, nan=cfg.floor ** 2)))
+    cal = Calibration(cfg, [n for n, _ in fields], floor, gain, np.zeros(len(fields) + 1), np.ones(len(fields) + 1),
+                      0.0, 1.0, math.inf, 0.0, list(runs or []), int(sum(len(t) - w for t in body)))
+    raw = np.concatenate([np.concatenate([field_nll(t, floor, fields, gain), t.kl[:, None]], 1)[w:] for t in body])
+    cal.term_mean, cal.term_std = robust_center_scale(raw)
+    x = np.concatenate([combine(terms(t, cal, fields), cfg.combine)[w:] for t in body])
+    center, scale = robust_center_scale(x)
+    cal.score_mean, cal.score_std = float(center), float(scale)
+    s = np.concatenate([smooth(standardised(t, cal, fields)[0], cfg)[w:] for t in body])
+    if "shift" not in cfg.terms:
+        cal.threshold = float(np.quantile(s, 1 - cfg.false_alarm_rate, method="higher"))
+        cal.achieved_rate = float(np.mean(s > cal.threshold))
+        return cal
+    resids = [corrected(t, gain) for t in body]
+    cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
+    g = np.concatenate([S.statistic(cal.shift, r, w)[w:] for r in resids])
+    both = _surprise_terms(cfg)
+    q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
+    cal.shift_threshold = float(np.quantile(g, 1 - q, method="higher"))
+    if both:
+        cal.threshold = float(np.quantile(s, 1 - q, method="higher"))
+        cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(g)[1])
+        cal.achieved_rate = float(np.mean((s > cal.threshold) | (g > cal.shift_threshold)))
+    else:
+        cal.threshold, cal.shift_gain = cal.shift_threshold, 1.0
+        cal.achieved_rate = float(np.mean(g > cal.shift_threshold))
+    return cal
+
+
+def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_min: np.ndarray,
+           merge_gap: int = 0, top: int = 3, open_end: bool = False, shift_z: np.ndarray | None = None) -> list[dict]:
+    """Alarms from per-step flags (T,): {"start_step", "end_step" (inclusive), "start_min", "end_min", "score"
+    (highest smoothed score), "channels" (the ``top`` fields by their mean over the alarm of the standardised
+    surprise, or of their part of the shift statistic where that is larger), "contributions" {field: mean
+    standardised surprise, "kl" too}, "shift_contributions" {field: mean part of the shift statistic} (with
+    ``shift_z``), "open" (still on at the last step)}.
+
+    z: (T, F + 1) standardised terms; names: the F field names; t_min: (T,) step times, minutes; shift_z: (T, F)
+    each field's part of the shift statistic (``ShiftModel.field_scores``).
+    """
+    on = np.flatnonzero(flags)
+    if not len(on):
+        return []
+    breaks = np.flatnonzero(np.diff(on) > merge_gap + 1)
+    starts, ends = np.r_[on[0], on[breaks + 1]], np.r_[on[breaks], on[-1]]
+    out = []
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        with np.errstate(invalid="ignore"):
+            mean_z = np.nanmean(np.where(np.isfinite(z[a:b + 1]), z[a:b + 1], np.nan), 0) \
+                if np.isfinite(z[a:b + 1]).any() else np.full(z.shape[1], np.nan)
+        contrib = {n: round(float(v), 3) for n, v in zip([*names, "kl"], mean_z) if np.isfinite(v)}
+        by_field = {n: contrib[n] for n in names if n in contrib}
+        alarm = {"start_step": a, "end_step": b, "start_min": float(t_min[a]), "end_min": float(t_min[b]),
+                 "score": float(np.max(smoothed[a:b + 1])), "channels": [], "contributions": contrib}
+        if shift_z is not None:
+            parts = {n: round(float(v), 3) for n, v in zip(names, shift_z[a:b + 1].mean(0)) if np.isfinite(v)}
+            for n, v in parts.items():
+                by_field[n] = max(by_field.get(n, -math.inf), v)
+            alarm["shift_contributions"] = parts
+        alarm["channels"] = sorted(by_field, key=lambda n: -by_field[n])[:top]
+        alarm["open"] = bool(open_end and b == len(flags) - 1)
+        out.append(alarm)
+    return out
+

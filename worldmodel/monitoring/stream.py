@@ -1,0 +1,256 @@
+"""One run through the online monitor, from the bytes of its recording to scored steps and events.
+
+:class:`OnlineMonitor` scores steps as they come (filter, standardised terms, smoother, the shift term's EWMA
+state, threshold) and keeps the history for the alarms. :class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also
+for a finished file), checks the channels against the model's, aligns them into steps
+(:class:`plants.recording.follow.Aligner`), notes gaps as events (a channel that stops or comes back, NaN
+readings, a file that ends mid-record, damage), holds the last action where one is missing, scores the steps
+(:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one line per step
+to a CSV file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from plants.recording import RecordingError
+from plants.recording.follow import Aligner, Follower, matrix
+
+from worldmodel.errors import DataError
+from worldmodel.model.world_model import WorldModel
+from .filter import SurpriseFilter, fields_of
+from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
+from .shift import ShiftTracker
+
+
+class OnlineMonitor:
+    """Monitor one run as it arrives: ``extend`` with each new stretch of steps; the history stays for alarms."""
+
+    def __init__(self, model: WorldModel, cal: Calibration, columns, device: str = "cpu"):
+        self.cal, self.fields = cal, fields_of(columns)
+        if [n for n, _ in self.fields] != list(cal.fields):
+            raise ValueError("the calibration was made for other observation fields than this model's")
+        self.filter = SurpriseFilter(model, cal.config, device)
+        self.smoother = Smoother(cal.config)
+        self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
+        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_min", "kl", "score", "smoothed", "shift",
+                                                                      "shift_z", "flag", "z", "pred")}
+
+    @property
+    def names(self) -> list[str]:
+        return [n for n, _ in self.fields]
+
+    def extend(self, obs: np.ndarray, action: np.ndarray, t_min: np.ndarray,
+               present: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Score n more steps: obs (n, O), action (n, A), t_min (n,) minutes, present (n, O) bool.
+
+        Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
+        ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
+        parts of it, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
+        observations (physical)}.
+        """
+        t0 = self.filter.t
+        trace = self.filter.extend(obs, action, present)
+        x, z = standardised(trace, self.cal, self.fields)
+        states = None if self.shift is None else self.shift.states(corrected(trace, self.cal.gain))
+        g, shift_z = shift_terms(states, self.cal, len(x))
+        s = merged(self.smoother.update(x), g, self.cal)
+        steps = t0 + np.arange(len(x))
+        flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
+        out = {"t_min": np.asarray(t_min, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
+               "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z, "flag": flag, "z": z,
+               "pred": trace.pred}
+        for k, v in out.items():
+            self.history[k].append(v)
+        return out
+
+    def series(self, key: str) -> np.ndarray:
+        parts = self.history[key]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def alarms(self, open_end: bool = True, top: int = 3) -> list[dict]:
+        """The alarms so far (see :func:`alarms`); with ``open_end`` the last one may still be going on."""
+        if not self.history["flag"]:
+            return []
+        return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
+                      self.series("t_min"), self.cal.config.merge_gap, top, open_end,
+                      None if self.shift is None else self.series("shift_z"))
+
+
+class RunMonitor:
+    """One run through the monitor: read what arrived (:class:`plants.recording.follow.Follower`), align the
+    channels into steps, fill gaps and note them as events, score, and append the scores to a CSV file."""
+
+    def __init__(self, path, model, cal, describe: dict, device: str = "cpu", stall_steps: int = 20,
+                 stall_seconds: float = 5.0, csv_path: Path | None = None):
+        self.path, self.name = Path(path), Path(path).name.removesuffix(".mcap")
+        self.follower = Follower(path)
+        self.model, self.cal = model, cal
+        self.columns = [tuple(c) for c in describe["columns"]]
+        self.obs_topics, self.action_topics = list(describe["obs_topics"]), list(describe["action_topics"])
+        self.monitor = OnlineMonitor(model, cal, self.columns, device)
+        self.stall = (stall_steps, stall_seconds)
+        self.aligner = None
+        self._early: list[tuple[str, np.ndarray, np.ndarray]] = []  # samples that came before every channel did
+        self.t_ns: list[np.ndarray] = []
+        self.events: list[dict] = []
+        self.ground_truth: list[dict] = []
+        self._bad: dict[str, bool] = {}
+        self._last_action = model.act_mean.double().cpu().numpy()
+        self.done = False
+        self.csv_path = csv_path
+        self._csv = None
+        if csv_path is not None:
+            self._csv = open(csv_path, "w", buffering=1)
+            self._csv.write("step,t_min,kl,score,smoothed,threshold,flag\n")
+
+    # --- reading ---------------------------------------------------------------------------------------------
+    def poll(self):
+        """Read and score what arrived: (the follower's update, steps scored now)."""
+        up = self.follower.poll()
+        for topic, spec in up.channels.items():
+            self._check_channel(topic, spec)
+        for e in up.events:
+            self.ground_truth.append({k: v for k, v in e.items() if k != "topic"} | {"t_min": e["t_s"] / 60})
+        for line in up.problems:
+            self._event("damaged", line, None)
+        for topic, (t_ns, cols) in up.samples.items():
+            if topic in self.obs_topics or topic in self.action_topics:
+                self._early.append((topic, t_ns, matrix(self.follower.channels[topic], cols)))
+        if self.aligner is None and (up.finished or all(t in self.follower.channels for t in self._required)):
+            missing = [t for t in self._required if t not in self.follower.channels]
+            if missing:
+                raise DataError(f"{self.path}: no channel {', '.join(missing)} (the model reads "
+                                f"{', '.join(self._required)})")
+            self._make_aligner()
+        if self.aligner is not None:
+            for item in self._early:
+                self.aligner.add(*item)
+            self._early.clear()
+            if up.finished:
+                self.aligner.finish()
+        steps = self._score() if self.aligner is not None else 0
+        self.done = up.finished
+        return up, steps
+
+    def read_finished(self) -> None:
+        """Read a file that is not growing any more to its end (a truncated one up to its last whole record)."""
+        while not self.done:
+            if not self.poll()[0].new_bytes and not self.done:
+                self.stop("the file ends before its footer (truncated, or its writer stopped)")
+
+    def stop(self, reason: str) -> None:
+        """End a stream that did not finish: what is buffered is scored, the reason becomes an event."""
+        if self.follower.file is None:
+            raise RecordingError(f"{self.path}: no such file ({reason})")
+        n = self.follower.incomplete_bytes
+        self.follower.finished = True
+        self.poll()
+        more = f"; it ends mid-record ({n} bytes of an incomplete record)" if n else ""
+        self._event("truncated", f"{reason}{more}; scored its {len(self)} complete steps", None)
+        self.done = True
+
+    @property
+    def _required(self) -> list[str]:
+        return self.obs_topics + self.action_topics
+
+    def _check_channel(self, topic: str, spec) -> None:
+        if topic not in self.obs_topics:
+            return
+        have = [(topic, f.name, f.size) for f in spec.fields]
+        want = [c for c in self.columns if c[0] == topic]
+        if have != want:
+            fmt = lambda cs: ", ".join(f"{n}[{s}]" for _, n, s in cs)  # noqa: E731
+            raise DataError(f"{self.path}: channel {topic} has fields {fmt(have)}; the model reads {fmt(want)}")
+
+    def _make_aligner(self) -> None:
+        sizes = {t: sum(s for tp, _, s in self.columns if tp == t) for t in self.obs_topics}
+        for t in self.action_topics:
+            sizes[t] = sum(f.size for f in self.follower.channels[t].fields)
+        if sum(sizes[t] for t in self.action_topics) != self.model.spec.action_size:
+            raise DataError(f"{self.path}: its actions have {sum(sizes[t] for t in self.action_topics)} values; the "
+                            f"model takes {self.model.spec.action_size}")
+        self.aligner = Aligner(sizes, *self.stall)
+
+    # --- scoring ---------------------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.monitor.filter.t
+
+    def _event(self, kind: str, message: str, step: int | None, channel: str | None = None) -> None:
+        e = {"kind": kind, "message": message, "step": step}
+        if step is not None and self.t_ns:
+            t_all = np.concatenate(self.t_ns)
+            e["t_min"] = float(t_all[min(step, len(t_all) - 1)] / 60e9)
+        if channel:
+            e["channel"] = channel
+        self.events.append(e)
+
+    def _score(self) -> int:
+        st = self.aligner.ready()
+        n = len(st)
+        if not n:
+            return 0
+        t0 = len(self)
+        self.t_ns.append(st.t_ns)
+        for e in st.events:
+            step = t0 + int(np.searchsorted(st.t_ns, round(e["t_s"] * 1e9)))
+            self._event(e["kind"], e["message"], step, e["topic"])
+        obs = np.concatenate([st.rows[t] for t in self.obs_topics], 1)
+        present = np.concatenate([np.repeat(st.present[t][:, None], st.rows[t].shape[1], 1)
+                                  for t in self.obs_topics], 1)
+        action = np.concatenate([st.rows[t] for t in self.action_topics], 1)
+        a_ok = np.concatenate([np.repeat(st.present[t][:, None], st.rows[t].shape[1], 1)
+                               for t in self.action_topics], 1) & np.isfinite(action)
+        self._finite_events(obs, present, action, t0, st.t_ns)
+        for i in range(n):  # a missing or non-finite action: the last one held
+            action[i] = np.where(a_ok[i], action[i], self._last_action)
+            self._last_action = action[i]
+        t_min = st.t_ns / 60e9
+        out = self.monitor.extend(obs, action, t_min, present)
+        if self._csv is not None:
+            thr = self.cal.threshold
+            self._csv.write("".join(f"{t0 + i},{t_min[i]:.10g},{out['kl'][i]:.10g},{out['score'][i]:.10g},"
+                                    f"{out['smoothed'][i]:.10g},{thr:.10g},{int(out['flag'][i])}\n" for i in range(n)))
+            self._csv.flush()
+        return n
+
+    def _finite_events(self, obs, present, action, t0: int, t_ns) -> None:
+        named = [(n, obs[:, c], present[:, c.start]) for n, c in fields_of(self.columns)]
+        named.append(("/".join(self.action_topics) + " (action)", action, np.ones(len(action), bool)))
+        for name, values, here in named:
+            bad = here & ~np.isfinite(values.reshape(len(values), -1)).all(1)
+            prev = self._bad.get(name, False)
+            changes = np.flatnonzero(np.diff(np.r_[prev, bad].astype(np.int8)))
+            for i in changes.tolist():
+                now_bad = bool(bad[i])
+                t = t_ns[i] / 60e9
+                msg = (f"{name}: non-finite readings from t = {t:.2f} min (filled in from the model's prediction, "
+                       f"left out of the score)" if now_bad else f"{name}: finite readings again at t = {t:.2f} min")
+                self._event("nan" if now_bad else "finite_again", msg, t0 + i, name)
+            self._bad[name] = bool(bad[-1]) if len(bad) else prev
+
+    # --- results ---------------------------------------------------------------------------------------------
+    def series(self, key: str) -> np.ndarray:
+        return self.monitor.series(key)
+
+    def threshold_series(self) -> np.ndarray:
+        return np.full(len(self), self.cal.threshold)
+
+    @property
+    def dt_s(self) -> float:
+        t = np.concatenate(self.t_ns) if self.t_ns else np.zeros(0)
+        return float(np.median(np.diff(t))) / 1e9 if len(t) > 1 else 1.0
+
+    def summary(self) -> dict:
+        return {"path": str(self.path), "name": self.name, "steps": len(self), "finished": bool(self.done),
+                "alarms": self.monitor.alarms(open_end=not self.done),
+                "events": sorted(self.events, key=lambda e: (e["step"] is None, e["step"] or 0)),
+                "ground_truth": list(self.ground_truth)}
+
+    def close(self) -> None:
+        self.follower.close()
+        if self._csv is not None:
+            self._csv.close()
+            self._csv = None

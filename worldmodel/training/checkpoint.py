@@ -1,0 +1,47 @@
+"""Checkpoints: model, optimiser, schedule, RNG and sampler state plus the full configuration, written atomically.
+
+A checkpoint is a ``torch.save`` dict loaded with ``weights_only=True`` (no code runs on load). ``FORMAT`` and
+``VERSION`` mark it; anything else is reported as a foreign or corrupt file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from worldmodel.errors import CheckpointError  # noqa: F401 - raised here, importable from here
+
+FORMAT = "worldmodel-checkpoint"
+VERSION = 1
+
+
+
+
+def save(path: str | os.PathLike, payload: dict) -> None:
+    """Write ``payload`` (plus the format marker) to ``path`` via a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load(path: str | os.PathLike, map_location: str = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds of error on damaged bytes
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt or foreign file: "
+                              f"{type(exc).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a worldmodel checkpoint")
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {data.get('version')} is not supported "
+                              f"(this build reads {VERSION})")
+    return data

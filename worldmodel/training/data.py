@@ -1,0 +1,173 @@
+"""Training data from recordings: channel selection, a split by run, normalisation, random subsequences.
+
+Every run becomes arrays obs (T, O), action (T, A) and, where the plant records them, reward (T,) and continue
+(T,) flags (the recorded discount). Observation columns are the fields of the chosen channels, flattened, in
+channel then field order; each channel is one decoder group. Runs are split into training and validation by run,
+never by time; normalisation statistics come from the training split only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plants.recording import Recording, RecordingError, read_many
+
+from worldmodel.config import DataConfig
+from worldmodel.model.world_model import DataSpec
+from worldmodel.errors import DataError  # noqa: F401 - raised here, importable from here
+
+
+
+
+@dataclass
+class Episode:
+    name: str
+    obs: np.ndarray
+    """(T, O) float32, physical units."""
+    action: np.ndarray
+    """(T, A) float32."""
+    reward: np.ndarray | None = None
+    cont: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+@dataclass
+class Dataset:
+    spec: DataSpec
+    obs_topics: tuple[str, ...]
+    action_topics: tuple[str, ...]
+    columns: tuple[tuple[str, str, int], ...]
+    """(topic, field, size) of every observation field, in column order."""
+    train: list[Episode]
+    val: list[Episode]
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    act_mean: np.ndarray
+    act_std: np.ndarray
+    warnings: list[str]
+
+    def describe(self) -> dict:
+        """What a checkpoint must match: channels, fields and sizes."""
+        return {"obs_topics": list(self.obs_topics), "action_topics": list(self.action_topics),
+                "columns": [list(c) for c in self.columns], "spec": self.spec.to_dict()}
+
+
+def group_name(topic: str) -> str:
+    return topic.strip("/").replace("/", "_").replace(".", "_") or "obs"
+
+
+def _default_topics(rec: Recording, key: str, role: str) -> list[str]:
+    topics = rec.metadata.get(key)
+    return list(topics) if topics else rec.topics(role)
+
+
+def _episode(rec: Recording, obs_topics, action_topics, reward_topics) -> Episode:
+    chans = [rec.channel(t) for t in (*obs_topics, *action_topics, *reward_topics)]  # one clear error if absent
+    n = min(len(c) for c in chans)
+    t0 = chans[0].t_ns[:n]
+    for c in chans[1:]:
+        if not np.array_equal(c.t_ns[:n], t0):
+            raise DataError(f"{rec.path}: channels {chans[0].topic} and {c.topic} are not sampled at the same times")
+    obs = np.concatenate([rec.channel(t).matrix()[:n] for t in obs_topics], 1).astype(np.float32)
+    action = np.concatenate([rec.channel(t).matrix()[:n] for t in action_topics], 1).astype(np.float32)
+    reward = cont = None
+    if reward_topics:
+        ch = rec.channel(reward_topics[0])
+        reward = ch.data["reward"][:n].reshape(n).astype(np.float32)
+        if "discount" in ch.data:
+            cont = (ch.data["discount"][:n].reshape(n) > 0).astype(np.float32)
+    return Episode(rec.path, obs, action, reward, cont)
+
+
+def load(paths, cfg: DataConfig, seq: int, cache: bool = True, progress=None) -> Dataset:
+    """Read recordings (files or folders) and prepare them for training with sequences of ``seq`` steps."""
+    try:
+        return _load(read_many(paths, cache=cache, progress=progress), cfg, seq)
+    except RecordingError as exc:
+        raise DataError(str(exc)) from None
+
+
+def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
+    first = runs[0]
+    obs_topics = tuple(cfg.obs) or tuple(_default_topics(first, "observation_channels", "observation"))
+    action_topics = tuple(cfg.action) or tuple(_default_topics(first, "action_channels", "action"))
+    reward_topics = tuple(_default_topics(first, "reward_channels", "reward"))[:1]
+    if not obs_topics:
+        raise DataError(f"{first.path}: no observation channels; name them with --obs")
+    if not action_topics:
+        raise DataError(f"{first.path}: no action channels; name them with --action")
+    columns = tuple((t, f.name, f.size) for t in obs_topics for f in first.channel(t).spec.fields)
+    groups = tuple((group_name(t), sum(f.size for f in first.channel(t).spec.fields)) for t in obs_topics)
+    episodes = []
+    for rec in runs:
+        ep = _episode(rec, obs_topics, action_topics, reward_topics)
+        layout = tuple((t, f.name, f.size) for t in obs_topics for f in rec.channel(t).spec.fields)
+        if layout != columns:
+            raise DataError(f"{rec.path}: its observation fields differ from {first.path}'s; train on one plant")
+        if episodes and ep.action.shape[1] != episodes[0].action.shape[1]:
+            raise DataError(f"{rec.path}: its action size differs from the other runs'")
+        episodes.append(ep)
+    warnings = [w for rec in runs for w in rec.warnings]
+    long_enough = [ep for ep in episodes if len(ep) >= seq]
+    if not long_enough:
+        longest = max(len(ep) for ep in episodes)
+        raise DataError(f"no run is at least {seq} steps long (the longest has {longest}); lower --seq")
+    if len(long_enough) < len(episodes):
+        warnings.append(f"{len(episodes) - len(long_enough)} runs shorter than {seq} steps are left out")
+    if len(long_enough) < 2:
+        raise DataError("need at least 2 runs: validation holds out whole runs")
+    order = np.random.default_rng(cfg.split_seed).permutation(len(long_enough))
+    n_val = max(1, int(round(cfg.validation_fraction * len(long_enough))))
+    val = [long_enough[i] for i in sorted(order[:n_val])]
+    train = [long_enough[i] for i in sorted(order[n_val:])]
+    obs_all = np.concatenate([ep.obs for ep in train])
+    act_all = np.concatenate([ep.action for ep in train])
+    spec = DataSpec(groups, act_all.shape[1], has_reward=reward_topics != (),
+                    has_continue=bool(reward_topics) and train[0].cont is not None)
+    return Dataset(spec, obs_topics, action_topics, columns, train, val,
+                   obs_all.mean(0), _std(obs_all), act_all.mean(0), _std(act_all), warnings)
+
+
+def _std(x: np.ndarray) -> np.ndarray:
+    s = x.std(0)
+    return np.where(s > 1e-6 * (np.abs(x).mean(0) + 1e-12), s, 1.0).astype(np.float32)
+
+
+class SequenceSampler:
+    """Random subsequences of ``seq`` steps from the training runs, every valid start equally likely.
+
+    Each rank of a distributed run draws from its own generator (seed, rank). The generator's state is part of
+    the checkpoint, so a resumed run draws exactly the batches an uninterrupted one would.
+    """
+
+    def __init__(self, episodes: list[Episode], seq: int, batch: int, seed: int, rank: int = 0):
+        self.episodes, self.seq, self.batch = episodes, seq, batch
+        starts = np.array([len(ep) - seq + 1 for ep in episodes], dtype=np.float64)
+        self.p = starts / starts.sum()
+        self.rng = np.random.default_rng([seed, rank])
+
+    def sample(self) -> dict[str, np.ndarray]:
+        """{"obs": (B, T, O), "action": (B, T, A), "is_first": (B, T), optional "reward", "cont"}."""
+        which = self.rng.choice(len(self.episodes), size=self.batch, p=self.p)
+        starts = [self.rng.integers(0, len(self.episodes[i]) - self.seq + 1) for i in which]
+        sl = [(self.episodes[i], s) for i, s in zip(which, starts)]
+        out = {"obs": np.stack([ep.obs[s:s + self.seq] for ep, s in sl]),
+               "action": np.stack([ep.action[s:s + self.seq] for ep, s in sl])}
+        first = np.zeros((self.batch, self.seq), dtype=bool)
+        first[:, 0] = True  # every subsequence starts from the initial state
+        out["is_first"] = first
+        if sl[0][0].reward is not None:
+            out["reward"] = np.stack([ep.reward[s:s + self.seq] for ep, s in sl])
+        if sl[0][0].cont is not None:
+            out["cont"] = np.stack([ep.cont[s:s + self.seq] for ep, s in sl])
+        return out
+
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]

@@ -1,0 +1,277 @@
+"""The trainer: one visible loop. Sample a batch, compute the loss, step AdamW, log, validate, checkpoint.
+
+Under ``torchrun --nproc_per_node=K`` the same loop runs with DistributedDataParallel (gloo on CPU, NCCL on CUDA):
+every rank draws its own sequences, gradients are averaged, rank 0 writes metrics and checkpoints.
+
+Outputs in the run folder: ``checkpoint.pt`` (latest; atomically replaced), ``metrics.jsonl`` (one JSON object per
+logged step or validation), ``config.json`` (the full configuration, for reading without torch).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from worldmodel import __version__
+from . import checkpoint
+from .allocator import keep_freed_memory
+from worldmodel.atomic import write_text_atomic
+from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
+from .data import Dataset, SequenceSampler
+from worldmodel.model.loss import world_model_loss
+from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.evaluation.openloop import horizon_nmse
+from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
+
+
+
+
+def _distributed(device: str) -> tuple[int, int, str]:
+    """(rank, world size, this rank's device). torchrun sets WORLD_SIZE, RANK, LOCAL_RANK and the rendezvous."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, device
+    cuda = device.startswith("cuda")
+    if cuda:
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), world, device
+
+
+def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
+    torch.manual_seed(cfg.train.seed)
+    model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision, device)
+    model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
+    return model.to(device)
+
+
+def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float = 0.0) -> torch.optim.Optimizer:
+    """AdamW; the fused kernel where torch has one for the device (~6x faster than the per-tensor loop on CPU)."""
+    try:
+        return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, eps=1e-6, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, eps=1e-6)
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Learning rate of optimiser step ``step`` (0-based) as a fraction of cfg.lr: linear warm-up over
+    cfg.warmup steps, then constant or half a cosine down to cfg.lr_final_fraction at step cfg.steps - 1."""
+    warm = max(1, cfg.warmup)
+    if step < warm or cfg.lr_schedule == "constant":
+        return min(1.0, (step + 1) / warm)
+    progress = min(1.0, (step - warm + 1) / max(1, cfg.steps - warm))
+    return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _versions() -> dict:
+    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": str(np.__version__),
+            "python": platform.python_version()}
+
+
+def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
+          log=print, stop_after: int | None = None) -> dict:
+    """Train on ``data`` into the folder ``out``; returns the last validation figures.
+
+    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``). stop_after: end after this
+    many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
+    """
+    out = Path(out)
+    keep_freed_memory()
+    if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainError("--device cuda asked for, but torch sees no CUDA device")
+    rank, world, device = _distributed(cfg.train.device)
+    model = build_model(cfg, data, device)
+    opt = make_optimizer(model, cfg.train.lr, cfg.train.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.train))
+    sampler = SequenceSampler(data.train, cfg.train.seq, cfg.train.batch, cfg.train.seed, rank)
+    step = 0
+    ckpt_path = out / "checkpoint.pt"
+    if resume:
+        state = checkpoint.load(ckpt_path)
+        try:
+            saved = run_config_from_dict(state["config"])
+        except (TypeError, ValueError, KeyError):
+            raise TrainError(f"{ckpt_path}: its configuration is not one this version understands") from None
+        if saved != cfg:
+            diff = _config_diff(to_dict(saved), to_dict(cfg))
+            raise TrainError(f"--resume with a changed configuration ({diff}); use a new --out or the same flags")
+        if state["data"] != data.describe():
+            raise TrainError(f"{ckpt_path}: the data's channels differ from the checkpoint's")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sampler.load_state_dict(state["sampler"][rank] if rank < len(state["sampler"]) else state["sampler"][0])
+        torch.set_rng_state(state["torch_rng"])
+        step = int(state["step"])
+    elif ckpt_path.exists():
+        raise TrainError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
+    net = _Loss(model)
+    if world > 1:  # gradients are averaged across ranks during backward
+        net = torch.nn.parallel.DistributedDataParallel(net)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions(),
+                                          "matmul_precision": model.precision})
+
+    def save() -> None:
+        samplers = [sampler.state_dict()]
+        if world > 1:
+            gathered = [None] * world
+            dist.all_gather_object(gathered, sampler.state_dict())
+            samplers = gathered
+        if rank == 0:
+            checkpoint.save(ckpt_path, {
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "sampler": samplers, "torch_rng": torch.get_rng_state(), "step": step, "config": to_dict(cfg),
+                "data": data.describe(), "versions": _versions(), "matmul_precision": model.precision,
+                "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
+                                                                          "act_std")}})
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.train.steps, initial=step, desc="train", unit="step", disable=not progress or rank != 0,
+               dynamic_ncols=True)
+    last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
+    result: dict = {}
+    try:
+        while step < cfg.train.steps:
+            t0 = time.perf_counter()
+            batch = {k: torch.as_tensor(v, device=device) for k, v in sampler.sample().items()}
+            t1 = time.perf_counter()
+            model.train()
+            loss, metrics = net(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip))
+            if not math.isfinite(loss.item()):
+                raise TrainError(f"the loss became {loss.item()} at step {step}; lower --lr")
+            opt.step()
+            sched.step()
+            step += 1
+            done_here += 1
+            wait, busy = wait + (t1 - t0), busy + (time.perf_counter() - t0)
+            bar.update(1)
+            bar.set_postfix(loss=f"{metrics['loss']:.3f}", recon=f"{_recon(metrics):.3f}",
+                            kl=f"{metrics['kl']:.2f}", refresh=False)
+            if rank == 0 and (step % 10 == 0 or step == 1):
+                _append(out / "metrics.jsonl", {"step": step, **metrics, "grad_norm": grad_norm,
+                                                "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+            if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
+                result = validate(model, data, cfg, step)
+                result["data_wait_fraction"] = wait / busy
+                if rank == 0:
+                    _append(out / "metrics.jsonl", result)
+                    log(_format_validation(result))
+            minutes = (time.monotonic() - last_ckpt) / 60
+            if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or \
+                    minutes >= cfg.train.checkpoint_minutes:
+                save()
+                last_ckpt = time.monotonic()
+            if stop_after is not None and done_here >= stop_after:
+                save()
+                break
+    except KeyboardInterrupt:
+        save()
+        bar.close()
+        raise
+    bar.close()
+    if world > 1:
+        result["replica_max_abs_diff"] = _replica_spread(model)
+        if rank == 0:
+            _append(out / "metrics.jsonl", {"step": step, "replica_max_abs_diff": result["replica_max_abs_diff"]})
+    return result
+
+
+def _replica_spread(model: WorldModel) -> float:
+    """Largest difference of any parameter between ranks (0.0 when DDP kept the replicas identical)."""
+    flat = torch.cat([p.detach().flatten() for p in model.parameters()])
+    gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, flat)
+    return max(float((g - gathered[0]).abs().max()) for g in gathered)
+
+
+class _Loss(torch.nn.Module):
+    """The loss as a module, so that DistributedDataParallel sees the forward pass it has to synchronise."""
+
+    def __init__(self, model: WorldModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return world_model_loss(self.model, batch)
+
+
+def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dict:
+    """Validation loss on held-out runs and open-loop normalised MSE at the configured horizons."""
+    model.eval()
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(cfg.train.seed + 7919)
+        val_sampler = SequenceSampler(data.val, cfg.train.seq, cfg.train.batch, cfg.train.seed + 1)
+        device = next(model.parameters()).device
+        batch = {k: torch.as_tensor(v, device=device) for k, v in val_sampler.sample().items()}
+        _, metrics = world_model_loss(model, batch)
+        longest = max(len(ep) for ep in data.val)
+        context = min(cfg.train.context, max(1, longest - max(cfg.train.horizons)))
+        horizons = [h for h in cfg.train.horizons if context + h <= longest]
+        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, device,
+                            samples=cfg.train.validation_samples) if horizons else {}
+    model.train()
+    return {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
+            "val_kl": metrics["kl"], "context": context, **{f"nmse_h{h}": v for h, v in nmse.items()}}
+
+
+def _recon(metrics: dict) -> float:
+    return sum(v for k, v in metrics.items() if k.startswith("recon/"))
+
+
+def _format_validation(r: dict) -> str:
+    nmse = "  ".join(f"h{k[6:]} {v:.3f}" for k, v in r.items() if k.startswith("nmse_h"))
+    return (f"step {r['step']}: val loss {r['val_loss']:.3f} (recon {r['val_recon']:.3f}, kl {r['val_kl']:.2f}); "
+            f"open-loop normalised MSE after {r['context']} context steps: {nmse}; "
+            f"data wait {100 * r.get('data_wait_fraction', 0):.1f} % of step time")
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    """The first setting that differs, as 'section.name was X, now Y' ('' if none)."""
+    for key in a:
+        if isinstance(a[key], dict):
+            d = _config_diff(a[key], b.get(key, {}), f"{prefix}{key}.")
+            if d:
+                return d
+        elif a[key] != b.get(key):
+            return f"{prefix}{key} was {a[key]!r}, now {b.get(key)!r}"
+    return ""
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    write_text_atomic(path, json.dumps(data, indent=1, default=str))
+
+
+def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
+    """A trained model and its checkpoint dict (config, data description, normalisation)."""
+    state = checkpoint.load(path, map_location=device)
+    try:
+        cfg = run_config_from_dict(state["config"])
+        spec = DataSpec.from_dict(state["data"]["spec"])
+        # the precision it was trained under (checkpoints before it was stored: the configured one)
+        model = WorldModel(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "
+                                         f"({type(exc).__name__})") from None
+    return model.to(device).eval(), state
