@@ -22,6 +22,7 @@ from mcap.records import Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from . import codec
+from .columns import sample_period_s
 from .schema import ChannelSpec, message_class_from_schema
 from .writer import FORMAT_VERSION, METADATA_NAME
 
@@ -93,6 +94,13 @@ class Recording:
 
     def topics(self, role: str) -> list[str]:
         return [t for t, c in self.channels.items() if c.role == role]
+
+    @property
+    def sample_period_s(self) -> float:
+        """The sample period, seconds: the metadata's ``sample_period_s``, else the median step of the first
+        observation channel's stamps (any channel's without one), see :func:`.columns.sample_period_s`."""
+        chans = [c for c in self.channels.values() if c.role == "observation"] or list(self.channels.values())
+        return sample_period_s(self.metadata, chans[0].t_ns if chans else ())
 
 
 def _decode_metadata(data: dict[str, str]) -> dict:
