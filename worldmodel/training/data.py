@@ -1,8 +1,9 @@
 """Training data from recordings: channel selection, a split by run, normalisation, random subsequences.
 
 Every run becomes arrays obs (T, O), action (T, A) and, where the plant records them, reward (T,) and continue
-(T,) flags (the recorded discount). Observation columns are the fields of the chosen channels, flattened, in
-channel then field order; each channel is one decoder group. Runs are split into training and validation by run,
+(T,) flags (the recorded discount), with its sample clock: the stamps t_ns (T,) and the sample period. Observation
+columns (:class:`plants.recording.Columns`) are the fields of the chosen channels, flattened, in channel then field
+order; each channel is one decoder group. Runs are split into training and validation by run,
 never by time; normalisation statistics come from the training split only.
 """
 
@@ -12,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plants.recording import Recording, RecordingError, read_many
+from plants.recording import Columns, Recording, RecordingError, read_many
+from plants.recording.columns import group_name  # noqa: F401 - the decoder groups' names, importable from here
 
 from worldmodel.config import DataConfig
 from worldmodel.model.world_model import DataSpec
@@ -30,6 +32,10 @@ class Episode:
     """(T, A) float32."""
     reward: np.ndarray | None = None
     cont: np.ndarray | None = None
+    t_ns: np.ndarray | None = None
+    """(T,) int64: when each step was sampled, ns since the run's start."""
+    sample_period_s: float | None = None
+    """The run's sample period, seconds (``Recording.sample_period_s``)."""
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -40,8 +46,8 @@ class Dataset:
     spec: DataSpec
     obs_topics: tuple[str, ...]
     action_topics: tuple[str, ...]
-    columns: tuple[tuple[str, str, int], ...]
-    """(topic, field, size) of every observation field, in column order."""
+    columns: Columns
+    """Every observation field, in column order."""
     train: list[Episode]
     val: list[Episode]
     obs_mean: np.ndarray
@@ -53,11 +59,7 @@ class Dataset:
     def describe(self) -> dict:
         """What a checkpoint must match: channels, fields and sizes."""
         return {"obs_topics": list(self.obs_topics), "action_topics": list(self.action_topics),
-                "columns": [list(c) for c in self.columns], "spec": self.spec.to_dict()}
-
-
-def group_name(topic: str) -> str:
-    return topic.strip("/").replace("/", "_").replace(".", "_") or "obs"
+                "columns": self.columns.stored(), "spec": self.spec.to_dict()}
 
 
 def _default_topics(rec: Recording, key: str, role: str) -> list[str]:
@@ -80,7 +82,7 @@ def _episode(rec: Recording, obs_topics, action_topics, reward_topics) -> Episod
         reward = ch.data["reward"][:n].reshape(n).astype(np.float32)
         if "discount" in ch.data:
             cont = (ch.data["discount"][:n].reshape(n) > 0).astype(np.float32)
-    return Episode(rec.path, obs, action, reward, cont)
+    return Episode(rec.path, obs, action, reward, cont, t0, rec.sample_period_s)
 
 
 def load(paths, cfg: DataConfig, seq: int, cache: bool = True, progress=None) -> Dataset:
@@ -100,13 +102,12 @@ def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
         raise DataError(f"{first.path}: no observation channels; name them with --obs")
     if not action_topics:
         raise DataError(f"{first.path}: no action channels; name them with --action")
-    columns = tuple((t, f.name, f.size) for t in obs_topics for f in first.channel(t).spec.fields)
-    groups = tuple((group_name(t), sum(f.size for f in first.channel(t).spec.fields)) for t in obs_topics)
+    columns = Columns.of_recording(first, obs_topics)
+    groups = tuple((group_name(t), columns.of_topic(t).width) for t in obs_topics)
     episodes = []
     for rec in runs:
         ep = _episode(rec, obs_topics, action_topics, reward_topics)
-        layout = tuple((t, f.name, f.size) for t in obs_topics for f in rec.channel(t).spec.fields)
-        if layout != columns:
+        if Columns.of_recording(rec, obs_topics) != columns:
             raise DataError(f"{rec.path}: its observation fields differ from {first.path}'s; train on one plant")
         if episodes and ep.action.shape[1] != episodes[0].action.shape[1]:
             raise DataError(f"{rec.path}: its action size differs from the other runs'")
