@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from plants.reactor import campaign, simulate
-from plants.recording import Recording, read
+from plants.recording import Columns, Recording, read
 
 from .errors import DataError
 
@@ -115,12 +115,13 @@ class Candidate:
 
 
 def readings(rec: Recording, columns, action_topics) -> tuple[np.ndarray, np.ndarray]:
-    """A recording's observations (T, O) in the model's ``columns`` [(topic, field, size)] and actions (T, A)."""
+    """A recording's observations (T, O) in the model's ``columns`` (:class:`plants.recording.Columns` or its
+    stored form) and actions (T, A)."""
     obs = []
-    for topic, name, size in columns:
-        values = rec.channel(topic).data.get(name)
-        if values is None or values.reshape(len(values), -1).shape[1] != size:
-            raise DataError(f"{rec.path}: {topic} field {name} of size {size} is not there; the recording's "
+    for c in Columns.of(columns):
+        values = rec.channel(c.topic).data.get(c.field)
+        if values is None or values.reshape(len(values), -1).shape[1] != c.size:
+            raise DataError(f"{rec.path}: {c.topic} field {c.field} of size {c.size} is not there; the recording's "
                             "channels differ from the checkpoint's")
         obs.append(values.reshape(len(values), -1))
     action = [rec.channel(t).matrix() for t in action_topics]
@@ -154,10 +155,10 @@ def simulated_start(columns, action_topics, context: int, seed: int, out_dir) ->
     nominal feed (no disturbances), which the candidates inherit."""
     from plants.reactor import disturbances, sensors
 
-    sizes = {(t, f): n for t, f, n in columns}
+    sizes = {c.key: c.size for c in Columns.of(columns)}
     if ("/cstr/spectrum", "absorbance") not in sizes:
         raise DataError("explore runs reactor (cstr) experiments; this checkpoint was trained on "
-                        f"{', '.join(sorted({t for t, _, _ in columns}))}")
+                        f"{', '.join(sorted({t for t, _ in sizes}))}")
     # a nominal feed keeps Ca + Cb = Caf, so the candidates' pinned initial state is exactly x_{C-1}, and the
     # candidates see the same feed as the context did
     base = simulate.ReactorCampaign(sensors=sensors.SensorConfig(n_wavelengths=sizes["/cstr/spectrum", "absorbance"]),

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from plants.recording import Columns
 from worldmodel import __version__
 from . import metrics
 from worldmodel.atomic import write_text_atomic
@@ -167,16 +168,6 @@ def _plant(data: Dataset) -> str:
         return str(read(data.train[0].name, topics=[]).metadata.get("plant", "unknown"))
     except RecordingError:
         return "unknown"
-
-
-def _dimension_labels(columns) -> tuple[list[str], dict[str, list[int]]]:
-    labels, ranges, i = [], {}, 0
-    for topic, field, size in columns:
-        labels += [f"{topic}.{field}"] if size == 1 else [f"{topic}.{field}[{k}]" for k in range(size)]
-        lo, _ = ranges.get(topic, [i, i])
-        ranges[topic] = [lo, i + size]
-        i += size
-    return labels, ranges
 
 
 def _check_comparable(main: Loaded, other: Loaded) -> None:
@@ -348,7 +339,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         raise DataError(f"{cfg.samples} samples of {len(wins)} windows x {cfg.horizon} steps x {obs.shape[2]} "
                         f"dimensions need {need / 2**30:.1f} GiB per model; lower --samples or --windows-per-run")
     std = main.model.obs_std.cpu().numpy().astype(np.float64)
-    labels, channels = _dimension_labels(main.state["data"]["columns"])
+    columns = Columns.of(main.state["data"]["columns"])
+    labels, channels = columns.labels(), {t: [s.start, s.stop] for t, s in columns.groups.items()}
     bar = tqdm(total=2 + len(names), desc="evaluate", unit="model", disable=not progress, file=sys.stderr,
                dynamic_ncols=True, delay=1.0)
     points, samples, entries = {}, {}, {}

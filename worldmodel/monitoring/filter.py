@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from plants.recording import Columns
 from worldmodel.model.world_model import WorldModel
 
 SMOOTHING = ("ewma", "cusum", "none")
@@ -107,12 +108,9 @@ class MonitorConfig:
 
 
 def fields_of(columns) -> list[tuple[str, slice]]:
-    """(name "topic/field", column slice) of every observation field, from a checkpoint's (topic, field, size)."""
-    out, start = [], 0
-    for topic, name, size in columns:
-        out.append((f"{topic}/{name}", slice(start, start + int(size))))
-        start += int(size)
-    return out
+    """(name "topic/field", column slice) of every observation field, from :class:`plants.recording.Columns` or a
+    checkpoint's (topic, field, size)."""
+    return Columns.of(columns).fields()
 
 
 @dataclass
