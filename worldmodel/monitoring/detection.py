@@ -67,7 +67,7 @@ class Scenario:
 def scenario_of(rec) -> Scenario:
     """The scenario of a reactor recording (``plants.recording.Recording``), from its /events channel."""
     faults = [e for e in rec.events if e.get("kind") == "fault"]
-    dt = float(rec.metadata.get("sample_period_s", 6.0)) / 60
+    dt = rec.sample_period_s / 60
     steps = int(min(len(c) for c in rec.channels.values() if c.role in ("observation", "action")))
     if not faults:
         return Scenario(rec.path, "normal", None, None, steps, dt)

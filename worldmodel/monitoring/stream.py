@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plants.recording import RecordingError
+from plants.recording import Columns, RecordingError
+from plants.recording.columns import sample_period_s
 from plants.recording.follow import Aligner, Follower, matrix
 
 from worldmodel.errors import DataError
@@ -88,7 +89,7 @@ class RunMonitor:
         self.path, self.name = Path(path), Path(path).name.removesuffix(".mcap")
         self.follower = Follower(path)
         self.model, self.cal = model, cal
-        self.columns = [tuple(c) for c in describe["columns"]]
+        self.columns = Columns.of(describe["columns"])
         self.obs_topics, self.action_topics = list(describe["obs_topics"]), list(describe["action_topics"])
         self.monitor = OnlineMonitor(model, cal, self.columns, device)
         self.stall = (stall_steps, stall_seconds)
@@ -159,14 +160,13 @@ class RunMonitor:
     def _check_channel(self, topic: str, spec) -> None:
         if topic not in self.obs_topics:
             return
-        have = [(topic, f.name, f.size) for f in spec.fields]
-        want = [c for c in self.columns if c[0] == topic]
+        have, want = Columns.of_specs([spec]), self.columns.of_topic(topic)
         if have != want:
-            fmt = lambda cs: ", ".join(f"{n}[{s}]" for _, n, s in cs)  # noqa: E731
+            fmt = lambda cs: ", ".join(f"{c.field}[{c.size}]" for c in cs)  # noqa: E731
             raise DataError(f"{self.path}: channel {topic} has fields {fmt(have)}; the model reads {fmt(want)}")
 
     def _make_aligner(self) -> None:
-        sizes = {t: sum(s for tp, _, s in self.columns if tp == t) for t in self.obs_topics}
+        sizes = {t: self.columns.of_topic(t).width for t in self.obs_topics}
         for t in self.action_topics:
             sizes[t] = sum(f.size for f in self.follower.channels[t].fields)
         if sum(sizes[t] for t in self.action_topics) != self.model.spec.action_size:
@@ -217,7 +217,7 @@ class RunMonitor:
         return n
 
     def _finite_events(self, obs, present, action, t0: int, t_ns) -> None:
-        named = [(n, obs[:, c], present[:, c.start]) for n, c in fields_of(self.columns)]
+        named = [(n, obs[:, c], present[:, c.start]) for n, c in self.columns.fields()]
         named.append(("/".join(self.action_topics) + " (action)", action, np.ones(len(action), bool)))
         for name, values, here in named:
             bad = here & ~np.isfinite(values.reshape(len(values), -1)).all(1)
@@ -240,8 +240,9 @@ class RunMonitor:
 
     @property
     def dt_s(self) -> float:
+        """The sample period, seconds: the recording's metadata's, else the median step of the stamps so far."""
         t = np.concatenate(self.t_ns) if self.t_ns else np.zeros(0)
-        return float(np.median(np.diff(t))) / 1e9 if len(t) > 1 else 1.0
+        return sample_period_s(self.follower.metadata, t)
 
     def summary(self) -> dict:
         return {"path": str(self.path), "name": self.name, "steps": len(self), "finished": bool(self.done),
