@@ -48,7 +48,7 @@ def synthetic(T: int = 1000, channels: int = 20, cfg: rollout.RolloutConfig = ro
                               rng.normal(size=(T, O)).astype(np.float32), rng.random(T, np.float32),
                               rng.random((T, 32), np.float32), fc,
                               [{"label": "fault: test", "kind": "fault", "start": 500, "end": T - 1}], None, 3.0,
-                              "bench")
+                              "bench", sample_period_s=6.0)
 
 
 def _median(fn, repeats: int) -> float:

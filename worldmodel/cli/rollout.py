@@ -196,10 +196,12 @@ def cmd_rollout(args) -> int:
 
 def compute(model, describe: dict, recs, arrays, cfg, threshold: float, source: str, progress=None):
     """RunRollout of every recording (arrays: their (obs, action)) and one-line notes for the user."""
+    from plants.recording import Columns
+
     from worldmodel.rerun import rollout
 
     results, notes = [], []
-    columns = tuple(tuple(c) for c in describe["columns"])
+    columns = Columns.of(describe["columns"])
     for rec, (obs, act) in zip(recs, arrays):
         anchors = rollout.anchors_of(len(obs), cfg)
         filtered = rollout.filter_run(model, obs, act, anchors)
@@ -212,7 +214,8 @@ def compute(model, describe: dict, recs, arrays, cfg, threshold: float, source: 
                          "/physics for imagined bodies); drawing the real bodies only")
         results.append(rollout.RunRollout(
             rec.path, str(rec.metadata.get("plant", "")), t_ns, columns, units, obs, filtered["pred"],
-            filtered["kl"], filtered["kl_terms"], fc, rollout.event_intervals(rec, t_ns), bodies, threshold, source))
+            filtered["kl"], filtered["kl_terms"], fc, rollout.event_intervals(rec, t_ns), bodies, threshold, source,
+            sample_period_s=rec.sample_period_s))
     return results, notes
 
 
@@ -248,7 +251,8 @@ def cmd_whatif(args) -> int:
              "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}
     with rerun_writer.recording(args.out, props) as (stream, layout):
         layout["runs"].append(rerun_writer.log_whatif(stream, w, obs, act, t_ns, state["data"]["columns"],
-                                                      args.before, cfg.quantiles))
+                                                      args.before, cfg.quantiles,
+                                                      sample_period_s=rec.sample_period_s))
     print(f"wrote {args.out}: {len(specs)} action sequences ({', '.join(specs)}) from step {args.at} of "
           f"{Path(rec.path).stem}, horizon {cfg.horizon}, {cfg.samples} samples; open it with 'rerun {args.out}'")
     return 0

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from plants.recording import Columns
 from worldmodel.errors import DataError
 
 
@@ -86,8 +87,8 @@ class RunRollout:
     plant: str
     t_ns: np.ndarray
     """(T,) int64 simulated time since the run's start, ns."""
-    columns: tuple[tuple[str, str, int], ...]
-    """(topic, field, size) of the observation fields, in column order."""
+    columns: Columns
+    """The observation fields, in column order."""
     units: dict[tuple[str, str], str]
     real: np.ndarray
     """(T, O) float64: the recorded values, straight from the MCAP columns."""
@@ -106,19 +107,21 @@ class RunRollout:
     """The KL alarm threshold, nats, and where it came from."""
     threshold_source: str = ""
     notes: list[str] = field(default_factory=list)
+    sample_period_s: float = field(kw_only=True)
+    """The run's sample period, seconds (``Recording.sample_period_s``)."""
 
 
 def run_arrays(rec, describe: dict) -> tuple[np.ndarray, np.ndarray]:
     """(obs (T, O), action (T, A)) float64 of a recording in the checkpoint's column layout (``state["data"]``)."""
-    obs_fields = [(t, f, n) for t, f, n in describe["columns"]]
+    obs_fields = Columns.of(describe["columns"])
     for topic in describe["obs_topics"]:
-        layout = [(topic, f.name, f.size) for f in rec.channel(topic).spec.fields]
-        if layout != [c for c in obs_fields if c[0] == topic]:
+        if Columns.of_recording(rec, [topic]) != obs_fields.of_topic(topic):
             raise DataError(f"{rec.path}: the fields of {topic} differ from the checkpoint's; use runs of the "
                             "plant the model was trained on")
     chans = [rec.channel(t) for t in (*describe["obs_topics"], *describe["action_topics"])]
     T = min(len(c) for c in chans)
-    obs = np.concatenate([rec.channel(t).data[f][:T].reshape(T, -1).astype(np.float64) for t, f, _ in obs_fields], 1)
+    obs = np.concatenate([rec.channel(c.topic).data[c.field][:T].reshape(T, -1).astype(np.float64)
+                          for c in obs_fields], 1)
     action = np.concatenate([rec.channel(t).matrix()[:T] for t in describe["action_topics"]], 1)
     if action.shape[1] != describe["spec"]["action_size"]:
         raise DataError(f"{rec.path}: action size {action.shape[1]}, the checkpoint's is "
@@ -272,13 +275,10 @@ def body_poses(rec, columns, ghost_obs: np.ndarray | None) -> dict | None:
     out = {"geoms": geo.extra_value("geoms", []), "names": geo.extra_value("bodies", [])[1:],
            "real_xpos": np.asarray(phys.data["xpos"][:T], np.float64),
            "real_xquat": np.asarray(phys.data["xquat"][:T], np.float64), "ghost_xpos": None, "ghost_xquat": None}
-    offset = 0
-    for topic, name, size in columns:
-        if (topic, name) == ("/physics", "qpos"):
-            break
-        offset += size
-    else:
+    qpos = Columns.of(columns).slices.get(("/physics", "qpos"))
+    if qpos is None:
         return out
+    offset = qpos.start
     if ghost_obs is None:
         return out
     from plants.mujoco import plants as mujoco_plants

@@ -19,6 +19,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from plants.recording import Columns
+from plants.recording.columns import group_name
+
 APP_ID = "worldmodel"
 MAX_SERIES_VIEWS = 16
 """Signal plots (one per observation field) in a run's default grid; further fields are in the file, one click
@@ -37,13 +40,12 @@ def entity(*parts) -> str:
 def column_names(columns) -> list[tuple[tuple[str, ...], str, str, str, int]]:
     """(entity parts, label, topic, field, field size) of every observation column, in column order. Parts are
     (group, field) for a scalar field and (group, field, i) for index i of an array field; group is the topic as a
-    name ('/cstr/sensors' -> 'cstr_sensors'); label 'T_K' or 'qpos_2'."""
+    name ('/cstr/sensors' -> 'cstr_sensors'); label 'T_K' or 'qpos_2'. columns: :class:`plants.recording.Columns`
+    or its stored form."""
     out = []
-    for topic, name, size in columns:
-        group = topic.strip("/").replace("/", "_").replace(".", "_") or "obs"
-        for i in range(size):
-            parts = (group, name) if size == 1 else (group, name, str(i))
-            out.append((parts, name if size == 1 else f"{name}_{i}", topic, name, size))
+    for c, i in Columns.of(columns).dimensions():
+        parts = (group_name(c.topic), c.field) if i is None else (group_name(c.topic), c.field, str(i))
+        out.append((parts, c.field if i is None else f"{c.field}_{i}", c.topic, c.field, c.size))
     return out
 
 
@@ -137,17 +139,15 @@ def log_run(rec, r, every: int, quantiles) -> dict:
                 for e in (imagined, band):
                     rec.send_columns(e, _times(gap, t_ns[gap]), rr.Clear.columns(is_recursive=[False] * len(gap)))
     latest, _ = f.latest()
-    start = 0
-    for topic, field, size in r.columns:
-        if size >= IMAGE_MIN_SIZE:
-            group = column_names([(topic, field, size)])[0][0][0]
-            lo, hi = float(np.min(r.real[:, start:start + size])), float(np.max(r.real[:, start:start + size]))
+    for c, span in Columns.of(r.columns).spans():
+        if c.size >= IMAGE_MIN_SIZE:
+            group = group_name(c.topic)
+            lo, hi = float(np.min(r.real[:, span])), float(np.max(r.real[:, span]))
             for kind, values in (("real", r.real), ("reconstructed", r.pred), ("imagined", latest)):
-                tensor = np.ascontiguousarray(values[:, start:start + size].T, np.float32)  # (size, T)
-                rec.log(entity(run, "images", group, field, kind),
-                        rr.Tensor(tensor, dim_names=[field, "step"], value_range=(lo, hi)), static=True)
-            images.append([group, field])
-        start += size
+                tensor = np.ascontiguousarray(values[:, span].T, np.float32)  # (size, T)
+                rec.log(entity(run, "images", group, c.field, kind),
+                        rr.Tensor(tensor, dim_names=[c.field, "step"], value_range=(lo, hi)), static=True)
+            images.append([group, c.field])
     _log_kl(rec, run, r, steps, t_ns)
     for i, e in enumerate(r.events):
         ev_steps, states = [e["start"]], [e["label"]]
@@ -157,8 +157,8 @@ def log_run(rec, r, every: int, quantiles) -> dict:
         rec.send_columns(entity(run, "events", f"{i}_{e['kind'] or 'event'}"), _times(ev_steps, t_ns[ev_steps]),
                          rr.StateChange.columns(state=states))
     world = r.bodies is not None and _log_bodies(rec, run, r.bodies, steps, t_ns)
-    dt = float(np.median(np.diff(t_ns))) / 1e9 if T > 1 else 1.0
-    return {"name": run, "series": _fields(cols), "images": images, "world": bool(world), "horizon": H, "dt_s": dt}
+    return {"name": run, "series": _fields(cols), "images": images, "world": bool(world), "horizon": H,
+            "dt_s": r.sample_period_s}
 
 
 def _log_kl(rec, run: str, r, steps, t_ns) -> None:
@@ -252,8 +252,9 @@ def spec_label(i: int, spec: str) -> str:
 
 
 def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarray, columns, before: int,
-               quantiles=(0.1, 0.5, 0.9)) -> dict:
-    """Log a :class:`worldmodel.rerun.rollout.WhatIf` beside the recorded values of steps at - before .. at + H."""
+               quantiles=(0.1, 0.5, 0.9), *, sample_period_s: float) -> dict:
+    """Log a :class:`worldmodel.rerun.rollout.WhatIf` beside the recorded values of steps at - before .. at + H;
+    steps past the recording's end are stamped ``sample_period_s`` (seconds) apart."""
     run, T, H = Path(w.name).stem, len(t_ns), w.actions.shape[1]
     window = np.arange(max(0, w.at - before), min(T, w.at + H + 1))
     labels = [spec_label(i, s) for i, s in enumerate(w.specs)]
@@ -266,7 +267,7 @@ def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarr
         rec.log(entity(*base, "real"), rr.SeriesLines(names=[f"{col} recorded"], colors=[REAL]), static=True)
         rec.send_columns(entity(*base, "real"), _times(window, t_ns[window]),
                          rr.Scalars.columns(scalars=real[window, o]))
-        times = _future(w.at + np.arange(H + 1), t_ns)
+        times = _future(w.at + np.arange(H + 1), t_ns, sample_period_s)
         for k, (label, spec) in enumerate(zip(labels, w.specs)):
             colour = PALETTE[k % len(PALETTE)]
             rec.log(entity(*base, label), rr.SeriesLines(names=[f"{spec} {lo}", f"{spec} median", f"{spec} {hi}"],
@@ -278,7 +279,7 @@ def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarr
                 static=True)
         rec.send_columns(entity(run, "whatif", "actions", f"a{a}", "real"), _times(window, t_ns[window]),
                          rr.Scalars.columns(scalars=real_action[window, a]))
-        times = _future(w.at + np.arange(H), t_ns)
+        times = _future(w.at + np.arange(H), t_ns, sample_period_s)
         for k, label in enumerate(labels):
             rec.log(entity(run, "whatif", "actions", f"a{a}", label),
                     rr.SeriesLines(names=[w.specs[k]], colors=[PALETTE[k % len(PALETTE)]]), static=True)
@@ -287,10 +288,10 @@ def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarr
     return {"name": run, "whatif": _fields(cols), "actions": real_action.shape[1], "at": w.at}
 
 
-def _future(steps: np.ndarray, t_ns: np.ndarray) -> list:
-    """Time columns of steps that may run past the recording's end (sim_time extrapolated by the median step)."""
+def _future(steps: np.ndarray, t_ns: np.ndarray, period_s: float) -> list:
+    """Time columns of steps that may run past the recording's end (sim_time extrapolated by the sample period)."""
     last = np.minimum(steps, len(t_ns) - 1)
-    dt = int(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 1
+    dt = round(period_s * 1e9)
     return _times(steps, t_ns[last] + (steps - last) * dt)
 
 
