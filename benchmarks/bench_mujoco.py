@@ -57,10 +57,17 @@ class Report:
             print(json.dumps(self.data, indent=2))
 
 
+def recording_versions() -> dict[str, str]:
+    """The versions a MuJoCo recording's metadata holds (as plants.mujoco.plants.run_campaign writes them)."""
+    from plants.reactor.campaign import versions
+
+    return versions("mujoco", "dm_control", "gymnasium", "mcap", "protobuf")
+
+
 def bench_plant(rep: Report, plant: str, steps: int, repeats: int, folder: Path) -> None:
     sim = mp.make_sim(plant, mp.EpisodeConfig(steps))
     env, n = sim.env, steps - 1
-    versions = mp._versions()
+    versions = recording_versions()
     physics, simulate, write, sizes = [], [], [], []
     for r in range(repeats + 1):  # the first round warms caches and is dropped
         actions = np.random.default_rng(r).uniform(sim.action_space.minimum, sim.action_space.maximum,
@@ -135,7 +142,7 @@ def main(argv=None) -> None:
     rep = Report(args.json)
     rep.info("machine", f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                         f"Python {platform.python_version()}")
-    rep.info("versions", ", ".join(f"{k} {v}" for k, v in mp._versions().items() if k != "python"))
+    rep.info("versions", ", ".join(f"{k} {v}" for k, v in recording_versions().items() if k != "python"))
     rep.info("episodes", f"{args.steps} samples, median of {args.repeats}")
     folder = Path(tempfile.mkdtemp(prefix="bench_mujoco_"))
     try:
