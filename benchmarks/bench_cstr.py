@@ -9,6 +9,7 @@
 5. Loading: plants.recording.read_many() cold (fresh cache folder; the OS page cache stays warm) and from cache.
 
     python benchmarks/bench_cstr.py [--runs 1000] [--steps 600] [--repeats 3] [--json] [--skip-baseline] ...
+                                    [--results [FILE]]   (the table into docs/results.md, section cstr-speed)
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ class Report:
 
     def __init__(self, as_json: bool):
         self.as_json, self.data = as_json, {"machine": {}, "figures": {}}
+        self.shown: dict[str, str] = {}  # key -> the value as printed
 
     def info(self, key: str, value) -> None:
         self.data["machine"][key] = value
@@ -44,6 +46,7 @@ class Report:
             print(f"{key:<10} {value}", flush=True)
 
     def add(self, key, label, value, unit, fmt="{:,.3g}", target=None, detail="") -> None:
+        self.shown[key] = fmt.format(value)
         ok = None if target is None else (value >= target[1] if target[0] == ">=" else value <= target[1])
         self.data["figures"][key] = {"label": label, "value": value, "unit": unit, "detail": detail,
                                      "target": None if target is None else f"{target[0]} {target[1]:g}", "pass": ok}
@@ -57,6 +60,16 @@ class Report:
         if self.as_json:
             print(json.dumps(self.data, indent=2))
 
+    def markdown(self) -> str:
+        """The machine lines and one table row per figure, for docs/results.md."""
+        from worldmodel.results import table
+
+        rows = [[f["label"], f"{self.shown[key]} {f['unit']}".strip(), f["target"] or "",
+                 "" if f["pass"] is None else ("PASS" if f["pass"] else "MISS"), f["detail"]]
+                for key, f in self.data["figures"].items()]
+        info = "".join(f"- {k}: {v}\n" for k, v in self.data["machine"].items() if k != "kept")
+        return info + "\n" + table(["what", "figure", "target", "", "detail"], rows)
+
 
 def median_time(fn, repeats: int):
     """Median wall time of ``repeats`` calls of fn(), and the last call's result."""
@@ -66,14 +79,6 @@ def median_time(fn, repeats: int):
         out = fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), out
-
-
-def cpu_model() -> str:
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        return next(ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 def versions() -> str:
@@ -112,6 +117,9 @@ def main() -> None:
     ap.add_argument("--skip-baseline", action="store_true", help="skip the plain solve_ivp loop (3.)")
     ap.add_argument("--skip-e2e", action="store_true", help="skip run_campaign and read_many (4., 5.)")
     ap.add_argument("--keep", action="store_true", help="keep the temp folder of recordings and caches")
+    from worldmodel.results import add_flag, cpu_model, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
 
     import plants
@@ -206,6 +214,10 @@ def main() -> None:
             else:
                 shutil.rmtree(root, ignore_errors=True)
     rep.finish()
+    if args.results:
+        path = write_section("cstr-speed", rep.markdown(), args.results)
+        if not args.json:
+            print(f"wrote section cstr-speed of {path}")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ The per-sample copy alone (``record``) is also timed in a tight loop, where mach
 Last, a small end-to-end campaign with 2 workers.
 
     python benchmarks/bench_mujoco.py [--plants dmc:cartpole-swingup dmc:cheetah-run] [--steps 1000]
-                                      [--repeats 7] [--runs 8] [--json]
+                                      [--repeats 7] [--runs 8] [--json] [--results [FILE]]
+    (--results: the table into docs/results.md, section mujoco-recording)
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from plants.mujoco.recording import write_episode
 class Report:
     def __init__(self, as_json: bool):
         self.as_json, self.data = as_json, {"machine": {}, "figures": {}}
+        self.shown: dict[str, str] = {}  # key -> the value as printed
 
     def info(self, key, value) -> None:
         self.data["machine"][key] = value
@@ -43,6 +45,7 @@ class Report:
             print(f"{key:<10} {value}", flush=True)
 
     def add(self, key, label, value, unit, fmt="{:,.3g}", target=None, detail="") -> None:
+        self.shown[key] = fmt.format(value)
         ok = None if target is None else value <= target
         self.data["figures"][key] = {"label": label, "value": value, "unit": unit, "target": target, "pass": ok,
                                      "detail": detail}
@@ -55,6 +58,17 @@ class Report:
     def finish(self) -> None:
         if self.as_json:
             print(json.dumps(self.data, indent=2))
+
+    def markdown(self) -> str:
+        """The machine lines and one table row per figure, for docs/results.md."""
+        from worldmodel.results import table
+
+        rows = [[f["label"], f"{self.shown[key]} {f['unit']}".strip(),
+                 "" if f["target"] is None else f"<= {f['target']:g}",
+                 "" if f["pass"] is None else ("PASS" if f["pass"] else "MISS"), f["detail"]]
+                for key, f in self.data["figures"].items()]
+        info = "".join(f"- {k}: {v}\n" for k, v in self.data["machine"].items())
+        return info + "\n" + table(["what", "figure", "target", "", "detail"], rows)
 
 
 def recording_versions() -> dict[str, str]:
@@ -138,9 +152,12 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--runs", type=int, default=8, help="episodes of the end-to-end campaign (0: skip)")
     ap.add_argument("--json", action="store_true")
+    from worldmodel import results
+
+    results.add_flag(ap)
     args = ap.parse_args(argv)
     rep = Report(args.json)
-    rep.info("machine", f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    rep.info("machine", f"{results.cpu_model()}, {os.cpu_count()} cores, "
                         f"Python {platform.python_version()}")
     rep.info("versions", ", ".join(f"{k} {v}" for k, v in recording_versions().items() if k != "python"))
     rep.info("episodes", f"{args.steps} samples, median of {args.repeats}")
@@ -160,6 +177,10 @@ def main(argv=None) -> None:
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     rep.finish()
+    if args.results:
+        path = results.write_section("mujoco-recording", rep.markdown(), args.results)
+        if not args.json:
+            print(f"wrote section mujoco-recording of {path}")
 
 
 if __name__ == "__main__":

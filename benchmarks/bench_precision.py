@@ -5,7 +5,8 @@ A reactor-sized batch (16 x 64 steps, 133 observations: five scalars and a 128-w
 widths 32 (4 x 4 categorical), 128 (16 x 16) and 256 (32 x 32, the standard size). Prints the median step time
 of each and the bfloat16 / float32 ratio; model.AUTO_BFLOAT16_WIDTH is the width from which 'auto' picks bfloat16.
 
-    python benchmarks/bench_precision.py [--repeats 20]
+    python benchmarks/bench_precision.py [--repeats 20] [--results [FILE]]
+    (--results: the table into docs/results.md, section precision-speed)
 """
 
 from __future__ import annotations
@@ -49,13 +50,23 @@ def step_ms(width: int, precision: str, repeats: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
+    from worldmodel import results
+
+    results.add_flag(ap)
     args = ap.parse_args()
     keep_freed_memory()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; auto picks bfloat16 from width "
-          f"{AUTO_BFLOAT16_WIDTH} where the CPU has AMX (here: {resolve_precision('auto')} at 256)")
+    intro = (f"torch {torch.__version__}, {torch.get_num_threads()} threads; auto picks bfloat16 from width "
+             f"{AUTO_BFLOAT16_WIDTH} where the CPU has AMX (here: {resolve_precision('auto')} at 256)")
+    print(intro)
+    rows = []
     for width in SIZES:
         f32, bf16 = (step_ms(width, p, args.repeats) for p in ("float32", "bfloat16"))
         print(f"width {width:>3}: float32 {f32:6.1f} ms, bfloat16 {bf16:6.1f} ms, ratio {bf16 / f32:.2f}")
+        rows.append([width, f"{f32:.1f} ms", f"{bf16:.1f} ms", f"{bf16 / f32:.2f}"])
+    if args.results:
+        body = (f"{intro}; medians of {args.repeats} steps, batch 16 x 64, 133 observations.\n\n"
+                + results.table(["width", "float32", "bfloat16", "bfloat16 / float32"], rows))
+        print(f"wrote section precision-speed of {results.write_section('precision-speed', body, args.results)}")
 
 
 if __name__ == "__main__":

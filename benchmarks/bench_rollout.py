@@ -9,7 +9,8 @@
 
 Medians of --repeats, after one warm-up; process start and checkpoint loading are not included.
 
-    python benchmarks/bench_rollout.py [--repeats 5] [--json]
+    python benchmarks/bench_rollout.py [--repeats 5] [--json] [--results [FILE]]
+    (--results: the table into docs/results.md, section rollout-speed)
 """
 
 from __future__ import annotations
@@ -82,6 +83,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true")
+    from worldmodel import results
+
+    results.add_flag(p)
     args = p.parse_args()
     torch.manual_seed(0)
     cfg = rollout.RolloutConfig()
@@ -103,6 +107,17 @@ def main() -> None:
             figures[f"rollout_{kind}_s"] = _median(whole, args.repeats)
             figures[f"rollout_{kind}_columns"] = int(arrays[0][0].shape[1])
     figures = {k: round(v, 3) if isinstance(v, float) else v for k, v in figures.items()}
+    if args.results:
+        rows = [["write 1000 steps x 20 channels, K 16, every 10, H 20 (synthetic arrays)",
+                 f"{figures['write_20ch_s']:.2f} s", f"{figures['write_20ch_mb']} MB"]]
+        rows += [[f"whole rollout, {kind} 1000 steps ({figures[f'rollout_{kind}_columns']} observation columns), "
+                  "default flags and model size", f"{figures[f'rollout_{kind}_s']:.2f} s", ""]
+                 for kind in ("cstr", "walker")]
+        body = (f"Medians of {args.repeats} (torch threads {torch.get_num_threads()}), target <= {TARGET_S:g} s.\n\n"
+                + results.table(["what", "time", "file"], rows))
+        path = results.write_section("rollout-speed", body, args.results)
+        if not args.json:
+            print(f"wrote section rollout-speed of {path}")
     if args.json:
         print(json.dumps({**figures, "target_s": TARGET_S, "threads": torch.get_num_threads()}))
         return

@@ -6,9 +6,10 @@ Standard work: obs 8, action 2, deter 256, hidden 256, 32 x 32 categorical, MLP 
 The plain version runs prior, posterior and decoder inside the time loop, as the textbook listing does, with the
 same layer sizes: only the placement of the work differs.
 
-Both precisions are timed: float32, and bfloat16 matmul operands (mixed precision; AMX tiles on this CPU).
+Both precisions are timed: float32, and bfloat16 matmul operands (mixed precision; fast where the CPU has AMX).
 
-    python benchmarks/bench_worldmodel.py [--repeats 20] [--json] [--skip-plain]
+    python benchmarks/bench_worldmodel.py [--repeats 20] [--json] [--skip-plain] [--results [FILE]]
+    (--results: the table into docs/results.md, section worldmodel-speed)
 """
 
 from __future__ import annotations
@@ -101,9 +102,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-plain", action="store_true", help="do not time the plain per-step version")
+    from worldmodel import results
+
+    results.add_flag(ap)
     args = ap.parse_args()
     runs = {p: standard_work(repeats=args.repeats, precision=p) for p in ("float32", "bfloat16")}
     plain = {} if args.skip_plain else plain_figures(max(3, args.repeats // 2))
+    if args.results:
+        results.write_section("worldmodel-speed", markdown(runs, plain, args.repeats), args.results)
     if args.json:
         print(json.dumps({"standard_work": runs, **plain}))
         return
@@ -116,6 +122,23 @@ def main() -> None:
             ratio = f"  plain per-step version (float32): {base} ({base / value:.1f}x slower)" if base else ""
             print(f"{precision:<9} {key:<14} {value:>9}   target <= {target:<5} "
                   f"{'PASS' if value <= target else 'MISS'}{ratio}")
+    if args.results:
+        print(f"wrote section worldmodel-speed of {args.results}")
+
+
+def markdown(runs: dict, plain: dict, repeats: int) -> str:
+    """The figures as a table for docs/results.md: one row per precision, the plain version last."""
+    from worldmodel.results import table
+
+    first = runs["float32"]
+    rows = [[p, f"{f['train_step_ms']} ms", f"{f['imagine_s']} s"] for p, f in runs.items()]
+    if plain:
+        rows.append(["plain per-step version, float32", f"{plain['plain_train_step_ms']} ms",
+                     f"{plain['plain_imagine_s']} s"])
+    return (f"torch {first['torch']}, {first['threads']} threads, {first['parameters']:,} parameters; medians of "
+            f"{repeats} training steps and {max(1, repeats // 2)} imaginations.\n\n"
+            + table(["precision", f"training step (target <= {TARGETS['train_step_ms']:g} ms)",
+                     f"imagine 1000 x 50 with decoding (target <= {TARGETS['imagine_s']:g} s)"], rows))
 
 
 if __name__ == "__main__":
