@@ -2,21 +2,21 @@
 and one-step prediction residuals (ARX and the world model's own), all at the same false-alarm rate.
 
     python examples/fault_detection.py [--out recordings/fault-detection] [--train-steps 8000] [--reuse]
+                                       [--results [FILE]]   (the table into docs/results.md)
 
 Every run is closed-loop operation: PI temperature control with set-points 315-335 K (up to the plant's default
-345 K a quarter of the fault-free runs ignite, which would make ignition part of "normal"). About 10 minutes on
-two CPU cores, most of it training; ``--reuse`` rescoring takes under a minute.
+345 K a quarter of the fault-free runs ignite, which would make ignition part of "normal"). Most of the time goes
+to training; ``--reuse`` rescores with the recordings and the model found in OUT.
 
 The model gives every channel the same share of the reconstruction loss (``--recon-weighting groups``): with the
-default per-dimension weighting the 128-wavelength spectrum outweighs the five scalar readings 25 to 1, and after
-8000 steps the model reconstructs the reactor temperature with about twice the error (0.71 K against 0.37 K,
-robust RMS on normal runs). Its learning rate decays along a cosine (``--lr-schedule cosine``): 0.29 K against
-0.37 K. ``--train-steps 2000`` takes a quarter of the training time; in one such run the detection rates came
-within 2 points of 8000 steps', but the false-alarm rate on the normal test runs was 1.5 %, over the 1 % target.
+default per-dimension weighting the 128-wavelength spectrum outweighs the five scalar readings 25 to 1, and the
+model reconstructs the reactor temperature less well. Its learning rate decays along a cosine
+(``--lr-schedule cosine``), for finer reconstructions. Fewer ``--train-steps`` train faster, at the risk of a
+false-alarm rate over the target on the normal test runs.
 
 The thresholds are calibrated on the 20 held-out training runs and ``--calibration-runs`` (40) more normal runs
-that no model was trained on: with the 20 alone, the false-alarm rate on one seed's normal test runs was 1.8 %
-(0.2 % with the 60), as a 99th percentile of a smoothed statistic over 20 runs rests on a handful of excursions.
+that no model was trained on: a 99th percentile of a smoothed statistic over 20 runs alone rests on a handful of
+excursions. What each of these choices measured, and the detection tables (``--results``), are in docs/results.md.
 
 1. Simulates normal runs (no faults) for training and calibration, separate normal runs for the false-alarm rate,
    and fault scenarios: every fault kind x two magnitudes (the ends of its default range) x ``--onsets`` random
@@ -177,6 +177,9 @@ def main() -> None:
     ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    from worldmodel.results import add_flag, code, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
     if args.calibration_runs == 1:
         ap.error("--calibration-runs must be 0 or at least 2")
@@ -261,13 +264,22 @@ def main() -> None:
     detection.write_png(out / "fault_detection.png", tab,
                         f"reactor fault detection at a {args.false_alarm_rate:.0%} false-alarm rate "
                         f"({len(paths['faults'])} fault runs, {len(paths['normal-test'])} normal runs)")
-    print(detection.format_table(tab))
-    print("targets (wm_surprise):")
+    lines = [detection.format_table(tab), "targets (wm_surprise):"]
     for name, t in tab["targets"].items():
         value = t.get("value", t.get("ratio"))
         shown = "-" if value is None else f"{value:.3f}"
         beside = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
-        print(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
+        lines.append(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
+    print("\n".join(lines))
+    if args.results:
+        setup = tab["setup"]
+        body = (f"Seed {args.seed}: {setup['fault_runs']} fault runs and {setup['test_normal_runs']} normal test runs; "
+                f"a {setup['model']['deter']}-wide RSSM ({setup['model']['stoch']} x {setup['model']['classes']}) "
+                f"trained {setup['checkpoint_step']} steps on {setup['training_runs']} normal runs, thresholds "
+                f"calibrated on {setup['calibration_runs']} normal runs to a {args.false_alarm_rate:.0%} "
+                f"false-alarm rate.\n\n" + code("\n".join(lines)))
+        name = f"fault-detection-seed-{args.seed}"
+        print(f"wrote section {name} of {write_section(name, body, args.results)}")
     print(f"wrote {out / 'fault_detection.json'} and {out / 'fault_detection.png'} in "
           f"{time.perf_counter() - started:.0f} s")
 

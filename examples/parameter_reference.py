@@ -2,6 +2,7 @@
 flag that reads the plant's true catalyst activity and heat transfer, at the same false-alarm rate.
 
     python examples/parameter_reference.py OUT [--false-alarm-rate 0.01] [--warmup 30] [--persist 1 5 10 20]
+                                           [--results [FILE]]   (the table into docs/results.md)
 
 OUT is a folder of ``examples/fault_detection.py``. Both faults act through a multiplier that every reactor
 recording holds as ground truth in /cstr/state: catalyst_decay through k_factor (k0's), fouling through UA_factor.
@@ -60,6 +61,9 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
     ap.add_argument("--persist", type=int, nargs="+", default=[1, 5, 10, 20],
                     help="persistence windows m, samples (1 5 10 20)")
+    from worldmodel.results import add_flag, code, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
     if not 0 < args.false_alarm_rate < 1 or args.warmup < 0 or min(args.persist) < 1:
         ap.error("--false-alarm-rate must be within (0, 1), --warmup >= 0, every --persist >= 1")
@@ -76,7 +80,8 @@ def main() -> int:
         return 1
     report = {"false_alarm_rate": args.false_alarm_rate, "warmup": args.warmup, "normal_runs": len(states),
               "faults": {}}
-    print(f"parameter reference: {len(states)} normal runs, false-alarm rate {args.false_alarm_rate:.2%}")
+    lines = [f"parameter reference: {len(states)} normal runs, false-alarm rate {args.false_alarm_rate:.2%}"]
+    print(lines[0])
     for kind, field in FACTORS.items():
         runs = [(sc, st[field]) for sc, st in faulted if sc.kind == kind]
         if not runs:
@@ -87,10 +92,14 @@ def main() -> int:
             report["faults"][kind]["by_persistence"][str(m)] = ref
             mags = "  ".join(f"{k}: {v:.0%}" for k, v in ref["by_magnitude"].items())
             delay = "-" if ref["delay_min"] is None else f"{ref['delay_min']:.1f} min"
-            print(f"  {kind:<15} m={m:<3} deficit > {ref['threshold']:.3f}: detection {ref['fdr']:.0%}, "
-                  f"delay {delay} ({ref['detected']}/{ref['scenarios']})  by magnitude {mags}")
+            lines.append(f"  {kind:<15} m={m:<3} deficit > {ref['threshold']:.3f}: detection {ref['fdr']:.0%}, "
+                         f"delay {delay} ({ref['detected']}/{ref['scenarios']})  by magnitude {mags}")
+            print(lines[-1])
     detection.write_json(args.out / "parameter_reference.json", report)
     print(f"wrote {args.out / 'parameter_reference.json'}")
+    if args.results:
+        body = f"On the fault-detection campaign in `{args.out}`.\n\n" + code("\n".join(lines))
+        print(f"wrote section parameter-reference of {write_section('parameter-reference', body, args.results)}")
     return 0
 
 

@@ -1,6 +1,6 @@
 """How well could any model predict these reactor runs? The reactor's own equations, scored beside an evaluation.
 
-    python examples/prediction_floor.py REPORT [--out DIR]
+    python examples/prediction_floor.py REPORT [--out DIR] [--results [FILE]]   (the table into docs/results.md)
 
 REPORT is the folder of a ``worldmodel evaluate`` report on reactor recordings. On the same held-out windows, the
 physics forecast (plants/reactor/forecast.py) starts from the true state recorded at the end of each context and
@@ -63,6 +63,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("report", type=Path, help="folder of a worldmodel evaluate report (its metrics.json)")
     ap.add_argument("--out", type=Path, default=None, help="where floor.json and floor.png go (default: REPORT)")
+    from worldmodel.results import add_flag, code, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
     path = args.report / "metrics.json" if args.report.is_dir() else args.report
     try:
@@ -87,19 +90,25 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "floor.json", json.dumps(merged, indent=1))
     common.nmse_overlay(merged, out / "floor.png", "open-loop error against the reactor's own forecast")
-    print(common.table(merged))
+    lines = [common.table(merged)]
     h = min(20, report["config"]["horizon"])
     at = {name: m["nmse"]["mean"][h - 1] for name, m in merged["models"].items()}
     linear = min((v for n, v in at.items() if report["models"].get(n, {}).get("kind") == "arx"), default=None)
     best = at[NAMES["known"]]
     if linear is not None and linear > best:
-        print(f"\nat horizon {h}: best linear baseline {linear:.4f}, physics forecast {best:.4f} "
-              f"(ratio {best / linear:.2f})")
+        lines.append(f"\nat horizon {h}: best linear baseline {linear:.4f}, physics forecast {best:.4f} "
+                     f"(ratio {best / linear:.2f})")
         for name, m in report["models"].items():
             if m["kind"] == "world_model":
-                print(f"  {name}: {at[name]:.4f} (ratio {at[name] / linear:.2f}), "
-                      f"{(linear - at[name]) / (linear - best):.0%} of the physics forecast's gain over it")
+                lines.append(f"  {name}: {at[name]:.4f} (ratio {at[name] / linear:.2f}), "
+                             f"{(linear - at[name]) / (linear - best):.0%} of the physics forecast's gain over it")
+    print("\n".join(lines))
     print(f"\nwrote {out / 'floor.json'}, {out / 'floor.png'}")
+    if args.results:
+        cfg, data = report["config"], report["data"]
+        body = (f"Normalised MSE on the held-out windows of `{path}` ({len(data['windows'])} windows, context "
+                f"{cfg['context']}, horizon {cfg['horizon']}).\n\n" + code("\n".join(lines)))
+        print(f"wrote section prediction-floor of {write_section('prediction-floor', body, args.results)}")
     return 0
 
 

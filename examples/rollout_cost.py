@@ -1,6 +1,7 @@
 """Rollout cost vs horizon: RSSM against the causal transformer, measured (the seed chapter's O(H) vs O(H^2)).
 
     python examples/rollout_cost.py [--batch 64] [--horizons 10 25 50 100 200 400] [--out recordings/rollout-cost]
+                                    [--results [FILE]]   (the table into docs/results.md)
 
 Times ``imagine`` (no decoding) for the RSSM, the transformer with its KV cache (one new token per step, attention
 over the history: O(H) tokens of work per step, O(H^2) overall in attention) and the transformer recomputing every
@@ -49,6 +50,9 @@ def main() -> None:
     ap.add_argument("--no-cache-up-to", type=int, default=200,
                     help="longest horizon timed for the transformer without its cache (it grows as H^2)")
     ap.add_argument("--out", type=Path, default=Path("recordings/rollout-cost"))
+    from worldmodel.results import add_flag, table, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
     torch.manual_seed(0)
     spec = DataSpec((("obs", 8),), 2)
@@ -98,6 +102,16 @@ def main() -> None:
     write_atomic(args.out / "cost.png", lambda p: fig.savefig(p, dpi=120))
     print(f"growth exponents (cost ~ H^p between the two longest horizons): {result['exponent']}")
     print(f"wrote {args.out / 'cost.json'} and {args.out / 'cost.png'}")
+    if args.results:
+        cells = [[r["horizon"], *(f"{r[k]:.3g} s" if k in r else "-" for k in
+                                  ("rssm_s", "transformer_cached_s", "transformer_uncached_s"))] for r in rows]
+        e = result["exponent"]
+        body = (f"`imagine` of {B} trajectories, untrained standard-size models, medians of {args.repeats} "
+                f"(torch {torch.__version__}, {result['threads']} threads); growth exponents between the two longest "
+                f"horizons (cost ~ H^p): RSSM {e['rssm_s']}, transformer with KV cache {e['transformer_cached_s']}, "
+                f"without {e['transformer_uncached_s']}.\n\n"
+                + table(["horizon H", "RSSM", "transformer, KV cache", "transformer, no cache"], cells))
+        print(f"wrote section rollout-cost of {write_section('rollout-cost', body, args.results)}")
 
 
 if __name__ == "__main__":

@@ -2,12 +2,13 @@
 observed ones, plot four state dimensions, report the normalised MSE at horizons 5, 10, 20 and 40, and whether the
 world model beats persistence and ARX at every horizon from 5 on.
 
-    python examples/try_it_cartpole.py [--episodes 40] [--steps 2000] [--out recordings/try-it]
+    python examples/try_it_cartpole.py [--episodes 40] [--steps 2000] [--out recordings/try-it] [--results [FILE]]
 
 The world model is scored against persistence and ARX on the held-out episodes by ``worldmodel evaluate``
 (metrics.json, nmse_vs_horizon.png, traces.png in OUT/evaluation); this script adds tryit.png: for one held-out
 episode, the observed context, what happened, and the imagined median with its 5-95 % band from 16 samples, for
-cart position, pole angle, cart velocity and pole angular velocity. About 2.5 minutes on 2 CPU cores.
+cart position, pole angle, cart velocity and pole angular velocity. ``--results`` writes the table into
+docs/results.md.
 """
 
 from __future__ import annotations
@@ -48,11 +49,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000, help="optimiser steps")
     ap.add_argument("--obs-loss", default="gaussian_nll", choices=("gaussian_nll", "symlog_mse"),
                     help="reconstruction loss; the Gaussian NLL learns each dimension's spread and fits the first "
-                         "horizons of this noise-free plant more closely than symlog MSE, train's default (at 2000 "
-                         "steps h5 0.013 against 0.020, h20 0.076 against 0.069)")
+                         "horizons of this noise-free plant more closely than symlog MSE, train's default "
+                         "(docs/results.md)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--again", action="store_true", help="retrain even if a finished run is there")
     ap.add_argument("--out", type=Path, default=Path("recordings/try-it"))
+    from worldmodel.results import add_flag, code, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
 
     data = common.simulate("dmc:cartpole-swingup", args.out / "data", args.episodes, args.episode_steps, args.seed,
@@ -87,11 +91,18 @@ def main() -> None:
     common.save(fig, args.out / "tryit.png")
 
     print("\nnormalised MSE (1 = training mean) after 5 observed steps:")
-    print(common.table(report, horizons=(5, 10, 20, 40)))
+    tab = common.table(report, horizons=(5, 10, 20, 40))
+    print(tab)
     worse = [h for h in range(5, HORIZON + 1) if report["models"]["rssm"]["nmse"]["mean"][h - 1]
              >= min(report["models"][b]["nmse"]["mean"][h - 1] for b in report["models"] if b != "rssm")]
-    print("the RSSM beats persistence and ARX at every horizon >= 5" if not worse else
-          f"the RSSM does not beat both baselines at horizons {worse}")
+    verdict = ("the RSSM beats persistence and ARX at every horizon >= 5" if not worse else
+               f"the RSSM does not beat both baselines at horizons {worse}")
+    print(verdict)
+    if args.results:
+        body = (f"Normalised MSE (1 = training mean) after {CONTEXT} observed steps: {args.episodes} episodes of "
+                f"{args.episode_steps} steps ({args.policy} policy), a 128-wide RSSM (16 x 16) trained {args.steps} "
+                f"steps with {args.obs_loss}, seed {args.seed}.\n\n" + code(tab + "\n" + verdict))
+        print(f"wrote section try-it-cartpole of {write_section('try-it-cartpole', body, args.results)}")
     print(f"\nplots: {args.out / 'tryit.png'}, {args.out / 'evaluation' / 'nmse_vs_horizon.png'}, "
           f"{args.out / 'evaluation' / 'traces.png'}; numbers: {args.out / 'evaluation' / 'metrics.json'}")
 

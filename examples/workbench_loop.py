@@ -1,7 +1,7 @@
 """The workbench loop end to end: simulate reactor runs, train a small world model, then let it decide which
 candidate experiments need the real plant.
 
-    python examples/workbench_loop.py [--out recordings/workbench] [--seed 0] [--train-steps 800]
+    python examples/workbench_loop.py [--out recordings/workbench] [--seed 0] [--train-steps 800] [--results [FILE]]
 
 1. simulates 24 training runs and 6 held-out runs (mixed coolant policies, no faults) into OUT/data, OUT/heldout
 2. trains a small RSSM on the training runs into OUT/model
@@ -10,7 +10,7 @@ candidate experiments need the real plant.
    candidates and threshold from the most violent held-out run (--reference), into OUT/explore-hot
 
 and prints both reports (real runs against always-real, the accepted prediction error) and where the files went.
-About two minutes on 2 CPU cores. Replaces its own earlier output.
+Replaces its own earlier output. ``--results`` writes both reports' figures into docs/results.md.
 """
 
 import argparse
@@ -37,6 +37,9 @@ def main_example() -> int:
     ap.add_argument("--train-steps", type=int, default=800)
     ap.add_argument("--candidates", type=int, default=24)
     ap.add_argument("--horizon", type=int, default=20, help="experiment length, samples of 0.1 min")
+    from worldmodel.results import add_flag, table, write_section
+
+    add_flag(ap)
     args = ap.parse_args()
     started = time.perf_counter()
 
@@ -81,6 +84,23 @@ def main_example() -> int:
           "for, and of the accepted ones, simulated afterwards only to score them), start/ (the simulated "
           "context of the quiet start). "
           f"Try: worldmodel info {quiet}/start/run-00000.mcap")
+    if args.results:
+        def fmt(x):
+            return "-" if x is None else f"{x:.4f}"
+
+        rows = []
+        for start, folder in (("quiet start", quiet), (f"hottest held-out run ({hottest.name})", hot)):
+            r = json.loads((folder / "report.json").read_text())
+            rows.append([start, r["threshold"] if isinstance(r["threshold"], str) else f"{r['threshold']:.4g}",
+                         f"{r['real_runs_total']} of {r['always_real_runs']}", r["saved_runs"], r["accepted"],
+                         fmt(r["accepted_nmse_mean"]), fmt(r["accepted_nmse_max"]), r["accepted_over_tolerance"]])
+        body = (f"{args.candidates} open-loop candidates of {args.horizon} steps, a {cfg.model.deter}-wide RSSM "
+                f"({cfg.model.stoch} x {cfg.model.classes}) trained {args.train_steps} steps, seed {args.seed}; the "
+                "threshold calibrated on windows of the held-out runs from the quiet start and reused from the "
+                "hottest one.\n\n"
+                + table(["start", "threshold", "real runs (with calibration)", "saved", "accepted",
+                         "accepted nMSE mean", "worst", "over tolerance"], rows))
+        print(f"wrote section workbench-loop of {write_section('workbench-loop', body, args.results)}")
     return 0
 
 
