@@ -60,3 +60,30 @@ def test_the_command_line_names_the_script_as_typed(tmp_path, monkeypatch):
     assert results.command_line([str(tmp_path / "benchmarks" / "b.py"), "--runs", "2 3"]) == \
         "python benchmarks/b.py --runs '2 3'"
     assert results.command_line(["worldmodel", "bench"]) == "worldmodel bench"
+
+
+def test_an_example_writes_its_section_only_when_asked(tmp_path):
+    """examples/parameter_reference.py on a tiny campaign: without --results the results file is not touched;
+    with it, the printed table lands in its section."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from worldmodel.cli import main
+
+    out = tmp_path / "fd"
+    common = ["--steps", "100", "--policy", "pi", "--quiet"]
+    assert main(["simulate", "cstr", "--runs", "2", "--seed", "0", "--out", str(out / "normal"), *common]) == 0
+    assert main(["simulate", "cstr", "--runs", "1", "--seed", "1", "--fault", "fouling:0.05@2", "--out",
+                 str(out / "faults"), *common]) == 0
+    script = [sys.executable, str(Path(__file__).resolve().parents[1] / "examples" / "parameter_reference.py"),
+              str(out), "--persist", "1"]
+    file = tmp_path / "results.md"
+    res = subprocess.run(script, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and not file.exists(), res.stderr[-2000:]
+    res = subprocess.run(script + ["--results", str(file)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    text = file.read_text()
+    section = text[text.index("<!-- results:parameter-reference -->"):]
+    assert "parameter_reference.py" in section.splitlines()[1] and "fouling" in section
+    assert "<!-- /results:parameter-reference -->" in section
