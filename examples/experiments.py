@@ -16,7 +16,7 @@ collapse: Gaussian against categorical posterior: the KL(posterior || prior) per
           gives.
 
 Everything goes under --out (default recordings/experiments/PLANT); data and finished runs are reused when the
-script runs again (--again retrains). Small defaults: a few minutes per experiment on 2 CPU cores.
+script runs again (--again retrains). Small defaults, so that each experiment runs on a laptop CPU.
 """
 
 from __future__ import annotations

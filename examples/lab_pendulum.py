@@ -5,7 +5,7 @@ the stochastic capacity (4 x 4, 16 x 16, 32 x 32 categoricals)?
 
 The prediction horizon is the first horizon at which the mean normalised MSE on held-out episodes exceeds 0.1.
 Runs examples/experiments.py's capacity experiment on dmc:pendulum-swingup; prints the table and where the
-overlay plot went. About 15-25 minutes on 2 CPU cores.
+overlay plot went. It trains three models: the slowest of the examples.
 """
 
 from __future__ import annotations

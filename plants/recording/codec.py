@@ -1,6 +1,6 @@
 """Columnar protobuf encoding and decoding of numeric channels.
 
-Encoding a run message by message through protobuf objects costs ~20 us per spectrum; here a whole column block
+Encoding a run message by message through protobuf objects costs Python calls per message; here a whole column block
 is laid out at once with numpy. Every field is written, zeros included (valid protobuf: a reader accepts explicit
 defaults), so all messages of a numeric channel have one fixed layout:
 

@@ -1,4 +1,4 @@
-"""``worldmodel demo``: the whole pipeline as far as it exists, on small defaults, in a few minutes on 2 cores.
+"""``worldmodel demo``: the whole pipeline as far as it exists, on small defaults.
 
 Simulate a reactor campaign with faults, describe it, train a small world model on it and print its validation
 figures. Everything goes under ``recordings/`` (the demo replaces its own earlier output).

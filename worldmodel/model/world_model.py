@@ -29,10 +29,9 @@ def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelC
     AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
     been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
 
-    Measured on this project's 2-core AMX CPU by benchmarks/bench_precision.py (training step, batch 16 x 64, a
-    reactor's 133 observations): bfloat16 takes 0.84-0.86x float32's time at width 256, 0.86-1.02x at 128, and
-    1.07-1.19x at 32 in four of five runs (the casts cost more than the small matmuls save). Reactor models
-    trained either way, five seed pairs at widths 128 and 256, predicted equally well (README, "Speed")."""
+    The width is where bfloat16 pays: below it the casts cost more than the small matmuls save
+    (benchmarks/bench_precision.py times a reactor-sized training step both ways at widths 32, 128 and 256; the
+    figures, and the accuracy of models trained either way, are in docs/results.md)."""
     if name not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
     if name != "auto":
@@ -187,7 +186,7 @@ class WorldModel(nn.Module):
     def set_precision(self, name: str, device: str | torch.device = "cpu") -> "WorldModel":
         """The operand type of the matmuls that run on many rows at once: encoder, decoders, heads, the prior on
         all steps, the weight gradients of the filtering loop, and every step of categorical ``imagine``.
-        'float32' or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile units);
+        'float32' or 'bfloat16': mixed precision, faster matmuls on CPUs with AMX (bf16 tile units);
         weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering loop's own per-step
         matmuls (batch-sized, latency-bound) stay float32. 'auto': see ``resolve_precision`` for ``device``;
         ``self.precision`` names the one chosen."""

@@ -2,8 +2,8 @@
 
 A training step allocates and frees the same few-MB tensors every step. glibc serves blocks over its mmap
 threshold (128 KiB, adjusted at run time) with fresh mmap calls and trims the heap top back to the kernel, so
-each step page-faults those megabytes in again: about 2,500 minor faults and 3-5 ms of system time per step of
-the standard work on a 2-core CPU. A fixed mmap threshold of 32 MiB (glibc's maximum) and a trim threshold of
+each step page-faults those megabytes in again: thousands of minor faults and milliseconds of system time per
+step of the standard work (docs/results.md). A fixed mmap threshold of 32 MiB (glibc's maximum) and a trim threshold of
 256 MiB keep them in the heap: the same step then takes a handful of faults. The process holds on to its peak
 heap (up to 256 MiB of it free) rather than returning it; blocks over 32 MiB are still mapped and unmapped.
 """

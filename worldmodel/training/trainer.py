@@ -56,7 +56,7 @@ def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
 
 
 def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float = 0.0) -> torch.optim.Optimizer:
-    """AdamW; the fused kernel where torch has one for the device (~6x faster than the per-tensor loop on CPU)."""
+    """AdamW; the fused kernel where torch has one for the device (faster than the per-tensor loop)."""
     try:
         return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, eps=1e-6, fused=True)
     except (RuntimeError, TypeError, ValueError):
