@@ -80,7 +80,7 @@ def test_kl_balancing_sends_each_term_to_its_own_side():
 
     One step, so that h does not depend on earlier posterior samples (through which kl_dyn rightly reaches them).
     """
-    from worldmodel.model.loss import sg
+    from worldmodel.model.latent import sg
 
     for term, trained, frozen in (("kl_dyn", "prior_net", "post_net"), ("kl_rep", "post_net", "prior_net")):
         m = _model(free_nats=0.0)

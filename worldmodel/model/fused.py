@@ -1,6 +1,21 @@
-"""The RSSM's fast path: its categorical filtering loop as one autograd Function with a hand-written backward,
-and the GRU step at inference. The same maths as ``RSSM.core`` / ``RSSM._observe_loop`` in rssm.py (the
-reference, selected with ``RSSM.fused = False``), to floating-point rounding; see rssm.py's docstring for why.
+"""The RSSM's fast kernels for categorical latents: the filtering loop as one autograd Function with a hand-written
+backward (``observe_categorical``), and imagination into preallocated buffers (``imagine_categorical``). They compute
+the model of rssm.py's plain loops (``RSSM.fused = False``, the reference) with the same GRU cell (gru.py) and
+latent distribution (latent.py), and differ from them only in floating-point rounding (tests/test_fused.py).
+
+* ``observe_categorical`` runs the whole time loop inside ``_FusedObserve``. Its forward writes every step's
+  results into preallocated buffers; its backward loop computes only what carries the gradient through time, with
+  ATen's own LayerNorm / SiLU / softmax backward kernels and the GRU's partial derivatives precomputed for all steps
+  at once; every weight gradient is one matmul over B x T afterwards.
+* What depends only on inputs known before the loop runs outside it, batched: the embedding part of the
+  posterior's first layer, the uniforms of the samples (on the CPU the very numbers that drawing them step by step
+  gives).
+* A one-hot z times a matrix is a sum of ``stoch`` rows (``embedding_bag``); the action part of the input layer
+  rides along as rows weighted by a_t. Matmuls with few rows use transposed, contiguous weight copies.
+* The KL balancing terms come from one pass over both distributions (``latent.kl_terms``), with the posterior's
+  probabilities that the loop computed.
+
+Shapes: B batch, T time, H horizon, D = deter, Hid = hidden, S = stoch, K = classes, Z = S K, P = Z, A actions.
 """
 
 from __future__ import annotations
@@ -8,6 +23,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
+
+from . import latent
+from .gru import GRUCell
 
 aten = torch.ops.aten
 
@@ -19,42 +37,38 @@ def _mm_as(dtype: torch.dtype):
     return lambda a, b: torch.matmul(a.to(dtype), b.to(dtype)).float()
 
 
-def _bag(index: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """Sum of the rows ``index`` (N, S) of ``table`` (rows, n) -> (N, n): a one-hot matrix times the table."""
-    return F.embedding_bag(index, table, mode="sum")
-
-
-
-class _GRUWeights:
-    """The GRU's weights as the loops use them: ``weight_t`` the transposed weight (Hid + D, 3D), contiguous (the
-    fast layout for x @ W^T with few rows), and the normalisation's bias with the update gate's -1 folded in. One
-    sigmoid runs over all three gates (reset, candidate, update); the candidate's part of it goes unused."""
-
-    def __init__(self, weight: torch.Tensor, norm_w: torch.Tensor, norm_b: torch.Tensor, D: int):
-        self.D = D
-        self.weight_t = weight.detach().t().contiguous()
-        self.norm_w = norm_w.detach()
-        self.norm_b = norm_b.detach().clone()
-        self.norm_b[2 * D:] -= 1.0
-
-
-def _gru_step(w: _GRUWeights, x: torch.Tensor, h: torch.Tensor, eps: float, out: torch.Tensor) -> torch.Tensor:
-    """The GRU at inference: h' = u * tanh(r * c) + (1 - u) * h, written into ``out``."""
-    D = w.D
-    g = F.layer_norm(torch.cat([x, h], -1) @ w.weight_t, (3 * D,), w.norm_w, w.norm_b, eps)
-    s = torch.sigmoid(g)
-    return torch.lerp(h, torch.tanh(s[:, :D] * g[:, D:2 * D]), s[:, 2 * D:], out=out)
+def observe_categorical(rssm, embed, action, is_first, resets, h, z, a, init_h, mode):
+    """``RSSM.observe``'s loop for categorical z as one autograd Function (``_FusedObserve``); what depends only on
+    the inputs is computed before it. embed (B, T, E), action (B, T, A), is_first (B, T), resets (T bools: steps
+    where some sequence restarts), the state h (B, D), z (B, Z), a (B, A) before step 0, init_h (D,) the reset h.
+    Returns the posterior {"h", "z", "post", "z_index", "post_probs"} (see ``RSSM.observe``)."""
+    cfg = rssm.cfg
+    keep = (~is_first).to(embed.dtype).unsqueeze(-1)  # (B, T, 1)
+    # the actions a_{t-1} that step t sees (the state's a at t = 0), zeroed where a sequence restarts
+    a_prev = torch.cat([a.unsqueeze(1).to(action.dtype), action[:, :-1]], 1)
+    if any(resets):
+        a_prev = a_prev * keep
+    z0 = None  # z_{-1} of a given state (the initial z is zero)
+    if z.requires_grad or bool(z.any()):
+        z0 = z * keep[:, 0] if resets[0] else z
+    uniform = None if mode else latent.uniforms((embed.shape[1], embed.shape[0], cfg.stoch), embed)
+    n1, gn, n3, out = rssm.img_in[1], rssm.gru_norm, rssm.post_net[0][1], rssm.post_net[1]
+    h_seq, post, z_seq, z_index, probs, mixed = _FusedObserve.apply(
+        embed, a_prev, z0, h, init_h, rssm.img_in[0].weight, rssm.gru.weight, gn.weight, gn.bias, n1.weight,
+        n1.bias, rssm.post_net[0][0].weight, n3.weight, n3.bias, out.weight, out.bias, keep, resets, uniform,
+        (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, n3.eps, rssm.matmul_dtype), torch.is_grad_enabled())
+    return {"h": h_seq, "z": z_seq, "post": post, "z_index": z_index, "post_probs": (probs, mixed)}
 
 
 class _FusedObserve(torch.autograd.Function):
-    """The categorical filtering loop, forward and backward, for inputs prepared by ``RSSM._observe_fused``.
+    """The categorical filtering loop, forward and backward, for inputs prepared by ``observe_categorical``.
 
     Per step t (time-major inside): x0 = [z_{t-1}, a_{t-1}] W_in^T, for t >= 1 one ``embedding_bag`` over the rows of
     W_in^T (z_{t-1}'s hot classes with weight keep_t, the action rows with weight a_{t-1}, both 0 where a sequence
-    restarts), at t = 0 from the state's z and a; x1 = silu(LN(x0)); g = LN([x1, h_{t-1}] W_gru^T) -> h_t
-    (reset, candidate, update gates; h_{t-1} reset to tanh(h0) where a sequence restarts);
-    post_t = silu(LN([h_t, e_t] W_post^T)) W_po^T + b_po; z_t = one-hot sample of post_t (inverse CDF with the given
-    uniforms, or argmax).
+    restarts), at t = 0 from the state's z and a; x1 = silu(LN(x0)); h_t = ``GRUCell`` of [x1, h_{t-1}] W_gru^T
+    (h_{t-1} reset to tanh(h0) where a sequence restarts); post_t = silu(LN([h_t, e_t] W_post^T)) W_po^T + b_po;
+    z_t = a one-hot sample of post_t (``latent.categorical_probs``, ``latent.sample_index`` with the given uniforms,
+    or argmax).
     Inputs: embed (B, T, E), a_prev (B, T, A) the actions each step sees, z0 (B, Z) or None, h_start (B, D),
     h_init (D,), the parameters, keep (B, T, 1) = not is_first, resets (list of bool: steps with a restart),
     uniform (T, B, S, 1) or None, sizes (with the operand type of the matmuls over all steps at once: the
@@ -75,13 +89,14 @@ class _FusedObserve(torch.autograd.Function):
         B, T = embed.shape[:2]
         D, A, Z, Hid = h_start.shape[-1], a_prev.shape[-1], S * K, W_in.shape[0]
         P = W_po.shape[0]
-        D2, D3 = 2 * D, 3 * D
+        D3 = 3 * D
         dev = embed.device
-        gru = _GRUWeights(W_gru, g_w, g_b, D)
+        gru = GRUCell(W_gru, g_w, g_b, eps2)
         W_z, W_a, W_ph, W_pe = W_in[:, :Z], W_in[:, Z:], W_post[:, :D], W_post[:, D:]
         table = W_in.t().contiguous()  # (Z + A, Hid): the one-hot rows, then the action rows
         Wg_t, Wph_t, Wpo_t = gru.weight_t, W_ph.t().contiguous(), W_po.t().contiguous()
-        ep_ = (F.linear(embed, W_pe) if lo == embed.dtype else _mm_as(lo)(embed, W_pe.t())).unbind(1)  # the embedding part of the posterior's first layer, all steps
+        # the embedding part of the posterior's first layer, all steps
+        ep_ = (F.linear(embed, W_pe) if lo == embed.dtype else _mm_as(lo)(embed, W_pe.t())).unbind(1)
         x_first = F.linear(a_prev[:, 0], W_a)  # step 0's input layer: a_{-1} and z_{-1} of the state
         if z0 is not None:
             x_first = x_first.addmm_(z0, W_z.t())
@@ -90,8 +105,7 @@ class _FusedObserve(torch.autograd.Function):
         bag_idx[:, :, S:] = torch.arange(Z, Z + A, device=dev)
         bag_w = torch.cat([keep.transpose(0, 1).expand(T, B, S), a_prev.transpose(0, 1)], -1).contiguous()
         bag_offsets = torch.arange(0, B * (S + A), S + A, device=dev)
-        offsets = torch.arange(0, Z, K, device=dev)
-        uniform_k = embed.new_full((), 1.0 / K)
+        offsets = latent.class_offsets(S, K, dev)
         new = embed.new_empty
         # preallocated results, and their per-step views made once
         XH = new(T + 1, B, Hid + D)  # XH[t] = [x1_t, h_{t-1}] (the GRU's input); XH[t + 1][:, Hid:] = h_t
@@ -100,20 +114,18 @@ class _FusedObserve(torch.autograd.Function):
             new(T, B, Hid), new(T, B, P)
         SM, MIX = new(T, B, S, K), new(T, B, S, K)  # the posterior's softmax and unimix probabilities, for the KL
         cdf, drawn = new(B, S, K - 1), torch.empty(B, S, 1, dtype=torch.long, device=dev)
-        mix_, mix_head_, k_drawn = MIX.unbind(0), MIX[..., :-1].unbind(0), drawn.view(B, S)
+        mix_ = MIX.unbind(0)
         xh_, x1_, hin_ = XH.unbind(0), XH[:, :, :Hid].unbind(0), XH[:, :, Hid:].unbind(0)
-        sig_, r_, u_gate_, rc_, c_ = (SIG.unbind(0), SIG[..., :D].unbind(0), SIG[..., D2:].unbind(0), RC.unbind(0),
-                                      C.unbind(0))
-        g_, p1_, p1s_, post_, post3_, sm_ = (G.unbind(0), P1.unbind(0), P1S.unbind(0), POST.unbind(0),
-                                             POST.view(T, B, S, K).unbind(0), SM.unbind(0))
+        sig_, rc_, c_ = SIG.unbind(0), RC.unbind(0), C.unbind(0)
+        g_, p1_, p1s_, post_, sm_ = G.unbind(0), P1.unbind(0), P1S.unbind(0), POST.unbind(0), SM.unbind(0)
         bag_i_, bag_w_, drawn_to_ = (bag_idx.view(T + 1, -1).unbind(0), bag_w.view(T, -1).unbind(0),
                                      bag_idx[:, :, :S].unbind(0))
         u_ = uniform.unbind(0) if uniform is not None else None
         X0, X0N, M1, R1, M2, R2, P1N, M3, R3 = ([] for _ in range(9))
         raw = {}  # h_{t-1} before a reset at t (XH then holds the reset state)
-        native_ln, silu, sigmoid, tanh, mul, lerp, addmm, mm, softmax, bag, add, searchsorted, cumsum = (
-            torch.native_layer_norm, torch._C._nn.silu, torch.sigmoid, torch.tanh, torch.mul, torch.lerp,
-            torch.addmm, torch.mm, torch._softmax, torch.embedding_bag, torch.add, torch.searchsorted, torch.cumsum)
+        native_ln, silu, addmm, mm, bag, add = (torch.native_layer_norm, torch._C._nn.silu, torch.addmm, torch.mm,
+                                                torch.embedding_bag, torch.add)
+        probabilities, sample_index = latent.categorical_probs, latent.sample_index
         for t in range(T):
             h_in = hin_[t]
             if resets[t]:
@@ -124,17 +136,12 @@ class _FusedObserve(torch.autograd.Function):
             x0 = x_first if t == 0 else bag(table, bag_i_[t], bag_offsets, False, 0, False, bag_w_[t])[0]
             x0n, m1, r1 = native_ln(x0, (Hid,), n1_w, n1_b, eps1)
             silu(x0n, out=x1_[t])
-            gn, m2, r2 = native_ln(mm(xh_[t], Wg_t, out=g_[t]), (D3,), gru.norm_w, gru.norm_b, eps2)
-            sigmoid(gn, out=sig_[t])  # reset, (candidate), update
-            h = lerp(h_in, tanh(mul(r_[t], gn[:, D:D2], out=rc_[t]), out=c_[t]), u_gate_[t], out=hin_[t + 1])
+            gn, m2, r2 = gru.gates(mm(xh_[t], Wg_t, out=g_[t]))
+            h = gru.update(gn, h_in, sig_[t], rc_[t], c_[t], out=hin_[t + 1])
             p1n, m3, r3 = native_ln(addmm(ep_[t], h, Wph_t, out=p1_[t]), (Hid,), n3_w, n3_b, eps3)
             addmm(b_po, silu(p1n, out=p1s_[t]), Wpo_t, out=post_[t])
-            lerp(softmax(post3_[t], -1, False, out=sm_[t]), uniform_k, unimix, out=mix_[t])  # unimix
-            if u_ is None:
-                add(mix_[t].argmax(-1), offsets, out=drawn_to_[t + 1])
-            else:
-                searchsorted(cumsum(mix_head_[t], -1, out=cdf), u_[t], out=drawn)
-                add(k_drawn, offsets, out=drawn_to_[t + 1])
+            mixed = probabilities(post_[t], S, K, unimix, softmax_out=sm_[t], out=mix_[t])[1]
+            add(sample_index(mixed, None if u_ is None else u_[t], cdf, drawn), offsets, out=drawn_to_[t + 1])
             X0.append(x0)
             X0N.append(x0n)
             M1.append(m1)
@@ -148,7 +155,7 @@ class _FusedObserve(torch.autograd.Function):
         for t, v in raw.items():
             H_all[t] = v
         z_index = bag_idx[1:, :, :S].transpose(0, 1)  # (B, T, S)
-        z_seq = embed.new_zeros(B, T, Z).scatter_(-1, z_index, 1.0)
+        z_seq = latent.one_hot(z_index, Z, embed)
         if save:
             ctx.sizes, ctx.resets, ctx.gru = sizes, resets, gru
             ctx.lists = (X0, X0N, M1, R1, M2, R2, P1N, M3, R3)
@@ -273,3 +280,63 @@ class _FusedObserve(torch.autograd.Function):
         return (d_embed, d_a, d_z0, dh, d_init, torch.cat([dW_z, dW_a], 1), dW_gru, dg_w, dg_b, dn1_w, dn1_b,
                 dW_post, dn3_w, dn3_b, dW_po, db_po,
                 None, None, None, None, None)
+
+
+def imagine_categorical(rssm, h, z, action, mode):
+    """``RSSM.imagine`` for one-hot z: h (B, D), z (B, Z), action (B, H, A) -> {"h": (B, H, D), "z": (B, H, Z),
+    "z_index": (B, H, S)}.
+
+    The input layer is one embedding bag per step (z's hot rows and the action rows, weighted by a_t), and every
+    step writes into the same buffers (fresh memory for each result would cost page faults at this size). With
+    ``matmul_dtype`` bfloat16 the three matmuls of a step take bfloat16 operands (the state h, the norms, softmax
+    and sampling stay float32)."""
+    cfg = rssm.cfg
+    B, H, A = action.shape
+    S, K, Z, D, Hid = cfg.stoch, cfg.classes, cfg.z_size, cfg.deter, cfg.hidden
+    dev, dt, lo = h.device, h.dtype, rssm.matmul_dtype
+    low = lo != dt
+    gru, n1 = rssm.cell(), rssm.img_in[1]
+    p1, pn, p2 = rssm.prior_net[0][0], rssm.prior_net[0][1], rssm.prior_net[1]
+    table = rssm.img_in[0].weight.t().contiguous()  # (Z + A, Hid)
+    bag_idx = torch.empty(H + 1, B, S + A, dtype=torch.long, device=dev)  # step t's bags: z_{t-1}, actions
+    bag_idx[:, :, S:] = torch.arange(Z, Z + A, device=dev)
+    bag_idx[0, :, :S] = latent.one_hot_index(z, S, K)
+    bag_w = torch.cat([h.new_ones(H, B, S), action.transpose(0, 1).to(dt)], -1).contiguous()
+    bag_offsets = torch.arange(0, B * (S + A), S + A, device=dev)
+    offsets = latent.class_offsets(S, K, dev)
+    uniform = None if mode else latent.uniforms((H, B, S), h)  # the stream ``latent.sample`` draws
+    Wg_t, p1_t, p2_t = (w.to(lo).contiguous() for w in (gru.weight_t, p1.weight.t(), p2.weight.t()))
+    x1, g, sig, c, q1, y, logits = (h.new_empty(B, n) for n in (Hid, 3 * D, 3 * D, D, Hid, Hid, Z))
+    xh = h.new_empty(B, Hid + D, dtype=lo)  # the GRU's input [x1, h_{t-1}] as the matmul takes it
+    xh[:, Hid:] = h
+    g_lo, q1_lo, y_lo, logits_lo = (h.new_empty(B, n, dtype=lo) for n in (3 * D, Hid, Hid, Z)) if low else (
+        g, q1, y, logits)
+    probs, mixed, cdf = h.new_empty(B, S, K), h.new_empty(B, S, K), h.new_empty(B, S, K - 1)
+    drawn = torch.empty(B, S, 1, dtype=torch.long, device=dev)
+    hs = h.new_empty(B, H, D)
+    drawn_to = bag_idx[:, :, :S]
+    silu, native_ln, mm, bag = torch._C._nn.silu, torch.native_layer_norm, torch.mm, torch.embedding_bag
+    probabilities, sample_index = latent.categorical_probs, latent.sample_index
+    for t in range(H):
+        x0 = bag(table, bag_idx[t].view(-1), bag_offsets, False, 0, False, bag_w[t].view(-1))[0]
+        silu(native_ln(x0, (Hid,), n1.weight, n1.bias, n1.eps)[0], out=x1)
+        xh[:, :Hid] = x1
+        mm(xh, Wg_t, out=g_lo)
+        if low:
+            g.copy_(g_lo)
+        h = gru.update(gru.gates(g)[0], h, sig, c, c, out=hs[:, t])
+        xh[:, Hid:] = h
+        mm(xh[:, Hid:], p1_t, out=q1_lo)
+        if low:
+            q1.copy_(q1_lo)
+        silu(native_ln(q1, (Hid,), pn.weight, pn.bias, pn.eps)[0], out=y)
+        if low:
+            y_lo.copy_(y)
+        mm(y_lo, p2_t, out=logits_lo)
+        if low:
+            logits.copy_(logits_lo)
+        probabilities(logits.add_(p2.bias), S, K, cfg.unimix, softmax_out=probs, out=mixed)
+        torch.add(sample_index(mixed, None if uniform is None else uniform[t], cdf, drawn), offsets,
+                  out=drawn_to[t + 1])
+    z_index = bag_idx[1:, :, :S].transpose(0, 1)  # (B, H, S)
+    return {"h": hs, "z": latent.one_hot(z_index, Z, h), "z_index": z_index}

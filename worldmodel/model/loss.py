@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from .world_model import WorldModel, symlog
-from .rssm import categorical_kl_terms, sg
+from . import latent
 
 
 def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -45,17 +45,11 @@ def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tenso
 def world_model_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its named terms for a batch {"obs" (B, T, O), "action" (B, T, A), "is_first" (B, T),
     optional "reward" (B, T), "cont" (B, T)}."""
-    cfg = model.cfg
     out = model.observe(batch["obs"], batch["action"], batch["is_first"])
     post, prior = out["post"]["post"], out["prior"]
-    if "kl_terms" in out:  # categorical: both terms from one pass over the distributions (same values, gradients)
-        kl_dyn, kl_rep = out["kl_terms"]
-    elif cfg.stochastic == "categorical":
-        kl_dyn, kl_rep = categorical_kl_terms(post, prior, cfg)
-    else:
-        kl = model.dynamics.kl
-        kl_dyn = kl(sg(post), prior)
-        kl_rep = kl(post, sg(prior))
+    cfg = model.cfg
+    # categorical: both terms from one pass over the distributions, made by observe
+    kl_dyn, kl_rep = out["kl_terms"] if "kl_terms" in out else latent.kl_terms(post, prior, cfg)
     free = cfg.free_nats if cfg.stochastic != "none" else 0.0
     terms = {f"recon/{k}": v for k, v in recon_loss(model, out["raw"], batch["obs"]).items()}
     terms["kl_dyn"] = torch.clamp(kl_dyn, min=free).mean()

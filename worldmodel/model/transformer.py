@@ -30,7 +30,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from worldmodel.config import ModelConfig
-from .rssm import RSSM, LinearNormAct
+from . import latent
+from .layers import LinearNormAct, mlp_apply
 
 
 class Block(nn.Module):
@@ -58,20 +59,14 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
-class TransformerDynamics(nn.Module):
-    # the latent distributions are the RSSM's, shared method for method (they only read cfg and prior_net)
-    _categorical_probs = RSSM._categorical_probs
-    _gaussian = staticmethod(RSSM._gaussian)
-    sample = RSSM.sample
-    kl = RSSM.kl
-    prior = RSSM.prior
-    matmul_dtype = RSSM.matmul_dtype
+class TransformerDynamics(latent.Latent, nn.Module):
+    matmul_dtype = torch.float32
+    """Operand type of the prior head's matmuls (see ``WorldModel.set_precision``)."""
 
     def __init__(self, cfg: ModelConfig, embed: int, action: int):
         super().__init__()
         self.cfg = cfg
-        D, Hid, Z, C = cfg.deter, cfg.hidden, cfg.z_size, cfg.transformer_context
-        P = {"categorical": Z, "gaussian": 2 * Z, "none": Z}[cfg.stochastic]
+        D, Hid, Z, C, P = cfg.deter, cfg.hidden, cfg.z_size, cfg.transformer_context, latent.param_size(cfg)
         if C < 1:
             raise ValueError("transformer_context must be >= 1")
         self.action_size, self.context = action, C
@@ -82,6 +77,10 @@ class TransformerDynamics(nn.Module):
         self.norm = nn.LayerNorm(D)
         self.prior_net = nn.Sequential(LinearNormAct(D, Hid), nn.Linear(Hid, P))
         self.post_net = nn.Sequential(LinearNormAct(embed, Hid), nn.Linear(Hid, P))
+
+    def prior(self, h: torch.Tensor) -> torch.Tensor:
+        """Prior parameters (..., P) from h (..., D)."""
+        return mlp_apply(self.prior_net, h, self.matmul_dtype)
 
     # --- the transformer ---------------------------------------------------------------------------------
     def _run(self, u: torch.Tensor, k_hist: torch.Tensor, v_hist: torch.Tensor, hist_valid: torch.Tensor,
@@ -190,4 +189,5 @@ class TransformerDynamics(nn.Module):
                                    torch.ones(B, 1, dtype=torch.bool, device=self.start.device))
         M = self.context - 1
         return {**init, "h": state["h"], "z": state["z"], "k": k[:, :, k.shape[2] - M:],
-                "v": v[:, :, v.shape[2] - M:], "valid": valid[:, valid.shape[1] - M:], "fresh": torch.zeros_like(init["fresh"])}
+                "v": v[:, :, v.shape[2] - M:], "valid": valid[:, valid.shape[1] - M:],
+                "fresh": torch.zeros_like(init["fresh"])}

@@ -16,8 +16,9 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from worldmodel.config import PRECISIONS, ModelConfig
-from .rssm import RSSM, LinearNormAct, categorical_kl_terms, mlp_apply, one_hot_index, sg
-from .fused import _bag
+from . import latent
+from .layers import mlp, mlp_apply
+from .rssm import RSSM
 
 
 AUTO_BFLOAT16_WIDTH = 256
@@ -58,15 +59,6 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.expm1(x.abs())
 
 
-def mlp(n_in: int, n_out: int, layers: int, units: int) -> nn.Sequential:
-    mods, n = [], n_in
-    for _ in range(layers):
-        mods.append(LinearNormAct(n, units))
-        n = units
-    mods.append(nn.Linear(n, n_out))
-    return nn.Sequential(*mods)
-
-
 class _LatentLinear(torch.autograd.Function):
     """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
     ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
@@ -80,7 +72,7 @@ class _LatentLinear(torch.autograd.Function):
         ctx.save_for_backward(h, z, weight)
         ctx.lo = lo
         D = h.shape[-1]
-        x = _bag(index, weight[:, D:].t().contiguous())
+        x = latent.bag(index, weight[:, D:].t().contiguous())
         if lo == h.dtype:
             return x.addmm_(h, weight[:, :D].t())
         return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
@@ -129,7 +121,7 @@ def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torc
         if i2 is None:
             x = mlp_apply(net, torch.cat([h2[rows], z2[rows]], -1), lo)
         else:
-            x0 = _bag(i2[rows], table)
+            x0 = latent.bag(i2[rows], table)
             x0 = x0.addmm_(h2[rows], W_h) if lo == h.dtype else x0.add_(torch.mm(h2[rows].to(lo), W_h))
             x = mlp_apply(net, net[0][2](net[0][1](x0)), lo, first=1)
         if out is None:
@@ -226,7 +218,7 @@ class WorldModel(nn.Module):
         index = traj.pop("z_index", None)
         if self.cfg.stochastic != "categorical" or self.cfg.decoder_layers < 1:
             return None
-        return one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
+        return latent.one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
 
     def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
         """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
@@ -254,10 +246,10 @@ class WorldModel(nn.Module):
         raw = self._decode_latent(h, z, index)
         out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last}
         if self.cfg.stochastic == "categorical":
-            to_prior, to_post = out["kl_terms"] = categorical_kl_terms(post["post"], prior, self.cfg, post_probs)
-            out["kl"] = to_prior + (to_post - sg(to_post))  # the value once, the gradient to both sides
+            out["kl_terms"] = latent.kl_terms(post["post"], prior, self.cfg, post_probs)
+            out["kl"] = latent.kl_of_terms(*out["kl_terms"])
         else:
-            out["kl"] = self.dynamics.kl(post["post"], prior)
+            out["kl"] = latent.kl(post["post"], prior, self.cfg)
         if self.reward_head is not None:
             out["reward_raw"] = _on_latent(self.reward_head, h, z, index, self.matmul_dtype).squeeze(-1)  # symlog
             out["reward"] = symexp(out["reward_raw"])

@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from worldmodel.errors import DataError
+from worldmodel.model.latent import kl_per_variable
 
 
 @dataclass(frozen=True)
@@ -124,20 +124,6 @@ def run_arrays(rec, describe: dict) -> tuple[np.ndarray, np.ndarray]:
         raise DataError(f"{rec.path}: action size {action.shape[1]}, the checkpoint's is "
                         f"{describe['spec']['action_size']}")
     return obs, action
-
-
-def kl_per_variable(post: torch.Tensor, prior: torch.Tensor, cfg) -> torch.Tensor:
-    """KL(q || p) (..., S) per latent variable from distribution parameters (..., P); sums to the model's "kl"."""
-    if cfg.stochastic == "categorical":
-        shape, m, k = (cfg.stoch, cfg.classes), cfg.unimix, cfg.classes
-        q = torch.softmax(post.unflatten(-1, shape), -1) * (1 - m) + m / k
-        p = torch.softmax(prior.unflatten(-1, shape), -1) * (1 - m) + m / k
-        return (q * (q.log() - p.log())).sum(-1)
-    if cfg.stochastic == "gaussian":
-        (mq, rq), (mp, rp) = post.chunk(2, -1), prior.chunk(2, -1)
-        sq, sp = F.softplus(rq) + 0.1, F.softplus(rp) + 0.1
-        return torch.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2 * sp**2) - 0.5
-    return 0.5 * (torch.tanh(post) - torch.tanh(prior)) ** 2
 
 
 def anchors_of(steps: int, cfg: RolloutConfig) -> np.ndarray:
