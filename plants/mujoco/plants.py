@@ -1,9 +1,9 @@
 """Rigid-body plants: dm_control suite tasks and Gymnasium environments, recorded in the MCAP format of the reactor.
 
 ``run_campaign("dmc:cartpole-swingup", out, runs, steps, seed, policy)`` writes ``run-NNNNN.mcap`` per episode,
-with the same campaign semantics as :func:`plants.reactor.campaign.run_campaign` (workers, shards, atomic files, never
-replacing files without ``overwrite``). Episode ``i`` depends only on ``(seed, i)``: its environment seed and its
-policy's generator come from ``SeedSequence(seed, spawn_key=(i,))``.
+with the same campaign semantics as :func:`plants.reactor.campaign.run_campaign` (:mod:`plants.pool`: workers,
+shards, atomic files, never replacing files without ``overwrite``). Episode ``i`` depends only on ``(seed, i)``: its
+environment seed and its policy's generator come from ``SeedSequence(seed, spawn_key=(i,))``.
 
 Sample ``k`` of an episode is dm_env's time step ``k`` (observation, and the reward and discount received on
 arriving there; 0 and 1 at the first sample), the physics at that instant, and the action chosen there and held to
@@ -19,7 +19,6 @@ as long as neither dm_control nor mujoco has been imported yet (the backend is f
 from __future__ import annotations
 
 import ctypes.util
-import math
 import os
 import sys
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ if _USER_GL is None and "dm_control" not in sys.modules and "mujoco" not in sys.
     os.environ["MUJOCO_GL"] = "disable"
 
 from . import scene as mujoco_scene  # noqa: E402
-from plants.reactor.campaign import check_output, run_chunks, run_path, shard_indices  # noqa: E402
+from plants.pool import check_output, chunks, run_chunks, run_path, shard_indices  # noqa: E402
 from plants.reactor.campaign import versions as campaign_versions  # noqa: E402
 from .exploration import POLICIES, ActionSpace, PolicyConfig  # noqa: E402
 from .exploration import actions as policy_actions  # noqa: E402
@@ -397,8 +396,6 @@ def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: 
     out.mkdir(parents=True, exist_ok=True)
     if workers <= 1 or len(indices) <= 1:
         return _simulate_and_write(p.name, cfg, seed, runs, indices, str(out), sim, progress)
-    chunk = max(1, min(20, math.ceil(len(indices) / (4 * workers))))
-    tasks = [indices[i:i + chunk] for i in range(0, len(indices), chunk)]
     work = partial(_simulate_and_write, p.name, cfg, seed, runs, out_dir=str(out))
-    return run_chunks(work, tasks, workers, progress)
+    return run_chunks(work, chunks(indices, workers, max_size=20), workers, progress)
 

@@ -9,23 +9,19 @@ arrays are identical whatever the worker count, chunking or sharding.
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
-import signal
 import time
-from contextlib import contextmanager, nullcontext
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from functools import partial
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from plants import __version__
-from . import cstr, disturbances, policies, sensors
+from plants.pool import check_output, chunks, deferred_interrupt, run_chunks, run_path, shard_indices
 from plants.recording import ChannelSpec, FieldSpec, RecordingWriter
+from . import cstr, disturbances, policies, sensors
 from .simulate import InitialStateConfig, ReactorCampaign, RunResult, measure, simulate
 
 PLANT = "cstr"
@@ -162,9 +158,8 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
             w.write_message("/log", t, log)
 
     # live: Ctrl-C lands between samples, never inside a message, and the file is finished with what it holds
-    live = _deferred_interrupt() if pace_s is not None else nullcontext(_Flag())
-    with live as interrupted, RecordingWriter(path, run_metadata(cfg, run, seed, runs),
-                                              library=f"plants {__version__}") as w:
+    with (deferred_interrupt(pace_s is not None) as interrupted,
+          RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w):
         for spec, cols in columns:
             if pace_s is None:  # all at once, channel by channel (a file cut short holds those it got to)
                 w.write_columns(spec, t_ns, cols)
@@ -190,41 +185,6 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
         raise KeyboardInterrupt
 
 
-class _Flag:
-    def __init__(self) -> None:
-        self.set = False
-
-    def __bool__(self) -> bool:
-        return self.set
-
-
-@contextmanager
-def _deferred_interrupt():
-    """A flag that Ctrl-C (SIGINT) sets instead of raising, for the duration. Off the main thread, where no handler
-    can be installed, SIGINT raises as usual."""
-    flag = _Flag()
-    try:
-        previous = signal.signal(signal.SIGINT, lambda signum, frame: setattr(flag, "set", True))
-    except ValueError:  # not the main thread
-        yield flag
-        return
-    try:
-        yield flag
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def run_path(out_dir: Path, index: int) -> Path:
-    return Path(out_dir) / f"run-{index:05d}.mcap"
-
-
-def shard_indices(runs: int, shard: tuple[int, int] = (0, 1)) -> list[int]:
-    i, n = shard
-    if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
-    return list(range(i, runs, n))
-
-
 def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: list[int], out_dir: str,
                         pace_s: float | None = None) -> list[dict]:
     summaries = []
@@ -235,53 +195,6 @@ def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: lis
                           "runaway": any(e["kind"] == "runaway" for e in run.events),
                           "T_max_K": float(run.state["T_K"].max())})
     return summaries
-
-
-def _chunks(indices: list[int], workers: int, chunk: int | None) -> list[list[int]]:
-    if chunk is None:
-        chunk = max(1, min(100, math.ceil(len(indices) / max(1, 4 * workers))))
-    return [indices[i:i + chunk] for i in range(0, len(indices), chunk)]
-
-
-def check_output(out_dir: str | os.PathLike, indices: list[int], overwrite: bool) -> Path:
-    """The output folder, after making sure no existing recording would be replaced (unless ``overwrite``)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder")
-    existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
-                              f"choose another --out or pass --overwrite")
-    return out
-
-
-def run_chunks(work, tasks: list[list[int]], workers: int, progress=None) -> list[dict]:
-    """Run ``work(task) -> summaries`` for every task, here or in spawned worker processes; sorted summaries.
-
-    work must be picklable (a module-level function, or a functools.partial of one). On any error or Ctrl-C the
-    pending tasks are cancelled; files the finished tasks wrote stay (each one is written atomically).
-    """
-    summaries: list[dict] = []
-    if workers <= 1:
-        for task in tasks:
-            result = work(task)
-            summaries += result
-            if progress:
-                progress(len(result))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = [pool.submit(work, task) for task in tasks]
-            try:
-                for fut in as_completed(futures):
-                    result = fut.result()
-                    summaries += result
-                    if progress:
-                        progress(len(result))
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
-    return sorted(summaries, key=lambda s: s["index"])
 
 
 def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, seed: int, workers: int = 1,
@@ -298,4 +211,4 @@ def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, se
     work = partial(_simulate_and_write, cfg, seed, runs, out_dir=str(out), pace_s=pace_s)
     if pace_s is not None:
         workers, chunk = 1, 1
-    return run_chunks(work, _chunks(indices, workers, chunk), workers, progress)
+    return run_chunks(work, chunks(indices, workers, chunk), workers, progress)

@@ -157,6 +157,7 @@ def cmd_simulate(args) -> int:
 
 
 def _simulate_reactor(args) -> int:
+    from plants.pool import shard_indices
     from plants.reactor import campaign, policies
 
     for name, default in REACTOR_DEFAULTS.items():
@@ -171,7 +172,7 @@ def _simulate_reactor(args) -> int:
     if args.live is not None and args.workers > 1:
         raise _usage("--live records one run after the other; leave out --workers")
     cfg = _campaign_config(args)
-    indices = campaign.shard_indices(args.runs, args.shard)
+    indices = shard_indices(args.runs, args.shard)
     start = time.perf_counter()
     bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
     try:
@@ -191,7 +192,7 @@ def _simulate_mujoco(args) -> int:
     reactor_flags = [f"--{n.replace('_', '-')}" for n in REACTOR_DEFAULTS if getattr(args, n) is not None]
     if reactor_flags:
         raise _usage(f"{', '.join(reactor_flags)} only apply to the reactor (cstr)")
-    from plants.reactor import campaign
+    from plants.pool import shard_indices
     from plants.mujoco import plants as mujoco_plants
 
     policy = args.policy or "uniform"
@@ -202,7 +203,7 @@ def _simulate_mujoco(args) -> int:
                              f"{', '.join(mujoco_plants.POLICIES)}")
     except ValueError as exc:
         raise _usage(str(exc)) from None
-    indices = campaign.shard_indices(args.runs, args.shard)
+    indices = shard_indices(args.runs, args.shard)
     start = time.perf_counter()
     bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
     try:

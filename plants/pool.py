@@ -1,0 +1,110 @@
+"""The worker pool of the plant campaigns (reactor and MuJoCo): run files, shards, chunks, worker processes and a
+Ctrl-C that waits for the end of a sample.
+
+Run ``i`` of a campaign is written to ``run-{i:05d}.mcap`` (:func:`run_path`). ``shard=(i, n)`` keeps only the runs
+whose index is i modulo n (:func:`shard_indices`), so a cluster job array of n tasks writes disjoint files into one
+folder. The runs are split into chunks (:func:`chunks`) that :func:`run_chunks` hands to spawned worker processes;
+since every run depends only on (seed, index), the files are the same whatever the worker count, chunking or
+sharding.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from multiprocessing import get_context
+from pathlib import Path
+
+
+def run_path(out_dir: str | os.PathLike, index: int) -> Path:
+    """The file of run ``index``: ``out_dir/run-{index:05d}.mcap``."""
+    return Path(out_dir) / f"run-{index:05d}.mcap"
+
+
+def shard_indices(runs: int, shard: tuple[int, int] = (0, 1)) -> list[int]:
+    """The run indices of shard ``(i, n)`` of a campaign of ``runs``: i, i + n, i + 2n, ... below runs."""
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    return list(range(i, runs, n))
+
+
+def check_output(out_dir: str | os.PathLike, indices: list[int], overwrite: bool) -> Path:
+    """The output folder, after making sure no existing recording would be replaced (unless ``overwrite``)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a folder")
+    existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
+                              f"choose another --out or pass --overwrite")
+    return out
+
+
+def chunks(indices: list[int], workers: int, size: int | None = None, max_size: int = 100) -> list[list[int]]:
+    """``indices`` in consecutive chunks of ``size`` runs; by default about four chunks per worker, at most
+    ``max_size`` runs each (at least one)."""
+    if size is None:
+        size = max(1, min(max_size, math.ceil(len(indices) / max(1, 4 * workers))))
+    return [indices[i:i + size] for i in range(0, len(indices), size)]
+
+
+def run_chunks(work, tasks: list[list[int]], workers: int, progress=None) -> list[dict]:
+    """Run ``work(task) -> summaries`` for every task, here or in spawned worker processes; sorted summaries.
+
+    work must be picklable (a module-level function, or a functools.partial of one). progress: optional
+    callable(n_runs_done). On any error or Ctrl-C the pending tasks are cancelled; files the finished tasks wrote
+    stay (each one is written atomically).
+    """
+    summaries: list[dict] = []
+    if workers <= 1:
+        for task in tasks:
+            result = work(task)
+            summaries += result
+            if progress:
+                progress(len(result))
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(work, task) for task in tasks]
+            try:
+                for fut in as_completed(futures):
+                    result = fut.result()
+                    summaries += result
+                    if progress:
+                        progress(len(result))
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    return sorted(summaries, key=lambda s: s["index"])
+
+
+class _Flag:
+    def __init__(self) -> None:
+        self.set = False
+
+    def __bool__(self) -> bool:
+        return self.set
+
+
+@contextmanager
+def deferred_interrupt(defer: bool = True):
+    """A flag that Ctrl-C (SIGINT) sets instead of raising, for the duration, so that a live recorder stops
+    between samples and finishes its file. With ``defer`` False, or off the main thread (where no handler can be
+    installed), SIGINT raises as usual and the flag stays unset."""
+    flag = _Flag()
+    if not defer:
+        yield flag
+        return
+    try:
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: setattr(flag, "set", True))
+    except ValueError:  # not the main thread
+        yield flag
+        return
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
