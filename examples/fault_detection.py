@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from plants.reactor import campaign, faults, policies, simulate
+from plants.reactor import campaign, faults, policies, recording, simulate
 from plants.recording import RecordingError, read
 from worldmodel.monitoring import detection, detectors as B
 from worldmodel.cli.monitor import calibrate_model, store_calibration, versions
@@ -98,7 +98,7 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
             path = out / folder / name
             if not (args.reuse and path.is_file()):
                 run = simulate.simulate(cfg, args.seed + 2, [j])[0]
-                campaign.write_run(cfg, run, path, args.seed + 2, len(specs))
+                recording.write_run(cfg, run, path, args.seed + 2, len(specs))
             paths[folder].append(path)
     return paths
 

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from plants.reactor import campaign, simulate, sensors
+from plants.reactor import campaign, recording, simulate, sensors
 from plants.recording import ChannelSpec, FieldSpec, RecordingError, RecordingWriter, read
 from plants.recording.follow import Aligner, Follower
 
@@ -169,8 +169,8 @@ def test_a_live_recording_arrives_sample_by_sample(tmp_path):
                                    sensors=sensors.SensorConfig(n_wavelengths=64))
     run = simulate.simulate(cfg, 3, [0])[0]
     bulk, live = tmp_path / "bulk.mcap", tmp_path / "live.mcap"
-    campaign.write_run(cfg, run, bulk, 3, 1)
-    writer = threading.Thread(target=campaign.write_run, args=(cfg, run, live, 3, 1, 0.01))
+    recording.write_run(cfg, run, bulk, 3, 1)
+    writer = threading.Thread(target=recording.write_run, args=(cfg, run, live, 3, 1, 0.01))
     writer.start()
     f = Follower(live)
     updates, deadline = [], time.monotonic() + 60

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from scipy import stats
 
 from conftest import rerun_cli, worldmodel
-from plants.reactor import campaign, policies, sensors, simulate
+from plants.reactor import campaign, policies, recording, sensors, simulate
 from plants.recording import RecordingWriter, read
 from worldmodel.training import checkpoint, data as D, trainer as T
 from worldmodel.monitoring import filter as M, score as MS, shift as S
@@ -214,9 +214,9 @@ def _write_reactor(path, seed: int, delay: float = 0.0, steps: int = 400, nan_st
     run = simulate.simulate(cfg, seed, [0])[0]
     readings, spectrum = simulate.measure(cfg, run)
     readings["T_K"][list(nan_steps)] = np.nan
-    ch = campaign.channels(cfg)
+    ch = recording.channels(cfg)
     t_ns = np.round(run.t_min * 60e9).astype(np.int64)
-    with RecordingWriter(path, campaign.run_metadata(cfg, run, seed, 1)) as w:
+    with RecordingWriter(path, recording.run_metadata(cfg, run, seed, 1)) as w:
         for k in range(steps):
             t = t_ns[k:k + 1]
             w.write_columns(ch["action"], t, {ch["action"].fields[0].name: run.action[k:k + 1]})

@@ -9,7 +9,7 @@ import torch
 from rerun.chunk import RrdReader
 
 from conftest import rerun_cli, worldmodel
-from plants.reactor import campaign, simulate
+from plants.reactor import campaign, recording, simulate
 from plants.mujoco import plants as mujoco_plants
 from plants.recording import read
 from plants.reactor.sensors import SensorConfig
@@ -356,8 +356,8 @@ def test_bad_input_is_one_line(reactor, cartpole, tmp_path, capsys):
     (tmp_path / "bad" / "run-00000.mcap").write_bytes(b"not mcap")
     nan_run = simulate.simulate(simulate.ReactorCampaign(steps=70, sensors=SensorConfig(n_wavelengths=64)), 2, [0])[0]
     nan_run.action[30] = np.nan
-    campaign.write_run(simulate.ReactorCampaign(steps=70, sensors=SensorConfig(n_wavelengths=64)), nan_run,
-                       tmp_path / "nan.mcap", 2, 1)
+    recording.write_run(simulate.ReactorCampaign(steps=70, sensors=SensorConfig(n_wavelengths=64)), nan_run,
+                        tmp_path / "nan.mcap", 2, 1)
     (tmp_path / "exists.rrd").write_bytes(b"")
     cases = [
         (["rollout", ckpt, tmp_path / "nothing", "--out", tmp_path / "x.rrd"], 1, "no such file"),

@@ -19,7 +19,7 @@ where the model is unsure of its answer.
 ``threshold=None`` calibrates it first, on ``calibration`` extra candidates of the same family (real runs,
 counted) or on windows of held-out recordings that exist already (not counted): the largest calibration
 uncertainty at which at most a share ``risk`` of the accepted calibration cases has a normalised MSE above
-``tolerance``. Every real run goes through plants.reactor.campaign's MCAP recording and is read back with
+``tolerance``. Every real run goes through plants.reactor.recording's MCAP recording and is read back with
 plants.recording, as a user's data would be.
 """
 
@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plants.reactor import campaign, simulate
+from plants.pool import run_path
+from plants.reactor import recording, simulate
 from plants.recording import Recording, read
 
 from .errors import DataError
@@ -132,11 +133,11 @@ def readings(rec: Recording, columns, action_topics) -> tuple[np.ndarray, np.nda
 def start_from_recording(path, columns, action_topics, context: int) -> Start:
     """The start from a reactor recording: its first ``context`` readings and its true state at t_{C-1}."""
     rec = read(path)
-    if rec.metadata.get("plant") != campaign.PLANT:
+    if rec.metadata.get("plant") != recording.PLANT:
         raise DataError(f"{path}: explore runs reactor (cstr) experiments; this recording is of "
                         f"{rec.metadata.get('plant')!r}")
     try:
-        base = campaign.config_from_dict(rec.metadata["config"])
+        base = recording.config_from_dict(rec.metadata["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"{path}: its campaign configuration is not readable by this version "
                         f"({type(exc).__name__})") from None
@@ -164,9 +165,9 @@ def simulated_start(columns, action_topics, context: int, seed: int, out_dir) ->
                                     disturbances=disturbances.DisturbanceConfig(enabled=False))
     cfg = dataclasses.replace(base, steps=context, policy=dataclasses.replace(base.policy, kind="constant"))
     run = simulate.simulate(cfg, seed, [0])[0]
-    path = campaign.run_path(out_dir, 0)
+    path = run_path(out_dir, 0)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    campaign.write_run(cfg, run, path, seed, 1)
+    recording.write_run(cfg, run, path, seed, 1)
     return dataclasses.replace(start_from_recording(path, columns, action_topics, context), base=base)
 
 
@@ -315,8 +316,8 @@ def simulate_candidates(cands: list[Candidate], out_dir, seed: int, campaign_run
     for kind in sorted({c.kind for c in cands}):
         group = [c for c in cands if c.kind == kind]
         for run in simulate.simulate(group[0].campaign, seed, [c.index for c in group]):
-            path = campaign.run_path(out_dir, run.plan.index)
-            campaign.write_run(group[0].campaign, run, path, seed, campaign_runs)
+            path = run_path(out_dir, run.plan.index)
+            recording.write_run(group[0].campaign, run, path, seed, campaign_runs)
             paths[run.plan.index] = path
             if progress:
                 progress(1)

@@ -33,7 +33,7 @@ if _USER_GL is None and "dm_control" not in sys.modules and "mujoco" not in sys.
 
 from . import scene as mujoco_scene  # noqa: E402
 from plants.pool import check_output, chunks, run_chunks, run_path, shard_indices  # noqa: E402
-from plants.reactor.campaign import versions as campaign_versions  # noqa: E402
+from plants.reactor.recording import versions as campaign_versions  # noqa: E402
 from .exploration import POLICIES, ActionSpace, PolicyConfig  # noqa: E402
 from .exploration import actions as policy_actions  # noqa: E402
 from .exploration import check as check_policy  # noqa: E402

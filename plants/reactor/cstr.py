@@ -11,7 +11,7 @@ Mass and energy balances (time in minutes, Seborg / Henson-Seborg notation)::
 With ``jacket_dynamics=False`` the jacket is ideal, Tj equals the coolant temperature Tc given as the input, and
 (Ca, T) is exactly the classic two-state benchmark whose steady states and oscillations are tabulated in the
 literature. ``integrate`` and ``steady_states`` expose that classic model; the campaign simulator in
-``plants.reactor.campaign`` integrates the full four-state model for many runs at once.
+``plants.reactor.simulate`` integrates the full four-state model for many runs at once.
 
 Integration of single runs uses ``scipy.integrate.solve_ivp`` with the Radau IIA method (implicit, order 5,
 L-stable), the analytic Jacobian, rtol = 1e-8 and atol = 1e-10: ignition and runaway transients have eigenvalues

@@ -20,7 +20,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from . import cstr, sensors
-from .campaign import PLANT, config_from_dict
+from .recording import PLANT, config_from_dict
 from plants.recording import Recording
 
 DISTURBANCES = ("known", "held")
