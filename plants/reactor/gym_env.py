@@ -4,9 +4,10 @@
     env = gymnasium.make("plants/CSTR-v0")          # or gymnasium.make("plants.reactor.gym_env:plants/CSTR-v0")
 
 Action: Box(1,) float32, the manipulated coolant variable (``CSTRParams.manipulated``): coolant inlet temperature
-in K (default, range 280-300 K) or coolant flow in L/min (20-200), the range of ``plants.reactor.policies.DEFAULT_RANGE``;
-out-of-range actions are clipped. It is held over one sample period (default 0.1 min) of the four-state model,
-integrated by ``plants.reactor.batch_solver.integrate_sampled`` (Dormand-Prince 5(4), rtol 1e-8).
+in K (default, range 280-300 K) or coolant flow in L/min (20-200), the range of
+``plants.reactor.policies.DEFAULT_RANGE``; out-of-range actions are clipped. It is held over one sample period
+(default 0.1 min) of the four-state model, integrated by ``plants.reactor.batch_solver.integrate_sampled``
+(Dormand-Prince 5(4), rtol 1e-8).
 
 Observation: Box float32, the instruments' readings at the end of the step (``plants.reactor.sensors``), Gaussian noise
 included:
@@ -26,8 +27,9 @@ above ``safety_limit_K`` (a runaway step). Episodes truncate after ``max_steps``
 only with ``terminate_on_runaway``. ``info``: the true state (Ca_mol_per_L, Cb_mol_per_L, T_K, Tj_K), ``runaway``,
 ``t_min`` and the coolant input actually applied (``action``, after clipping; the nominal input at reset).
 
-Everything random (initial state, disturbance sequences drawn for ``max_steps`` at reset, sensor noise, spectrum
-baseline) comes from ``self.np_random``: the same seed and actions give the same episode.
+The initial state is drawn at reset within the ranges of ``initial`` (``plants.reactor.simulate.InitialStateConfig``,
+those of a campaign run). Everything random (initial state, disturbance sequences drawn for ``max_steps`` at reset,
+sensor noise, spectrum baseline) comes from ``self.np_random``: the same seed and actions give the same episode.
 """
 
 from __future__ import annotations
@@ -36,10 +38,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from . import cstr, policies
-from . import disturbances as dist_mod
-from . import sensors as sensors_mod
+from . import cstr, disturbances, policies
 from .batch_solver import integrate_sampled
+from .disturbances import DisturbanceConfig
+from .sensors import SCALARS, SensorConfig, absorbance_coefficients, baseline, headspace_pressure_kPa
+from .simulate import InitialStateConfig
 
 ENV_ID = "plants/CSTR-v0"
 _ATOL = (1e-10, 1e-10, 1e-8, 1e-8)
@@ -56,9 +59,9 @@ class CSTREnv(gymnasium.Env):
 
     def __init__(self, params: cstr.CSTRParams | None = None, sample_period_min: float = 0.1, max_steps: int = 600,
                  setpoint_K: float = 350.0, safety_limit_K: float = 400.0,
-                 disturbances: dist_mod.DisturbanceConfig | None = None,
-                 sensors: sensors_mod.SensorConfig | None = None,
-                 include_spectrum: bool = True, terminate_on_runaway: bool = False, render_mode: str | None = None):
+                 disturbances: DisturbanceConfig | None = None, sensors: SensorConfig | None = None,
+                 include_spectrum: bool = True, terminate_on_runaway: bool = False, render_mode: str | None = None,
+                 initial: InitialStateConfig | None = None):
         if not sample_period_min > 0:
             raise ValueError(f"sample_period_min must be positive, got {sample_period_min}")
         if int(max_steps) < 1:
@@ -68,22 +71,21 @@ class CSTREnv(gymnasium.Env):
         self.params = cstr.CSTRParams() if params is None else params
         self.dt, self.max_steps = float(sample_period_min), int(max_steps)
         self.setpoint_K, self.safety_limit_K = float(setpoint_K), float(safety_limit_K)
-        self.disturbance_cfg = dist_mod.DisturbanceConfig() if disturbances is None else disturbances
-        self.sensor_cfg = sensors_mod.SensorConfig() if sensors is None else sensors
+        self.disturbance_cfg = DisturbanceConfig() if disturbances is None else disturbances
+        self.sensor_cfg = SensorConfig() if sensors is None else sensors
+        self.initial_cfg = InitialStateConfig() if initial is None else initial
         self.include_spectrum, self.terminate_on_runaway = bool(include_spectrum), bool(terminate_on_runaway)
         self.render_mode = render_mode
 
         self.u_low, self.u_high = policies.DEFAULT_RANGE[self.params.manipulated]
         self.action_space = spaces.Box(np.float32(self.u_low), np.float32(self.u_high), shape=(1,), dtype=np.float32)
         n_wl = self.sensor_cfg.n_wavelengths if self.include_spectrum else 0
-        low = [_SCALAR_BOUNDS[name][0] for name in sensors_mod.SCALARS] + [-_ABSORBANCE_BOUND_AU] * n_wl
-        high = [_SCALAR_BOUNDS[name][1] for name in sensors_mod.SCALARS] + [_ABSORBANCE_BOUND_AU] * n_wl
+        low = [_SCALAR_BOUNDS[name][0] for name in SCALARS] + [-_ABSORBANCE_BOUND_AU] * n_wl
+        high = [_SCALAR_BOUNDS[name][1] for name in SCALARS] + [_ABSORBANCE_BOUND_AU] * n_wl
         self.observation_space = spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
 
-        wl = self.sensor_cfg.wavelengths_nm
-        self._eps = (self.sensor_cfg.path_length_cm * np.stack(sensors_mod.absorptivities(wl))).astype(np.float32)
-        self._slope_shape = (wl - wl.mean()) / (wl.max() - wl.min())  # (n_wavelengths,) baseline slope profile
-        self._sigmas = np.array([self.sensor_cfg.sigma(name) for name in sensors_mod.SCALARS])
+        self._eps = absorbance_coefficients(self.sensor_cfg)  # (2, n_wavelengths) AU per mol/L
+        self._sigmas = np.array([self.sensor_cfg.sigma(name) for name in SCALARS])
         self._x = np.zeros(4)  # Ca, Cb mol/L, T, Tj K
         self._k, self._u, self._walk, self._runaway = 0, self.params.Tc_in_K, np.zeros(2), False
         self.disturbance_sequences: dict[str, np.ndarray] = {}
@@ -92,16 +94,16 @@ class CSTREnv(gymnasium.Env):
 
     # -- Gymnasium API --------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Draw the initial state (like ``plants.reactor.simulate.plan``) and the disturbances; returns (obs, info)."""
+        """Draw the initial state (``InitialStateConfig.draw``, as ``plants.reactor.simulate.plan`` does) and the
+        disturbances; returns (obs, info)."""
         super().reset(seed=seed)
         rng, p = self.np_random, self.params
-        Ca0 = rng.uniform(0.6, 0.95)
-        T0 = rng.uniform(315.0, 340.0)
-        Tj0 = T0 - rng.uniform(5.0, 25.0)
         self._coolant = (p.Tc_in_K, p.qc_L_per_min)
-        self._x = np.array([Ca0, max(p.Caf_mol_per_L - Ca0, 0.0), T0, Tj0 if p.jacket_dynamics else p.Tc_in_K])
-        self.disturbance_sequences = dist_mod.sample(self.disturbance_cfg, p.Tf_K, p.Caf_mol_per_L, self.max_steps,
-                                                     self.dt, rng)
+        self._x = self.initial_cfg.draw(p.Caf_mol_per_L, rng)
+        if not p.jacket_dynamics:
+            self._x[3] = p.Tc_in_K  # an ideal jacket sits at the coolant temperature
+        self.disturbance_sequences = disturbances.sample(self.disturbance_cfg, p.Tf_K, p.Caf_mol_per_L,
+                                                         self.max_steps, self.dt, rng)
         self._k, self._walk = 0, np.zeros(2)
         self._u = p.Tc_in_K if p.manipulated == "coolant_inlet" else p.qc_L_per_min
         self._runaway = bool(self._x[2] > self.safety_limit_K)
@@ -156,14 +158,14 @@ class CSTREnv(gymnasium.Env):
         rng, cfg = self.np_random, self.sensor_cfg
         Ca, Cb, T, Tj = self._x
         Tc, qc = self._coolant
-        clean = np.array([T, Tj, float(sensors_mod.headspace_pressure_kPa(T, cfg)), qc, Tc])
+        clean = np.array([T, Tj, float(headspace_pressure_kPa(T, cfg)), qc, Tc])
         parts = [clean + self._sigmas * rng.standard_normal(5)]
         if self.include_spectrum:
-            # same model as plants.reactor.sensors.spectrum, one sample at a time: the baseline walk steps once per sample
+            # same model as plants.reactor.sensors.spectrum, one sample at a time: the baseline walk steps once per
+            # sample
             self._walk = self._walk + rng.standard_normal(2) * cfg.baseline_drift_AU_per_sqrt_min * np.sqrt(self.dt)
-            baseline = (self._walk[0] + 0.5 * self._walk[1] * self._slope_shape).astype(np.float32)
             absorbance = rng.standard_normal(self._eps.shape[1], dtype=np.float32) * np.float32(cfg.spectrum_sigma_AU)
-            absorbance += np.array([Ca, Cb], dtype=np.float32) @ self._eps + baseline
+            absorbance += np.array([Ca, Cb], dtype=np.float32) @ self._eps + baseline(self._walk, cfg.wavelengths_nm)
             parts.append(absorbance)
         obs = np.nan_to_num(np.concatenate(parts).astype(np.float32), nan=0.0)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)

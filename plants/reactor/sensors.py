@@ -96,6 +96,20 @@ def absorptivities(wavelengths_nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return eps_A, eps_B
 
 
+def absorbance_coefficients(cfg: SensorConfig) -> np.ndarray:
+    """Beer-Lambert's l eps_A(lambda), l eps_B(lambda) on the spectrometer's wavelengths: (2, n_wavelengths)
+    float32, the absorbance in AU per mol/L of A and of B."""
+    return (cfg.path_length_cm * np.stack(absorptivities(cfg.wavelengths_nm))).astype(np.float32)
+
+
+def baseline(walk_AU: np.ndarray, wavelengths_nm: np.ndarray) -> np.ndarray:
+    """The spectrum's baseline (..., n_wavelengths) float32, AU, from its random walk (..., 2): the offset
+    walk[..., 0] at every wavelength plus the slope walk[..., 1] / 2 across the range, zero at the mean wavelength."""
+    wl = np.asarray(wavelengths_nm)
+    x = (wl - wl.mean()) / (wl.max() - wl.min())
+    return (walk_AU[..., :1] + 0.5 * walk_AU[..., 1:] * x).astype(np.float32)
+
+
 def vapour_pressure_kPa(T_K):
     """Vapour pressure of water by Antoine's equation, kPa (two coefficient sets, joined at 100 degC)."""
     T_C = np.asarray(T_K, dtype=float) - 273.15
@@ -137,15 +151,11 @@ def spectrum(Ca_mol_per_L: np.ndarray, Cb_mol_per_L: np.ndarray, cfg: SensorConf
              rng: np.random.Generator) -> np.ndarray:
     """Measured absorbance (steps, n_wavelengths) in AU for one run's concentration traces (steps,)."""
     wl = cfg.wavelengths_nm
-    eps_A, eps_B = absorptivities(wl)
     steps = len(Ca_mol_per_L)
     C = np.stack([Ca_mol_per_L, Cb_mol_per_L], axis=1).astype(np.float32)
-    eps = (cfg.path_length_cm * np.stack([eps_A, eps_B])).astype(np.float32)
     walk = np.cumsum(rng.standard_normal((steps, 2)), axis=0) * cfg.baseline_drift_AU_per_sqrt_min * np.sqrt(dt_min)
-    x = (wl - wl.mean()) / (wl.max() - wl.min())
-    baseline = (walk[:, :1] + 0.5 * walk[:, 1:] * x).astype(np.float32)
     out = rng.standard_normal((steps, len(wl)), dtype=np.float32)
     out *= np.float32(cfg.spectrum_sigma_AU)
-    out += C @ eps
-    out += baseline
+    out += C @ absorbance_coefficients(cfg)
+    out += baseline(walk, wl)
     return out

@@ -1,8 +1,8 @@
 """Simulate many reactor runs at once: initial states, policies, disturbances, faults, sensors.
 
 Everything random about run ``i`` of a campaign with seed ``s`` is drawn from generators seeded by (s, i) alone,
-and each run keeps its own adaptive step size (``plants.reactor.batch_solver``), so a run's arrays are the same whichever
-runs share its batch, worker process or shard.
+and each run keeps its own adaptive step size (``plants.reactor.batch_solver``), so a run's arrays are the same
+whichever runs share its batch, worker process or shard.
 
 Timing convention, per sample k = 0 .. steps-1 at t_k = k dt: the state x_k and the readings y_k are taken at t_k;
 the policy sees y_k and sets the coolant input u_k, held over [t_k, t_k+1).
@@ -30,6 +30,14 @@ class InitialStateConfig:
     """Initial reactor temperature, K."""
     Tj_below_T_K: tuple[float, float] = (5.0, 25.0)
     """How far the jacket starts below the reactor, K."""
+
+    def draw(self, Caf_mol_per_L: float, rng: np.random.Generator) -> np.ndarray:
+        """A random initial state (4,): Ca, Cb mol/L, T, Tj K, drawn in that order (Ca, T, then Tj below T);
+        Cb = max(Caf - Ca, 0) with the feed concentration ``Caf_mol_per_L``."""
+        Ca0 = rng.uniform(*self.Ca_mol_per_L)
+        T0 = rng.uniform(*self.T_K)
+        Tj0 = T0 - rng.uniform(*self.Tj_below_T_K)
+        return np.array([Ca0, max(Caf_mol_per_L - Ca0, 0.0), T0, Tj0])
 
 
 @dataclass(frozen=True)
@@ -113,10 +121,7 @@ def plan(cfg: ReactorCampaign, seed: int, index: int) -> RunPlan:
     p, dt, steps = cfg.plant, cfg.sample_period_min, cfg.steps
     kind = cfg.policy.kind if cfg.policy.kind != "mixed" else policies.KINDS[rng.integers(len(policies.KINDS))]
     u_open = policies.open_loop(kind, cfg.policy, p.manipulated, steps, dt, rng)
-    Ca0 = rng.uniform(*cfg.initial.Ca_mol_per_L)
-    T0 = rng.uniform(*cfg.initial.T_K)
-    Tj0 = T0 - rng.uniform(*cfg.initial.Tj_below_T_K)
-    x0 = np.array([Ca0, max(p.Caf_mol_per_L - Ca0, 0.0), T0, Tj0])
+    x0 = cfg.initial.draw(p.Caf_mol_per_L, rng)
     dist = disturbances.sample(cfg.disturbances, p.Tf_K, p.Caf_mol_per_L, steps, dt, rng)
     schedule = [faults.draw(*faults.parse(spec), duration_min=cfg.duration_min, rng=fault_rng)
                 for spec in cfg.faults if spec not in ("random", "none")]
