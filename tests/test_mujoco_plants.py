@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, rerun_cli
-from plants.mujoco import exploration, plants as mp, scene as mujoco_scene
+from plants.mujoco import exploration, opengl, plants as mp, scene, simulators
 from plants.recording import foxglove
 from plants.recording import read
 
-from dm_control import suite  # noqa: E402  (after plants.mujoco.plants, which picks MUJOCO_GL)
+from dm_control import suite  # noqa: E402  (after plants.mujoco.opengl, which picks MUJOCO_GL)
 import gymnasium  # noqa: E402
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
@@ -190,7 +190,8 @@ def test_same_seed_same_arrays_whatever_workers_and_shards(tmp_path):
     assert not np.array_equal(a["run-00000.mcap"][("/action", "action")], a["run-00001.mcap"][("/action", "action")])
 
 
-@pytest.mark.parametrize("plant", [f"dmc:{p}" for p in mp.PLANTS_DMC] + [f"gym:{p}" for p in mp.PLANTS_GYM])
+@pytest.mark.parametrize("plant", [f"dmc:{p}" for p in simulators.PLANTS_DMC]
+                         + [f"gym:{p}" for p in simulators.PLANTS_GYM])
 def test_every_plant_records_a_short_episode(plant, tmp_path):
     summaries = mp.run_campaign(plant, tmp_path, runs=1, steps=5, seed=1)
     rec = read(tmp_path / "run-00000.mcap")
@@ -220,11 +221,11 @@ def test_every_plant_records_a_short_episode(plant, tmp_path):
 def test_scene_and_geometry_describe_the_model(cartpole):
     path = cartpole[0] / "run-00000.mcap"
     [(t, data)] = foreign_messages(path, "/scene")
-    scene = SceneUpdate.FromString(data)
-    assert t == 0 and [e.frame_id for e in scene.entities] == ["world", "cart", "pole_1"]
-    cart = scene.entities[1]
+    update = SceneUpdate.FromString(data)
+    assert t == 0 and [e.frame_id for e in update.entities] == ["world", "cart", "pole_1"]
+    cart = update.entities[1]
     assert [(c.size.x, c.size.y, c.size.z) for c in cart.cubes] == [pytest.approx((0.4, 0.3, 0.2))]
-    pole = scene.entities[2]  # a capsule: a cylinder and two end spheres
+    pole = update.entities[2]  # a capsule: a cylinder and two end spheres
     assert len(pole.cylinders) == 1 and len(pole.spheres) == 2 and pole.cylinders[0].size.z == pytest.approx(1.0)
     geo = read(path).channel("/geometry")
     geoms = geo.spec.extra_value("geoms")
@@ -253,7 +254,7 @@ def test_png_fallback_encoder_decodes():
     from PIL import Image
 
     img = np.random.default_rng(1).integers(0, 256, size=(9, 13, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(mujoco_scene.png_bytes(img)))), img)
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(scene.png_bytes(img)))), img)
 
 
 def test_policies():
@@ -280,22 +281,22 @@ def test_policies():
 
 
 def test_benchmarking_list_matches_dm_control():
-    assert mp.DMC_BENCHMARKING == tuple(f"{d}-{t}" for d, t in suite.BENCHMARKING)
-    assert set(mp.PLANTS_DMC) <= set(mp.DMC_BENCHMARKING)
+    assert simulators.DMC_BENCHMARKING == tuple(f"{d}-{t}" for d, t in suite.BENCHMARKING)
+    assert set(simulators.PLANTS_DMC) <= set(simulators.DMC_BENCHMARKING)
 
 
 @pytest.mark.parametrize("name", ["dmc:cartpole-nope", "dmc:nope-run", "gym:Nope-v0", "cartpole", "dmc:"])
 def test_unknown_plants_list_the_valid_ones(name):
     with pytest.raises(ValueError) as info:
-        mp.parse_plant(name)
+        simulators.parse_plant(name)
     msg = str(info.value)
     assert "\n" not in msg and repr(name) in msg and "dmc:cartpole-swingup" in msg and "gym:Pendulum-v1" in msg
 
 
 def test_parse_plant_accepts_both_families():
-    assert mp.parse_plant("dmc:ball_in_cup-catch") == mp.Plant("dmc", "ball_in_cup", "catch")
-    assert mp.parse_plant("gym:Acrobot-v1").env_id == "Acrobot-v1"
-    assert mp.parse_plant("cheetah-run").name == "dmc:cheetah-run"
+    assert simulators.parse_plant("dmc:ball_in_cup-catch") == simulators.Plant("dmc", "ball_in_cup", "catch")
+    assert simulators.parse_plant("gym:Acrobot-v1").env_id == "Acrobot-v1"
+    assert simulators.parse_plant("cheetah-run").name == "dmc:cheetah-run"
 
 
 def test_bad_campaign_input_writes_nothing(tmp_path):
@@ -307,7 +308,7 @@ def test_bad_campaign_input_writes_nothing(tmp_path):
         mp.run_campaign("dmc:cartpole-swingup", out, runs=2, steps=0, seed=0)
     with pytest.raises(ValueError, match="unknown policy"):
         mp.run_campaign("dmc:cartpole-swingup", out, runs=2, steps=5, seed=0, policy="sine")
-    if mp._USER_GL is None:  # this process loaded dm_control with the MUJOCO_GL=disable that plants chose
+    if opengl._USER_GL is None:  # this process loaded dm_control with the MUJOCO_GL=disable that plants chose
         with pytest.raises(RuntimeError, match="--pixels: dm_control was already loaded without OpenGL"):
             mp.run_campaign("dmc:cartpole-swingup", out, runs=2, steps=5, seed=0, pixels=True)
     with pytest.raises(ValueError, match="--pixels records dm_control cameras"):
@@ -342,7 +343,7 @@ except RuntimeError as exc:
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180, env=env,
                          cwd=ROOT)
-    assert f"ERROR {mp.NO_GL}" in res.stdout, res.stdout + res.stderr
+    assert f"ERROR {opengl.NO_GL}" in res.stdout, res.stdout + res.stderr
     assert "GLFW" not in res.stderr and not (tmp_path / "px").exists()
     res = _python(code.replace("ctypes.util.find_library = lambda name: None", "pass"), {"MUJOCO_GL": "disable"})
     assert "ERROR --pixels needs an OpenGL backend (EGL or OSMesa); MUJOCO_GL=disable" in res.stdout, res.stderr

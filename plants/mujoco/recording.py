@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from plants import __version__
-from . import scene as mujoco_scene
+from . import scene
 from plants.recording import ChannelSpec, FieldSpec, RecordingWriter, foxglove
 
 RESTORE = ("physics.data.qpos[:] = qpos; physics.data.qvel[:] = qvel; physics.data.act[:] = act (if any); "
@@ -88,7 +88,7 @@ def channels(sim) -> dict[str, ChannelSpec]:
                                      doc="the full MuJoCo state (restore with " + RESTORE + ") and the body poses",
                                      extra=(("joints", json.dumps(sim.describe()["joints"])),
                                             ("bodies", json.dumps(sim.bodies[1:]))))
-        geoms, _ = mujoco_scene.geometry(m)
+        geoms, _ = scene.geometry(m)
         out["geometry"] = ChannelSpec("/geometry", "mujoco.Geometry", "static", (
             FieldSpec("geom_body", "", (m.ngeom,), doc="body id of each geom (index into 'bodies')"),
             FieldSpec("geom_type", "", (m.ngeom,), doc="mjtGeom type (index into 'geom_types')"),
@@ -99,7 +99,7 @@ def channels(sim) -> dict[str, ChannelSpec]:
             FieldSpec("body_parent", "", (m.nbody,), doc="parent body id of each body")),
             doc="static geometry, once at the first sample: enough to draw the scene without the model file",
             extra=(("geoms", json.dumps(geoms)), ("bodies", json.dumps(sim.bodies)),
-                   ("geom_types", json.dumps(mujoco_scene.GEOM_TYPES))))
+                   ("geom_types", json.dumps(scene.GEOM_TYPES))))
     elif sim.state_shapes:
         out["physics"] = ChannelSpec("/physics", "gym.State", "state", (
             FieldSpec("state", "", sim.state_shapes["state"], doc="env.unwrapped.state after reset / each step"),),
@@ -148,10 +148,10 @@ def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict) -> 
             from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
             from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-            geoms, columns = mujoco_scene.geometry(sim.model)
+            geoms, columns = scene.geometry(sim.model)
             w.write_columns(chans["geometry"], t_ns[:1], {k: v[None] for k, v in columns.items()})
             w.foreign_channel("/scene", SceneUpdate, "static", doc="one entity per body with its geoms' primitives")
-            w.write_message("/scene", t0, mujoco_scene.scene_update(geoms, sim.bodies, t0))
+            w.write_message("/scene", t0, scene.scene_update(geoms, sim.bodies, t0))
         w.write_columns(chans["obs"], t_ns, {f.name: b[f"obs/{f.name}"] for f in chans["obs"].fields})
         w.write_columns(chans["action"], t_ns, {"action": ep.actions})
         w.write_columns(chans["reward"], t_ns, {"reward": ep.reward, "discount": ep.discount})
@@ -167,7 +167,7 @@ def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict) -> 
             w.foreign_channel("/camera", CompressedImage, "observation", doc=f"camera {sim.camera()} frames")
             for t, frame in zip(t_ns.tolist(), b["frames"]):
                 img = CompressedImage(frame_id=sim.camera(), format=sim.cfg.image_format,
-                                      data=mujoco_scene.encode_image(frame, sim.cfg.image_format))
+                                      data=scene.encode_image(frame, sim.cfg.image_format))
                 img.timestamp.FromNanoseconds(t)
                 w.write_message("/camera", t, img)
         events = chans["events"]
