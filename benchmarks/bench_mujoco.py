@@ -73,7 +73,7 @@ class Report:
 
 def recording_versions() -> dict[str, str]:
     """The versions a MuJoCo recording's metadata holds (as plants.mujoco.plants.run_campaign writes them)."""
-    from plants.reactor.campaign import versions
+    from plants.reactor.recording import versions
 
     return versions("mujoco", "dm_control", "gymnasium", "mcap", "protobuf")
 
