@@ -52,6 +52,7 @@ from worldmodel.training.data import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
 from worldmodel.monitoring.score import corrected, score_run
+from worldmodel.monitoring.threshold import threshold
 from worldmodel.training.trainer import load_model, train
 
 
@@ -228,7 +229,7 @@ def main() -> None:
         return stats
 
     val_stats = [statistics(e.obs, e.action, t) for e, t in zip(val, val_traces)]
-    thresholds = {d: detection.threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
+    thresholds = {d: threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
                   for d in val_stats[0]}
     thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
     results: dict[str, list[dict]] = {d: [] for d in thresholds}

@@ -27,6 +27,7 @@ import numpy as np
 
 from plants.recording import RecordingError, read
 from worldmodel.monitoring import detection
+from worldmodel.monitoring.threshold import threshold
 
 FACTORS = {"catalyst_decay": "k_factor", "fouling": "UA_factor"}
 """Fault kind -> the /cstr/state field it scales."""
@@ -44,7 +45,7 @@ def reference(normal: list[np.ndarray], faults: list[tuple[detection.Scenario, n
     """{"threshold", "fdr", "delay_min", "detected", "scenarios", "by_magnitude" {magnitude: fdr}} of the
     persistent deficit over windows of m samples; normal: factors of normal runs [(T,)], faults: (scenario,
     factor) of fault runs."""
-    thr = detection.threshold([persistent_deficit(x, m) for x in normal], rate, warmup)
+    thr = threshold([persistent_deficit(x, m) for x in normal], rate, warmup)
     rows = [detection.run_metrics(detection.flags(persistent_deficit(x, m), thr, warmup), sc, warmup)
             for sc, x in faults]
     out = {"threshold": thr, **detection.summarise(rows)}

@@ -8,9 +8,10 @@ For a detector with per-step alarm flags:
     false alarm rate (FAR)       flagged normal samples / normal samples                   (fault-free runs)
     detection delay              time of the first alarm at or after the onset - onset time, minutes
 
-Every detector's threshold is the (1 - rate) quantile of its statistic on the same normal calibration runs; the
-first ``warmup`` steps of every run are never flagged and not counted. Ground truth: the fault events of the
-recordings (kind "fault": name, magnitude, onset time on the /events channel).
+Every detector's threshold is the (1 - rate) quantile of its statistic on the same normal calibration runs
+(``worldmodel.monitoring.threshold``); the first ``warmup`` steps of every run are never flagged and not counted.
+Ground truth: the fault events of the recordings (kind "fault": name, magnitude, onset time on the /events
+channel).
 
 The detectability bound of a fault run (``detectability``) says how much of its post-onset stretch any detector
 could flag at all. It compares the run with its fault-free twin (the same run simulated without the fault: same
@@ -73,15 +74,6 @@ def scenario_of(rec) -> Scenario:
         return Scenario(rec.path, "normal", None, None, steps, dt)
     f = min(faults, key=lambda e: e["t_s"])
     return Scenario(rec.path, str(f["name"]), float(f["magnitude"]), float(f["t_s"]) / 60, steps, dt)
-
-
-def threshold(normal_stats: list[np.ndarray], rate: float, warmup: int) -> float:
-    """The (1 - rate) quantile of a statistic over normal runs [(T_i,)], warm-up steps and NaN left out."""
-    x = np.concatenate([np.asarray(s, np.float64)[warmup:] for s in normal_stats])
-    x = x[np.isfinite(x)]
-    if not len(x):
-        raise ValueError("no finite values of the statistic on the normal runs")
-    return float(np.quantile(x, 1 - rate, method="higher"))
 
 
 def flags(stat: np.ndarray, thr: float, warmup: int) -> np.ndarray:

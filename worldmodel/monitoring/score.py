@@ -24,6 +24,7 @@ import numpy as np
 
 from . import shift as S
 from .filter import MonitorConfig, Trace, fields_of
+from .threshold import threshold
 
 CALIBRATION_VERSION = 2
 """Stored with every calibration; another version is not used (the monitor calibrates again)."""
@@ -186,9 +187,9 @@ def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
 def _joint_rate(s: np.ndarray | None, g: np.ndarray, rate: float) -> float:
     """The largest q (<= rate) at which the steps over either statistic's (1 - q) quantile are at most ``rate``."""
     def union(q: float) -> float:
-        over = g > np.quantile(g, 1 - q, method="higher")
+        over = g > threshold([g], q)
         if s is not None:
-            over |= s > np.quantile(s, 1 - q, method="higher")
+            over |= s > threshold([s], q)
         return float(np.mean(over))
 
     lo, hi = 0.0, rate
@@ -228,9 +229,9 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
     median spread_c) with sigma_c the robust scale of the corrected residual;
     every term and the combined score are standardised by their median and robust scale; the threshold is the
-    (1 - rate) quantile of the smoothed score over all steps after the warm-up. With the 'shift' term, its model is
-    fitted on the same steps' corrected residuals, and both thresholds are (1 - q) quantiles, q from
-    ``_joint_rate`` so that the steps over either are the target rate.
+    (1 - rate) quantile (``threshold``) of the smoothed score over all steps after the warm-up. With the 'shift'
+    term, its model is fitted on the same steps' corrected residuals, and both thresholds are (1 - q) quantiles,
+    q from ``_joint_rate`` so that the steps over either are the target rate.
     """
     fields = fields_of(columns)
     if not traces:
@@ -256,7 +257,7 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     cal.score_mean, cal.score_std = float(center), float(scale)
     s = np.concatenate([smooth(standardised(t, cal, fields)[0], cfg)[w:] for t in body])
     if "shift" not in cfg.terms:
-        cal.threshold = float(np.quantile(s, 1 - cfg.false_alarm_rate, method="higher"))
+        cal.threshold = threshold([s], cfg.false_alarm_rate)
         cal.achieved_rate = float(np.mean(s > cal.threshold))
         return cal
     resids = [corrected(t, gain) for t in body]
@@ -264,9 +265,9 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     g = np.concatenate([S.statistic(cal.shift, r, w)[w:] for r in resids])
     both = _surprise_terms(cfg)
     q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
-    cal.shift_threshold = float(np.quantile(g, 1 - q, method="higher"))
+    cal.shift_threshold = threshold([g], q)
     if both:
-        cal.threshold = float(np.quantile(s, 1 - q, method="higher"))
+        cal.threshold = threshold([s], q)
         cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(g)[1])
         cal.achieved_rate = float(np.mean((s > cal.threshold) | (g > cal.shift_threshold)))
     else:
