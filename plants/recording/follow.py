@@ -29,7 +29,7 @@ from mcap.records import Chunk, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 from . import codec
-from .reader import MAGIC, RecordingError, _check_version, _decode_metadata
+from .reader import MAGIC, RecordingError, check_magic, check_version, decode_metadata
 from .schema import ChannelSpec, message_class_from_schema
 from .writer import METADATA_NAME
 
@@ -122,8 +122,7 @@ class Follower:
         if not self._magic_ok:
             if len(self._buf) < len(MAGIC):
                 return up
-            if self._buf[:len(MAGIC)] != MAGIC:
-                raise RecordingError(f"{self.file}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            check_magic(self.file, self._buf)
             self._buf, self._magic_ok = self._buf[len(MAGIC):], True
         pending: dict[int, list[Message]] = {}
         pos, buf = 0, self._buf
@@ -169,8 +168,8 @@ class Follower:
         elif opcode == Opcode.METADATA:
             record = Metadata.read(stream)
             if record.name == METADATA_NAME:
-                self.metadata = _decode_metadata(dict(record.metadata))
-                _check_version(self.file, self.metadata)
+                self.metadata = decode_metadata(dict(record.metadata))
+                check_version(self.file, self.metadata)
                 up.metadata = self.metadata
         elif opcode == Opcode.FOOTER:
             self.finished = True

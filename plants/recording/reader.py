@@ -95,7 +95,8 @@ class Recording:
         return [t for t, c in self.channels.items() if c.role == role]
 
 
-def _decode_metadata(data: dict[str, str]) -> dict:
+def decode_metadata(data: dict[str, str]) -> dict:
+    """The ``worldmodel`` metadata record's values, JSON-decoded where they are JSON (else the string as stored)."""
     out = {}
     for k, v in data.items():
         try:
@@ -105,11 +106,22 @@ def _decode_metadata(data: dict[str, str]) -> dict:
     return out
 
 
-def _check_version(path: Path, metadata: dict) -> None:
+def check_version(path: str | os.PathLike, metadata: dict) -> None:
+    """Raise RecordingError unless the recording's format version (decoded ``metadata``) is one this reader reads."""
     version = str(metadata.get("format_version", ""))
     if version.split(".")[0] != FORMAT_VERSION.split(".")[0]:
         raise RecordingError(f"{path}: recording format version {version or '(none)'} is not supported "
                              f"(this reader reads {FORMAT_VERSION.split('.')[0]}.x); re-record it or upgrade")
+
+
+def check_magic(path: str | os.PathLike, head: bytes | None = None) -> None:
+    """Raise RecordingError unless the file starts with the MCAP magic bytes. head: its first bytes where they are
+    read already (at least ``len(MAGIC)`` of them), else they are read from ``path``."""
+    if head is None:
+        with open(path, "rb") as f:
+            head = f.read(len(MAGIC))
+    if head[:len(MAGIC)] != MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
 
 def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite: bool = True) -> Recording:
@@ -126,8 +138,7 @@ def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite:
         head = f.read(len(MAGIC))
         f.seek(max(0, size - len(MAGIC)))
         tail = f.read(len(MAGIC))
-    if head != MAGIC:
-        raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    check_magic(path, head)
     truncated = size < 2 * len(MAGIC) or tail != MAGIC
 
     schemas: dict[int, Schema] = {}
@@ -154,8 +165,8 @@ def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite:
             raise RecordingError(f"{path}: damaged MCAP file with nothing readable ({type(error).__name__})")
         raise RecordingError(f"{path}: MCAP file without a '{METADATA_NAME}' metadata record: not a worldmodel "
                              f"recording (see docs/recording-format.md)")
-    metadata = _decode_metadata(metadata_raw)
-    _check_version(path, metadata)
+    metadata = decode_metadata(metadata_raw)
+    check_version(path, metadata)
 
     rec = Recording(str(path), metadata, {}, truncated=truncated)
     by_topic = {c.topic: c for c in channels.values()}

@@ -205,8 +205,8 @@ def _jsonable(v):
 
 
 def cmd_monitor(args) -> int:
-    from plants.recording import RecordingError, find
-    from plants.recording.reader import MAGIC
+    from plants.recording import find
+    from plants.recording.reader import check_magic
 
     from worldmodel.monitoring.stream import RunMonitor
     from worldmodel.training.trainer import load_model
@@ -222,9 +222,7 @@ def cmd_monitor(args) -> int:
     files = args.data if args.follow else find(args.data)
     for f in [] if args.follow else files:  # before the model loads: a file that is not MCAP is one line at once
         if Path(f).is_file():
-            with open(f, "rb") as fh:
-                if fh.read(len(MAGIC)) != MAGIC:
-                    raise RecordingError(f"{f}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            check_magic(f)
     ckpt = args.checkpoint / "checkpoint.pt" if args.checkpoint.is_dir() else args.checkpoint
     model, state = load_model(ckpt, args.device)
     cal = _calibration(args, ckpt, model, state)
