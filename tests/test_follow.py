@@ -8,7 +8,7 @@ import pytest
 
 from plants.reactor import campaign, simulate, sensors
 from plants.recording import ChannelSpec, FieldSpec, RecordingError, RecordingWriter, read
-from plants.recording.follow import Aligner, Follower
+from plants.recording.follow import Follower
 
 
 def _collect(updates) -> dict:
@@ -118,34 +118,6 @@ def test_the_follower_keeps_up_with_a_writer_in_another_thread(tmp_path):
     np.testing.assert_array_equal(got["/x/sensors"][1]["T_K"], values["T_K"])
     np.testing.assert_array_equal(got["/x/spectrum"][1]["a"], values["a"])
     _assert_same(got, read(path))
-
-
-class _Clock:
-    def __init__(self):
-        self.t = 0.0
-
-    def __call__(self):
-        return self.t
-
-
-def test_the_aligner_goes_on_without_a_stopped_channel_and_takes_it_up_again():
-    clock = _Clock()
-    al = Aligner({"a": 1, "b": 2}, stall_steps=5, stall_seconds=1.0, clock=clock)
-    t = np.arange(100) * 10
-    al.add("a", t[:50], np.arange(50.0)[:, None])
-    al.add("b", t[:30], np.ones((30, 2)))
-    s = al.ready()
-    assert len(s) == 30 and s.present["b"].all() and not s.events  # b is behind but not yet silent for long
-    clock.t = 2.0
-    s = al.ready()  # b silent for 2 s while a is 20 samples ahead: it has stopped
-    assert len(s) == 20 and not s.present["b"].any() and np.isnan(s.rows["b"]).all()
-    assert [e["kind"] for e in s.events] == ["channel_stopped"] and s.events[0]["t_s"] == 300 / 1e9
-    al.add("a", t[50:], np.arange(50.0, 100.0)[:, None])
-    al.add("b", t[45:], np.full((55, 2), 2.0))  # back, with five samples for times already passed
-    al.finish()
-    s = al.ready()
-    assert len(s) == 50 and s.present["b"].all() and s.rows["a"][:, 0].tolist() == list(range(50, 100))
-    assert s.events[0]["kind"] == "channel_resumed" and "5 late samples dropped" in s.events[0]["message"]
 
 
 def test_not_mcap_and_damage(tmp_path, reactor_file):

@@ -19,6 +19,7 @@ from plants.reactor import campaign, policies, sensors, simulate
 from plants.recording import RecordingWriter, read
 from worldmodel.training import checkpoint, data as D, trainer as T
 from worldmodel.monitoring import filter as M, score as MS, shift as S
+from worldmodel.monitoring.align import Aligner
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 WAVELENGTHS, STEPS = 64, 150
@@ -324,3 +325,31 @@ def test_monitor_cli_bad_input_is_one_line(trained, tmp_path):
                      trained["normal"])
     assert res.returncode == 1 and "absorbance[128]; the model reads absorbance[64]" in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_the_aligner_goes_on_without_a_stopped_channel_and_takes_it_up_again():
+    clock = _Clock()
+    al = Aligner({"a": 1, "b": 2}, stall_steps=5, stall_seconds=1.0, clock=clock)
+    t = np.arange(100) * 10
+    al.add("a", t[:50], np.arange(50.0)[:, None])
+    al.add("b", t[:30], np.ones((30, 2)))
+    s = al.ready()
+    assert len(s) == 30 and s.present["b"].all() and not s.events  # b is behind but not yet silent for long
+    clock.t = 2.0
+    s = al.ready()  # b silent for 2 s while a is 20 samples ahead: it has stopped
+    assert len(s) == 20 and not s.present["b"].any() and np.isnan(s.rows["b"]).all()
+    assert [e["kind"] for e in s.events] == ["channel_stopped"] and s.events[0]["t_s"] == 300 / 1e9
+    al.add("a", t[50:], np.arange(50.0, 100.0)[:, None])
+    al.add("b", t[45:], np.full((55, 2), 2.0))  # back, with five samples for times already passed
+    al.finish()
+    s = al.ready()
+    assert len(s) == 50 and s.present["b"].all() and s.rows["a"][:, 0].tolist() == list(range(50, 100))
+    assert s.events[0]["kind"] == "channel_resumed" and "5 late samples dropped" in s.events[0]["message"]

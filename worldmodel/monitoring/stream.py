@@ -1,12 +1,12 @@
 """One run through the online monitor, from the bytes of its recording to scored steps and events.
 
 :class:`OnlineMonitor` scores steps as they come (filter, standardised terms, smoother, the shift term's EWMA
-state, threshold) and keeps the history for the alarms. :class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also
-for a finished file), checks the channels against the model's, aligns them into steps
-(:class:`plants.recording.follow.Aligner`), notes gaps as events (a channel that stops or comes back, NaN
-readings, a file that ends mid-record, damage), holds the last action where one is missing, scores the steps
-(:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one line per step
-to a CSV file.
+state, threshold) and keeps the history for the alarms. :class:`RunMonitor` reads what arrived
+(:class:`plants.recording.follow.Follower`, also for a finished file), checks the channels against the model's,
+aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps as events (a channel that stops
+or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
+scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
+line per step to a CSV file.
 """
 
 from __future__ import annotations
@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from plants.recording import RecordingError
-from plants.recording.follow import Aligner, Follower, matrix
+from plants.recording.follow import Follower
 
 from worldmodel.errors import DataError
 from worldmodel.model.world_model import WorldModel
+from .align import Aligner, matrix
 from .filter import SurpriseFilter, fields_of
 from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
 from .shift import ShiftTracker
