@@ -44,12 +44,13 @@ from tqdm import tqdm
 
 from plants.reactor import campaign, faults, policies, simulate
 from plants.recording import RecordingError, read
-from worldmodel.monitoring import detection, detectors as B
-from worldmodel.cli.monitor import calibrate_model, store_calibration, versions
+from worldmodel.cli.monitor import versions  # the one versions() until plants.provenance has it
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.training.data import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
+from worldmodel.monitoring import detection, detectors as B
+from worldmodel.monitoring.calibration import calibrate_model, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
 from worldmodel.monitoring.score import corrected, score_run
 from worldmodel.monitoring.threshold import threshold
@@ -211,7 +212,7 @@ def main() -> None:
     bar = tqdm(total=len(val), desc="calibrate", file=sys.stderr, delay=1.0)
     cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
     bar.close()
-    store_calibration(ckpt, state, cal, {"kl_threshold": kl_threshold})
+    store_calibration(ckpt, state, cal, versions(), {"kl_threshold": kl_threshold})
 
     fields = fields_of(columns)
     train_runs = [(e.obs, e.action) for e in data.train]

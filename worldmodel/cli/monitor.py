@@ -1,7 +1,7 @@
 """``worldmodel monitor``: score runs with a trained model as they arrive, raise calibrated alarms.
 
-The filter is worldmodel/monitoring/filter.py, the scores and the calibration worldmodel/monitoring/score.py; following a
-file that is still being written is plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
+The filter is worldmodel/monitoring/filter.py, the scores worldmodel/monitoring/score.py, the calibration
+worldmodel/monitoring/calibration.py; following a file that is still being written is plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
 truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the alarms (``--rrd``).
 """
 
@@ -81,56 +81,6 @@ def _usage(message: str) -> UsageError:
     return UsageError(f"worldmodel monitor: error: {message} (see 'worldmodel monitor --help')")
 
 
-def monitor_config(args, stored: dict | None):
-    """The MonitorConfig the flags ask for: flags given, else the stored calibration's settings, else defaults."""
-    from worldmodel.monitoring.filter import MonitorConfig
-
-    base = dict(stored["config"]) if stored else MonitorConfig().to_dict()
-    for flag, name in _FLAGS.items():
-        value = getattr(args, flag, None)
-        if value is not None:
-            base[name] = list(value) if isinstance(value, (list, tuple)) else value
-    try:
-        return MonitorConfig.from_dict(base)
-    except (TypeError, ValueError) as exc:
-        raise _usage(str(exc)) from None
-
-
-def normal_validation_runs(paths, state: dict):
-    """The validation runs (as training split them) of ``paths`` that have no fault events, and warnings."""
-    from plants.recording import read_many
-
-    from worldmodel.config import run_config_from_dict
-    from worldmodel.training.data import load
-    from worldmodel.errors import CheckpointError, DataError
-
-    run_cfg = run_config_from_dict(state["config"])
-    ds = load(paths, run_cfg.data, run_cfg.train.seq)
-    if ds.describe() != state["data"]:
-        raise CheckpointError("the calibration data's channels differ from the checkpoint's")
-    faulted = {r.path for r in read_many(paths) if any(e.get("kind") == "fault" for e in r.events)
-               or r.metadata.get("faults")}
-    normal = [e for e in ds.val if e.name not in faulted]
-    if not normal:
-        raise DataError(f"none of the {len(ds.val)} validation runs is free of faults: nothing to calibrate on")
-    warnings = []
-    mean = np.asarray(state.get("normalisation", {}).get("obs_mean", ds.obs_mean), dtype=np.float32)
-    if not np.allclose(ds.obs_mean, mean, rtol=1e-4, atol=1e-6):
-        warnings.append("the calibration data's training split is not the checkpoint's (other recordings?); "
-                        "calibrating on its validation runs anyway")
-    return normal, warnings
-
-
-def store_calibration(ckpt_path: Path, state: dict, cal, extra: dict | None = None) -> dict:
-    """Write the calibration into the checkpoint under "monitor" (atomically); returns that dict."""
-    from worldmodel.training import checkpoint
-
-    entry = {**cal.to_dict(), "versions": versions(), **(extra or {})}
-    state["monitor"] = entry
-    checkpoint.save(ckpt_path, {k: v for k, v in state.items() if k not in ("format", "version")})
-    return entry
-
-
 def versions() -> dict:
     import torch
 
@@ -140,46 +90,25 @@ def versions() -> dict:
             "python": platform.python_version()}
 
 
-def calibrate_model(model, state: dict, episodes, cfg, device: str = "cpu", progress=None):
-    """Calibration (see monitor_score.calibrate) on normal episodes, plus the KL threshold at the same rate."""
-    from worldmodel.monitoring.filter import trace_run
-    from worldmodel.monitoring.score import calibrate
-
-    traces = []
-    for ep in episodes:
-        traces.append(trace_run(model, ep.obs, ep.action, cfg, device))
-        if progress:
-            progress(1)
-    cal = calibrate(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes])
-    kl = np.concatenate([t.kl[cfg.warmup:] for t in traces])
-    kl_threshold = float(np.quantile(kl, 1 - cfg.false_alarm_rate, method="higher"))
-    return cal, kl_threshold, traces
-
-
 def _calibration(args, ckpt: Path, model, state: dict):
-    from worldmodel.monitoring.score import Calibration
+    from worldmodel.monitoring import calibration as C
 
-    stored = state.get("monitor") if isinstance(state.get("monitor"), dict) else None
-    cfg = monitor_config(args, stored)
-    if stored and not args.calibrate:
-        try:
-            cal = Calibration.from_dict(stored)
-        except (KeyError, TypeError, ValueError):
-            cal = None
-        if cal is not None and cal.config == cfg:
-            return cal
-        why = "its stored calibration has other settings" if cal is not None else "its calibration is unreadable"
-    else:
-        why = "recalibration was asked for" if stored else "it holds no monitor calibration"
+    try:  # the flags given, else the stored calibration's settings, else the defaults
+        cfg = C.monitor_config(C.stored_entry(state), {name: getattr(args, f, None) for f, name in _FLAGS.items()})
+    except (TypeError, ValueError) as exc:
+        raise _usage(str(exc)) from None
+    cal, why = C.stored_calibration(state, cfg, recalibrate=args.calibrate)
+    if cal is not None:
+        return cal
     if args.calibration_data is None:
         raise _usage(f"{ckpt}: {why}; pass --calibration-data with the recordings the model was trained on")
-    episodes, warnings = normal_validation_runs(args.calibration_data, state)
+    episodes, warnings = C.normal_validation_runs(args.calibration_data, state)
     for w in warnings:
         print(f"worldmodel monitor: warning: {w}", file=sys.stderr)
     bar = _bar(len(episodes), "calibrate", args.quiet)
-    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, args.device, bar.update)
+    cal, kl_threshold, _ = C.calibrate_model(model, state, episodes, cfg, args.device, bar.update)
     bar.close()
-    store_calibration(ckpt, state, cal, {"kl_threshold": kl_threshold})
+    C.store_calibration(ckpt, state, cal, versions(), {"kl_threshold": kl_threshold})
     print(f"calibrated on {len(episodes)} normal validation runs ({cal.steps} steps): threshold {cal.threshold:.4g} "
           f"for a {cfg.false_alarm_rate:.2%} false-alarm rate ({cal.achieved_rate:.2%} there); stored in {ckpt}")
     return cal

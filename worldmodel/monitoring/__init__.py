@@ -1,2 +1,3 @@
-"""Monitoring: the surprise filter (filter), scores and calibration (score), the online stream (stream), the
-mean-shift term (shift), classical detectors (detectors) and fault-detection figures (detection)."""
+"""Monitoring: the surprise filter (filter), scores (score), alarm thresholds (threshold), the calibration of a
+checkpoint (calibration), the online stream (stream) with its channel alignment (align), the mean-shift term
+(shift), classical detectors (detectors) and fault-detection figures (detection)."""
