@@ -15,7 +15,7 @@ from plants.recording import read
 from plants.reactor.sensors import SensorConfig
 from worldmodel import cli
 from worldmodel.training import data as D, trainer as T
-from worldmodel.rerun import writer as W, rollout
+from worldmodel.rerun import alarms as A, rollout, writer as W
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
 TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)
@@ -264,7 +264,7 @@ def test_log_alarms_adds_lanes_and_replaces_earlier_alarms(reactor, tmp_path):
     alarms = [{"start_step": 10, "end_step": 20, "start_min": 1.0, "end_min": 2.0, "score": 3.0, "channels": ["T_K"]},
               {"start_step": 15, "end_step": 30, "start_min": 1.5, "end_min": 3.0, "score": 4.0, "channels": []},
               {"start_step": 40, "end_step": 45, "start_min": 4.0, "end_min": 4.5, "score": 2.0, "channels": ["P"]}]
-    W.log_alarms(path, alarms, threshold_series=np.full(70, 4.5))
+    A.log_alarms(path, alarms, threshold_series=np.full(70, 4.5))
     s = Store(path)
     steps, states = s.rows(f"/{name}/alarms/lane0", "StateChange:state")
     assert list(steps) == [10, 21, 40, 46] and states[0][0].startswith("alarm, score 3: T_K") and states[1] == [""]
@@ -272,18 +272,18 @@ def test_log_alarms_adds_lanes_and_replaces_earlier_alarms(reactor, tmp_path):
     assert np.all(s.series(f"/{name}/alarms/threshold")[1] == 4.5) and len(s.rows(f"/{name}/alarms/log",
                                                                                    "TextLog:text")[0]) == 3
     assert f"/{name}/kl/total" in s.chunks and ("StateTimeline", f"/{name}") in s.views
-    W.log_alarms(path, alarms[2:])
+    A.log_alarms(path, alarms[2:])
     s = Store(path)
     assert list(s.rows(f"/{name}/alarms/lane0", "StateChange:state")[0]) == [40, 46]
     assert f"/{name}/alarms/lane1" not in s.chunks and f"/{name}/alarms/threshold" not in s.chunks
     assert subprocess.run([rerun_cli(), "rrd", "verify", str(path)], capture_output=True).returncode == 0
-    W.log_alarms(path, alarms[:1], run="run-99999")  # a run the file did not draw: a tab of its own
+    A.log_alarms(path, alarms[:1], run="run-99999")  # a run the file did not draw: a tab of its own
     s = Store(path)
     assert list(s.rows("/run-99999/alarms/lane0", "StateChange:state")[0]) == [10, 21]
     assert list(s.rows(f"/{name}/alarms/lane0", "StateChange:state")[0]) == [40, 46]
     assert ("StateTimeline", "/run-99999") in s.views and ("StateTimeline", f"/{name}") in s.views
     with pytest.raises(OSError, match="no such recording"):
-        W.log_alarms(tmp_path / "absent.rrd", alarms)
+        A.log_alarms(tmp_path / "absent.rrd", alarms)
 
 
 @pytest.fixture(scope="module")

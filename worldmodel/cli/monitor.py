@@ -218,25 +218,21 @@ def _print_run(run) -> None:
 
 
 def _write_rrd(args, runs, report) -> None:
-    """Alarms, score and threshold of every run into a Rerun recording, where the rollout writer exists."""
-    try:
-        from worldmodel.rerun import writer as rerun_writer
-    except ImportError:
-        return
-    if not hasattr(rerun_writer, "log_alarms"):
-        return
+    """Alarms, score and threshold of every run into a Rerun recording."""
+    from worldmodel.rerun import alarms, writer as rerun_writer
+
     path = args.rrd or args.out / "monitor.rrd"
     if path.exists() and args.rrd is not None:
         for r in runs:
-            rerun_writer.log_alarms(path, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                                    score_series=r.series("smoothed"))
+            alarms.log_alarms(path, r.summary()["alarms"], r.threshold_series(), run=r.name,
+                              score_series=r.series("smoothed"))
         return
     props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
              "config": report["config"], "versions": report["versions"]}
     with rerun_writer.recording(path, props) as (rec, layout):
         for r in runs:
-            rerun_writer.log_alarms(rec, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                                    score_series=r.series("smoothed"))
+            alarms.log_alarms(rec, r.summary()["alarms"], r.threshold_series(), run=r.name,
+                              score_series=r.series("smoothed"))
             layout["runs"].append({"name": r.name, "series": [], "images": [], "world": False, "horizon": 1,
                                    "dt_s": r.dt_s})
 

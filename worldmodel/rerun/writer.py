@@ -1,10 +1,11 @@
-"""Rerun recordings (.rrd) of rollouts, counterfactuals and alarms; the only module that imports rerun.
+"""Rerun recordings (.rrd) of rollouts and counterfactuals; with :mod:`.alarms` (the monitor's alarms), the only
+code that imports rerun.
 
 Entity layout, timelines and the default blueprint: docs/rerun-layout.md. Everything is sent columnar
 (``send_columns``: one call per entity and kind, never one per step), on two timelines: ``step`` (sequence, the
 sample index) and ``sim_time`` (duration, the recording's simulated time). Files are written under a temporary name
 in the target folder and renamed when complete. The layout (which runs, signals, images, 3D views) is stored as
-JSON in the recording property ``worldmodel``, so :func:`log_alarms` can rebuild the blueprint of a saved file.
+JSON in the recording property ``worldmodel``, so ``alarms.log_alarms`` can rebuild the blueprint of a saved file.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def _fields(cols) -> list[list[str]]:
     return out
 
 
-def _times(steps: np.ndarray, t_ns: np.ndarray) -> list:
+def timelines(steps: np.ndarray, t_ns: np.ndarray) -> list:
+    """The two timelines of steps (n,): ``step`` (sequence) and ``sim_time`` (t_ns (n,) int64 ns, duration)."""
     return [rr.TimeColumn("step", sequence=np.asarray(steps, np.int64)),
             rr.TimeColumn("sim_time", duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]"))]
 
@@ -116,7 +118,7 @@ def log_run(rec, r, every: int, quantiles) -> dict:
         unit = r.units.get((topic, field), "")
         rec.log(entity(*base, "real"), rr.SeriesLines(names=[f"{col} ({unit})" if unit else col], colors=[REAL]),
                 static=True)
-        rec.send_columns(entity(*base, "real"), _times(steps, t_ns), rr.Scalars.columns(scalars=r.real[:, o]))
+        rec.send_columns(entity(*base, "real"), timelines(steps, t_ns), rr.Scalars.columns(scalars=r.real[:, o]))
         for lane in range(n_lanes):
             a = f.anchors[lane::n_lanes]
             if not len(a):
@@ -128,14 +130,14 @@ def log_run(rec, r, every: int, quantiles) -> dict:
             rec.log(imagined, rr.SeriesLines(names=[f"{col} {n}" for n in names], colors=[IMAGINED] * 3,
                                              widths=[0.75, 2.0, 0.75]), static=True)
             rec.log(band, rr.Measurements.from_fields(names=[f"{col} mean ± std"], colors=[BAND]), static=True)
-            rec.send_columns(imagined, _times(s[ok], t_ns[s[ok]]), rr.Scalars.columns(scalars=q.astype(np.float64)))
-            rec.send_columns(band, _times(s[ok], t_ns[s[ok]]), rr.Measurements.columns(
+            rec.send_columns(imagined, timelines(s[ok], t_ns[s[ok]]), rr.Scalars.columns(scalars=q.astype(np.float64)))
+            rec.send_columns(band, timelines(s[ok], t_ns[s[ok]]), rr.Measurements.columns(
                 values=f.mean[lane::n_lanes, :, o].ravel()[ok], variances=f.var[lane::n_lanes, :, o].ravel()[ok]))
             gap = a + H + 1
             gap = gap[gap < T]
             if len(gap):
                 for e in (imagined, band):
-                    rec.send_columns(e, _times(gap, t_ns[gap]), rr.Clear.columns(is_recursive=[False] * len(gap)))
+                    rec.send_columns(e, timelines(gap, t_ns[gap]), rr.Clear.columns(is_recursive=[False] * len(gap)))
     latest, _ = f.latest()
     start = 0
     for topic, field, size in r.columns:
@@ -154,7 +156,7 @@ def log_run(rec, r, every: int, quantiles) -> dict:
         if e["end"] + 1 < T:
             ev_steps.append(e["end"] + 1)
             states.append("")
-        rec.send_columns(entity(run, "events", f"{i}_{e['kind'] or 'event'}"), _times(ev_steps, t_ns[ev_steps]),
+        rec.send_columns(entity(run, "events", f"{i}_{e['kind'] or 'event'}"), timelines(ev_steps, t_ns[ev_steps]),
                          rr.StateChange.columns(state=states))
     world = r.bodies is not None and _log_bodies(rec, run, r.bodies, steps, t_ns)
     dt = float(np.median(np.diff(t_ns))) / 1e9 if T > 1 else 1.0
@@ -164,11 +166,11 @@ def log_run(rec, r, every: int, quantiles) -> dict:
 def _log_kl(rec, run: str, r, steps, t_ns) -> None:
     rec.log(entity(run, "kl", "total"), rr.SeriesLines(names=["KL(posterior || prior), nats"], colors=[KL]),
             static=True)
-    rec.send_columns(entity(run, "kl", "total"), _times(steps, t_ns), rr.Scalars.columns(scalars=r.kl))
+    rec.send_columns(entity(run, "kl", "total"), timelines(steps, t_ns), rr.Scalars.columns(scalars=r.kl))
     if r.threshold is not None:
         rec.log(entity(run, "kl", "threshold"), rr.SeriesLines(names=[f"alarm threshold ({r.threshold_source})"],
                                                                colors=[THRESHOLD]), static=True)
-        rec.send_columns(entity(run, "kl", "threshold"), _times(steps, t_ns),
+        rec.send_columns(entity(run, "kl", "threshold"), timelines(steps, t_ns),
                          rr.Scalars.columns(scalars=np.full(len(steps), r.threshold)))
     rec.log(entity(run, "kl", "per_variable"), rr.Tensor(np.ascontiguousarray(r.kl_terms.T, np.float32),
                                                          dim_names=["variable", "step"]), static=True)
@@ -226,15 +228,15 @@ def _log_bodies(rec, run: str, bodies: dict, steps, t_ns) -> bool:
             rec.log(entity(run, "world", "real", g["body"], gname), kind(**fields), static=True)
         if ghost and g["body"] != "world" and (arch := geom_archetype(g, GHOST_ALPHA)) is not None:
             kind, fields = arch  # one row at the first forecast: no ghost before it
-            rec.send_columns(entity(run, "world", "imagined", g["body"], gname), _times([first], t_ns[[first]]),
+            rec.send_columns(entity(run, "world", "imagined", g["body"], gname), timelines([first], t_ns[[first]]),
                              kind.columns(**fields))
     for b, name in enumerate(names):
         quat = bodies["real_xquat"][:, b][:, [1, 2, 3, 0]]
-        rec.send_columns(entity(run, "world", "real", name), _times(steps, t_ns),
+        rec.send_columns(entity(run, "world", "real", name), timelines(steps, t_ns),
                          rr.Transform3D.columns(translation=bodies["real_xpos"][:, b], quaternion=quat))
         if ghost:
             ok = np.isfinite(bodies["ghost_xpos"][:, b, 0])
-            rec.send_columns(entity(run, "world", "imagined", name), _times(steps[ok], t_ns[ok]),
+            rec.send_columns(entity(run, "world", "imagined", name), timelines(steps[ok], t_ns[ok]),
                              rr.Transform3D.columns(translation=bodies["ghost_xpos"][ok, b],
                                                     quaternion=bodies["ghost_xquat"][ok, b][:, [1, 2, 3, 0]]))
     return True
@@ -264,7 +266,7 @@ def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarr
             continue
         base = (run, "whatif", "signals", *parts)
         rec.log(entity(*base, "real"), rr.SeriesLines(names=[f"{col} recorded"], colors=[REAL]), static=True)
-        rec.send_columns(entity(*base, "real"), _times(window, t_ns[window]),
+        rec.send_columns(entity(*base, "real"), timelines(window, t_ns[window]),
                          rr.Scalars.columns(scalars=real[window, o]))
         times = _future(w.at + np.arange(H + 1), t_ns)
         for k, (label, spec) in enumerate(zip(labels, w.specs)):
@@ -276,7 +278,7 @@ def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarr
     for a in range(real_action.shape[1]):
         rec.log(entity(run, "whatif", "actions", f"a{a}", "real"), rr.SeriesLines(names=["recorded"], colors=[REAL]),
                 static=True)
-        rec.send_columns(entity(run, "whatif", "actions", f"a{a}", "real"), _times(window, t_ns[window]),
+        rec.send_columns(entity(run, "whatif", "actions", f"a{a}", "real"), timelines(window, t_ns[window]),
                          rr.Scalars.columns(scalars=real_action[window, a]))
         times = _future(w.at + np.arange(H), t_ns)
         for k, label in enumerate(labels):
@@ -291,93 +293,7 @@ def _future(steps: np.ndarray, t_ns: np.ndarray) -> list:
     """Time columns of steps that may run past the recording's end (sim_time extrapolated by the median step)."""
     last = np.minimum(steps, len(t_ns) - 1)
     dt = int(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 1
-    return _times(steps, t_ns[last] + (steps - last) * dt)
-
-
-# --- alarms (the monitor) -------------------------------------------------------------------------------------
-
-def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str | None = None,
-               score_series=None) -> None:
-    """Add alarms to a rollout layout: ``/{run}/alarms/lane{j}`` (StateChange intervals, overlapping alarms on
-    separate lanes), ``/{run}/alarms/log`` (TextLog at each start), and optionally ``/{run}/alarms/threshold`` and
-    ``/{run}/alarms/score`` (Scalars, one value per step from step 0).
-
-    An alarm is {"start_step", "end_step" (inclusive), "start_min", "end_min", "score", "channels": [str]}.
-    rec_or_path: an open RecordingStream (``run`` required) or a saved .rrd, rewritten atomically with earlier
-    alarms of that run replaced (``run`` defaults to its first run; a run it does not hold gets a tab of its own).
-    """
-    if isinstance(rec_or_path, rr.RecordingStream):
-        if run is None:
-            raise ValueError("log_alarms on a live recording needs run= (the run's entity name)")
-        return _log_alarms(rec_or_path, run, alarms, threshold_series, score_series)
-    from rerun.chunk import RrdReader
-
-    path = Path(rec_or_path)
-    if not path.is_file():
-        raise OSError(f"{path}: no such recording")
-    try:
-        reader = RrdReader(path)
-        entry = reader.recordings()[0]
-        props = _properties(reader.stream(store=entry))
-    except (IndexError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"{path}: not a readable worldmodel recording ({exc})") from None
-    layout = json.loads(props.pop("layout"))
-    run = run or layout["runs"][0]["name"]
-    if run not in [r["name"] for r in layout["runs"]]:  # a run the file does not draw yet: a tab of its own
-        layout["runs"].append({"name": run, "series": [], "images": [], "world": False, "horizon": 1, "dt_s": 1.0})
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    rec = rr.RecordingStream(entry.application_id, recording_id=entry.recording_id, send_properties=False)
-    try:
-        rec.save(tmp, default_blueprint=blueprint(layout))
-        rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
-                                                                 "/__properties/worldmodel"]))
-        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
-        _log_alarms(rec, run, alarms, threshold_series, score_series)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    finally:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-
-
-def _properties(stream) -> dict:
-    """The recording property ``worldmodel`` as {name: first value}."""
-    for chunk in stream.filter(content="/__properties/worldmodel"):
-        batch = chunk.to_record_batch()
-        return {name: batch.column(name)[0].as_py()[0] for name in batch.column_names if not name.startswith("rerun")}
-    raise ValueError("it has no worldmodel layout property")
-
-
-def _log_alarms(rec, run: str, alarms: list[dict], threshold_series, score_series) -> None:
-    ends: list[int] = []  # last step of each lane's latest alarm
-    rows: dict[int, tuple[list, list, list]] = {}
-    for a in sorted(alarms, key=lambda a: a["start_step"]):
-        lane = next((i for i, e in enumerate(ends) if e < a["start_step"] - 1), len(ends))
-        if lane == len(ends):
-            ends.append(-2)
-        ends[lane] = int(a["end_step"])
-        label = f"alarm, score {a['score']:.3g}" + (f": {', '.join(a['channels'])}" if a.get("channels") else "")
-        s, t, state = rows.setdefault(lane, ([], [], []))
-        s += [int(a["start_step"]), int(a["end_step"]) + 1]  # the lane resets after the last alarmed step
-        t += [round(a["start_min"] * 60e9), round(a["end_min"] * 60e9) + 1]
-        state += [label, ""]
-    for lane, (s, t, state) in rows.items():
-        rec.send_columns(entity(run, "alarms", f"lane{lane}"), _times(s, t), rr.StateChange.columns(state=state))
-    if alarms:
-        a = sorted(alarms, key=lambda a: a["start_step"])
-        rec.send_columns(entity(run, "alarms", "log"),
-                         _times([x["start_step"] for x in a], [round(x["start_min"] * 60e9) for x in a]),
-                         rr.TextLog.columns(text=[f"alarm from step {x['start_step']} to {x['end_step']} "
-                                                  f"({x['start_min']:.2f}-{x['end_min']:.2f} min), score "
-                                                  f"{x['score']:.3g}, channels {', '.join(x['channels'])}"
-                                                  for x in a], level=["WARN"] * len(a)))
-    for name, values in (("threshold", threshold_series), ("score", score_series)):
-        if values is None:
-            continue
-        v = np.asarray(values, np.float64).reshape(-1)
-        rec.send_columns(entity(run, "alarms", name), [rr.TimeColumn("step", sequence=np.arange(len(v)))],
-                         rr.Scalars.columns(scalars=v))
+    return timelines(steps, t_ns[last] + (steps - last) * dt)
 
 
 # --- blueprint ------------------------------------------------------------------------------------------------
