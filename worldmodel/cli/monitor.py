@@ -1,8 +1,9 @@
 """``worldmodel monitor``: score runs with a trained model as they arrive, raise calibrated alarms.
 
 The filter is worldmodel/monitoring/filter.py, the scores worldmodel/monitoring/score.py, the calibration
-worldmodel/monitoring/calibration.py; following a file that is still being written is plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
-truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the alarms (``--rrd``).
+worldmodel/monitoring/calibration.py, the runs as they arrive worldmodel/monitoring/stream.py. Outputs in ``--out
+DIR``: ``alarms.json`` (every run: alarms, monitor events, ground truth), ``<run>.scores.csv`` (one line per step)
+and a Rerun recording with the alarms (``--rrd``, worldmodel/rerun/alarms.py).
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ from __future__ import annotations
 import json
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -137,7 +137,8 @@ def cmd_monitor(args) -> int:
     from plants.recording import find
     from plants.recording.reader import check_magic
 
-    from worldmodel.monitoring.stream import RunMonitor
+    from worldmodel.monitoring.stream import ReadConfig, monitor_runs
+    from worldmodel.rerun.alarms import write_monitor
     from worldmodel.training.trainer import load_model
 
     if args.follow and len(args.data) != 1:
@@ -152,6 +153,7 @@ def cmd_monitor(args) -> int:
     for f in [] if args.follow else files:  # before the model loads: a file that is not MCAP is one line at once
         if Path(f).is_file():
             check_magic(f)
+    read_cfg = ReadConfig(args.follow, args.poll_seconds, args.idle_timeout, args.stall_steps, args.stall_seconds)
     ckpt = args.checkpoint / "checkpoint.pt" if args.checkpoint.is_dir() else args.checkpoint
     model, state = load_model(ckpt, args.device)
     cal = _calibration(args, ckpt, model, state)
@@ -160,50 +162,29 @@ def cmd_monitor(args) -> int:
               "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
                                                               "achieved_rate": cal.achieved_rate},
               "versions": versions(), "runs": []}
-    rrd_runs = []
+
+    def save(summaries) -> None:
+        report["runs"] = list(summaries)
+        write_json(args.out / "alarms.json", report)
+
+    done = []
     bar = _bar(len(files), "monitor", args.quiet or args.follow)
     try:
-        for path in files:
-            run = RunMonitor(path, model, cal, state["data"], args.device, args.stall_steps, args.stall_seconds,
-                             csv_path=args.out / f"{Path(path).name.removesuffix('.mcap')}.scores.csv")
-            report["runs"].append(run.summary())
-            try:
-                if args.follow:
-                    _follow(run, args, report)
-                else:
-                    run.read_finished()
-            finally:
-                report["runs"][-1] = run.summary()
-                write_json(args.out / "alarms.json", report)
-                run.close()
-            rrd_runs.append(run)
+        for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
+            done.append(run)
             _print_run(run)
             bar.update(1)
     finally:
         bar.close()
-        if rrd_runs:
-            _write_rrd(args, rrd_runs, report)
+        if done:
+            rrd = args.rrd or args.out / "monitor.rrd"
+            props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
+                     "config": report["config"], "versions": report["versions"]}
+            write_monitor(rrd, done, props, add=args.rrd is not None and rrd.exists())
     n_alarms = sum(len(r["alarms"]) for r in report["runs"])
     print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
           f"{cal.threshold:.4g}")
     return 0
-
-
-def _follow(run, args, report) -> None:
-    last_bytes = time.monotonic()
-    while True:
-        got, steps = run.poll()
-        if got.new_bytes:
-            last_bytes = time.monotonic()
-        if steps or got.events or got.problems:
-            report["runs"][-1] = run.summary()
-            write_json(args.out / "alarms.json", report)
-        if run.done:
-            return
-        if time.monotonic() - last_bytes > args.idle_timeout:
-            run.stop(f"no new data for {args.idle_timeout:g} s")
-            return
-        time.sleep(args.poll_seconds)
 
 
 def _print_run(run) -> None:
@@ -215,24 +196,3 @@ def _print_run(run) -> None:
           + (f"; faults: {truth}" if truth else "") + (f"; {len(s['events'])} monitor event(s)" if s["events"] else ""))
     for e in s["events"]:
         print(f"worldmodel monitor: {s['name']}: {e['message']}", file=sys.stderr)
-
-
-def _write_rrd(args, runs, report) -> None:
-    """Alarms, score and threshold of every run into a Rerun recording."""
-    from worldmodel.rerun import alarms, writer as rerun_writer
-
-    path = args.rrd or args.out / "monitor.rrd"
-    if path.exists() and args.rrd is not None:
-        for r in runs:
-            alarms.log_alarms(path, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                              score_series=r.series("smoothed"))
-        return
-    props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
-             "config": report["config"], "versions": report["versions"]}
-    with rerun_writer.recording(path, props) as (rec, layout):
-        for r in runs:
-            alarms.log_alarms(rec, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                              score_series=r.series("smoothed"))
-            layout["runs"].append({"name": r.name, "series": [], "images": [], "world": False, "horizon": 1,
-                                   "dt_s": r.dt_s})
-

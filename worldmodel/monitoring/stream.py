@@ -6,11 +6,14 @@ state, threshold) and keeps the history for the alarms. :class:`RunMonitor` read
 aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps as events (a channel that stops
 or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
 scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
-line per step to a CSV file.
+line per step to a CSV file. :func:`monitor_runs` takes a list of recordings through it one after the other (or
+follows one growing file, :func:`follow`).
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -255,3 +258,69 @@ class RunMonitor:
         if self._csv is not None:
             self._csv.close()
             self._csv = None
+
+
+# --- several runs, or one that is still being written ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReadConfig:
+    """How the monitor reads its recordings."""
+
+    follow: bool = False
+    """The one recording may still be being written (or not exist yet): score it as it grows."""
+    poll_seconds: float = 0.5
+    """Following: seconds between reads."""
+    idle_timeout: float = 60.0
+    """Following: stop after this many seconds without new bytes."""
+    stall_steps: int = 20
+    """A channel this many samples behind the others (and silent for ``stall_seconds``) has stopped."""
+    stall_seconds: float = 5.0
+
+
+def follow(run: RunMonitor, cfg: ReadConfig, changed=None) -> None:
+    """Poll ``run`` every cfg.poll_seconds until its recording ends or no new bytes came for cfg.idle_timeout s
+    (then the run is stopped with that reason); changed(): after every poll that scored steps or found events or
+    damage."""
+    last_bytes = time.monotonic()
+    while True:
+        got, steps = run.poll()
+        if got.new_bytes:
+            last_bytes = time.monotonic()
+        if (steps or got.events or got.problems) and changed is not None:
+            changed()
+        if run.done:
+            return
+        if time.monotonic() - last_bytes > cfg.idle_timeout:
+            run.stop(f"no new data for {cfg.idle_timeout:g} s")
+            return
+        time.sleep(cfg.poll_seconds)
+
+
+def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Path, cfg: ReadConfig = ReadConfig(),
+                 device: str = "cpu", save=None):
+    """Monitor the recordings ``paths`` one after the other (``cfg.follow``: the one path as it grows), each run's
+    scores into ``scores_dir/<run>.scores.csv``; yields each run (a :class:`RunMonitor`, closed) when it is done.
+
+    save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
+    every change and when a run ends, also when it ends with an error.
+    """
+    summaries: list[dict] = []
+    for path in paths:
+        run = RunMonitor(path, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
+                         csv_path=scores_dir / f"{Path(path).name.removesuffix('.mcap')}.scores.csv")
+        summaries.append(run.summary())
+
+        def changed(run=run) -> None:
+            summaries[-1] = run.summary()
+            if save is not None:
+                save(summaries)
+
+        try:
+            if cfg.follow:
+                follow(run, cfg, changed)
+            else:
+                run.read_finished()
+        finally:
+            changed()
+            run.close()
+        yield run

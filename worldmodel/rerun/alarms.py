@@ -15,7 +15,22 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from .writer import blueprint, entity, timelines
+from .writer import blueprint, entity, recording, timelines
+
+
+def write_monitor(path, runs, properties: dict, add: bool) -> None:
+    """Every monitored run's alarms, smoothed score and threshold (``monitoring.stream.RunMonitor``s, finished)
+    into the Rerun recording ``path``: added to it where it is a saved rollout recording (``add``), else into a new
+    recording with ``properties`` and a tab per run."""
+    if add:
+        for r in runs:
+            log_alarms(path, r.summary()["alarms"], r.threshold_series(), run=r.name, score_series=r.series("smoothed"))
+        return
+    with recording(path, properties) as (rec, layout):
+        for r in runs:
+            log_alarms(rec, r.summary()["alarms"], r.threshold_series(), run=r.name, score_series=r.series("smoothed"))
+            layout["runs"].append({"name": r.name, "series": [], "images": [], "world": False, "horizon": 1,
+                                   "dt_s": r.dt_s})
 
 
 def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str | None = None,
