@@ -1,6 +1,7 @@
 """``worldmodel rollout`` and ``worldmodel whatif``: a trained model's forecasts and counterfactuals as Rerun files.
 
-The computation is worldmodel/rerun/rollout.py, the file worldmodel/rerun/writer.py, the layout docs/rerun-layout.md.
+The computation is worldmodel/rerun/rollout.py (and whatif.py), the file worldmodel/rerun/writer.py, the layout
+docs/rerun-layout.md.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork st
                 "recorded actions plus D; ramp:D: the action at the fork step plus D per step. V and D are in the "
                 "action's units, one value for every action dimension or one per dimension, comma-separated "
                 "(const:295, step:+5@3, offset:-2,0.1).")
-"""The --actions grammar (worldmodel.rerun.rollout.parse_actions)."""
+"""The --actions grammar (worldmodel.rerun.whatif.parse_actions)."""
 THRESHOLD_PERCENTILE = 99.0
 MAX_THRESHOLD_RUNS = 32
 """The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
@@ -227,7 +228,7 @@ def write(path, results, props: dict, cfg) -> None:
 def cmd_whatif(args) -> int:
     from plants.recording import read
 
-    from worldmodel.rerun import writer as rerun_writer, rollout
+    from worldmodel.rerun import rollout, whatif, writer as rerun_writer
 
     _check_out("whatif", args)
     specs = args.actions or ["recorded", "hold"]
@@ -238,11 +239,11 @@ def cmd_whatif(args) -> int:
         raise _usage("whatif", f"--at {args.at} is past the run's last step {len(obs) - 1}")
     for s in specs:
         try:
-            rollout.parse_actions(s, act, args.at, args.horizon)
+            whatif.parse_actions(s, act, args.at, args.horizon)
         except ValueError as exc:
             raise _usage("whatif", str(exc)) from None
     cfg = rollout.RolloutConfig(context=1, every=1, horizon=args.horizon, samples=args.samples, seed=args.seed)
-    w = rollout.whatif(model, obs, act, args.at, specs, cfg, name=rec.path)
+    w = whatif.whatif(model, obs, act, args.at, specs, cfg, name=rec.path)
     t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
     props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
              "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}

@@ -1,2 +1,2 @@
-"""Rerun recordings: rollouts and counterfactuals for inspection (rollout) and the .rrd writer (writer), the only
-code that imports rerun."""
+"""Rerun recordings: rollouts for inspection (rollout), counterfactuals (whatif), the .rrd writer (writer) and the
+monitor's alarms in it (alarms), the only code that imports rerun."""

@@ -255,7 +255,7 @@ def spec_label(i: int, spec: str) -> str:
 
 def log_whatif(rec, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarray, columns, before: int,
                quantiles=(0.1, 0.5, 0.9)) -> dict:
-    """Log a :class:`worldmodel.rerun.rollout.WhatIf` beside the recorded values of steps at - before .. at + H."""
+    """Log a :class:`worldmodel.rerun.whatif.WhatIf` beside the recorded values of steps at - before .. at + H."""
     run, T, H = Path(w.name).stem, len(t_ns), w.actions.shape[1]
     window = np.arange(max(0, w.at - before), min(T, w.at + H + 1))
     labels = [spec_label(i, s) for i, s in enumerate(w.specs)]
