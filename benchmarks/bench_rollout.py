@@ -25,8 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldmodel.cli import rollout as cli_rollout
-from worldmodel.rerun import rollout
+from worldmodel.rerun import rollout, writer
 from worldmodel.config import DataConfig, RunConfig
 from worldmodel.training.data import load
 from worldmodel.training.trainer import build_model
@@ -89,7 +88,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.rrd"
         run = synthetic(cfg=cfg)
-        figures["write_20ch_s"] = _median(lambda: cli_rollout.write(out, [run], {"command": "bench"}, cfg),
+        figures["write_20ch_s"] = _median(lambda: writer.write_rollouts(out, [run], {"command": "bench"}, cfg),
                                           args.repeats)
         figures["write_20ch_mb"] = round(os.path.getsize(out) / 1e6, 2)
         for kind in ("cstr", "walker"):
@@ -97,8 +96,8 @@ def main() -> None:
             arrays = [rollout.run_arrays(r, describe) for r in recs]
 
             def whole():
-                results, _ = cli_rollout.compute(model, describe, recs, arrays, cfg, 1.0, "bench")
-                cli_rollout.write(out, results, {"command": "bench"}, cfg)
+                results, _ = rollout.run_rollouts(model, describe, recs, cfg, 1.0, "bench")
+                writer.write_rollouts(out, results, {"command": "bench"}, cfg)
 
             figures[f"rollout_{kind}_s"] = _median(whole, args.repeats)
             figures[f"rollout_{kind}_columns"] = int(arrays[0][0].shape[1])

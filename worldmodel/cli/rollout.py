@@ -20,9 +20,6 @@ ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork st
                 "action's units, one value for every action dimension or one per dimension, comma-separated "
                 "(const:295, step:+5@3, offset:-2,0.1).")
 """The --actions grammar (worldmodel.rerun.whatif.parse_actions)."""
-THRESHOLD_PERCENTILE = 99.0
-MAX_THRESHOLD_RUNS = 32
-"""The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
 
 
 def _common(p, what: str) -> None:
@@ -135,100 +132,46 @@ def _config(args, context: int):
 
 
 def cmd_rollout(args) -> int:
-    import numpy as np
+    from tqdm import tqdm
 
     from plants.recording import find, read
 
-    from worldmodel.rerun import rollout
     from worldmodel.config import run_config_from_dict
-    from worldmodel.training.data import load
-    from worldmodel.errors import CheckpointError
+    from worldmodel.rerun import rollout, writer
 
     _check_out("rollout", args)
     start = time.perf_counter()
     _config(args, args.context or 1)  # usage errors before the model loads
     ckpt, model, state = _load(args.checkpoint, args.device)
-    run_cfg = run_config_from_dict(state["config"])
-    cfg = _config(args, args.context or run_cfg.train.context)
+    cfg = _config(args, args.context or run_config_from_dict(state["config"]).train.context)
     files = find(args.data)
-    threshold, source = args.threshold, "--threshold"
-    monitor = state.get("monitor")
-    if threshold is None and isinstance(monitor, dict) and "kl_threshold" in monitor:
-        # the KL (nats) that the monitor's calibration finds at its false-alarm rate; its "threshold" is on the
-        # smoothed monitor score, another scale
-        threshold, source = float(monitor["kl_threshold"]), "the checkpoint's monitor calibration"
-    validation = None
-    if (args.runs is None or threshold is None) and len(files) >= 2:
-        ds = load(args.data, run_cfg.data, run_cfg.train.seq)
-        if ds.describe() != state["data"]:
-            raise CheckpointError(f"{ckpt}: the data's channels differ from the checkpoint's")
-        validation = [e.name for e in ds.val]
-        if threshold is None:
-            kl = [rollout.filter_run(model, e.obs, e.action, [])["kl"] for e in ds.val[:MAX_THRESHOLD_RUNS]]
-            threshold = float(np.percentile(np.concatenate(kl), THRESHOLD_PERCENTILE))
-            source = f"99th percentile of KL on {len(kl)} validation runs"
-    selected = _select(args.runs, files, validation, "rollout")
-    recs = [read(p) for p in selected]
-    arrays = [rollout.run_arrays(rec, state["data"]) for rec in recs]
-    anchors = [rollout.anchors_of(len(obs), cfg) for obs, _ in arrays]
-    if threshold is None:
-        kl = [rollout.filter_run(model, obs, act, [])["kl"] for obs, act in arrays]
-        threshold = float(np.percentile(np.concatenate(kl), THRESHOLD_PERCENTILE))
-        source = "99th percentile of KL on the drawn runs (no validation split: one recording)"
-    from tqdm import tqdm
-
-    bar = tqdm(total=sum(len(a) for a in anchors), desc="rollout", unit="forecast", disable=args.quiet,
-               file=sys.stderr, dynamic_ncols=True, delay=1.0)
-    results, notes = compute(model, state["data"], recs, arrays, cfg, threshold, source, progress=bar.update)
+    validation, threshold, source = rollout.validation_threshold(
+        model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)
+    recs = [read(p) for p in _select(args.runs, files, validation, "rollout")]
+    bar = tqdm(total=0, desc="rollout", unit="forecast", disable=args.quiet, file=sys.stderr, dynamic_ncols=True,
+               delay=1.0)
+    results, notes = rollout.run_rollouts(model, state["data"], recs, cfg, threshold, source, progress=bar)
     bar.close()
+    threshold, source = results[0].threshold, results[0].threshold_source
     props = {"command": "rollout", "checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
              "runs": [r.name for r in results], "config": dataclasses.asdict(cfg), "threshold_nats": threshold,
              "threshold_source": source, "seed": cfg.seed, "versions": _versions()}
-    write(args.out, results, props, cfg)
+    writer.write_rollouts(args.out, results, props, cfg)
     for n in notes:
         print(f"worldmodel rollout: note: {n}", file=sys.stderr)
     steps = sum(len(r.t_ns) for r in results)
+    forecasts = sum(len(r.forecast.anchors) for r in results)
     print(f"wrote {args.out}: {len(results)} run(s) ({', '.join(Path(r.name).stem for r in results)}; {steps} "
-          f"steps, {sum(len(a) for a in anchors)} forecasts x {cfg.samples} samples, horizon {cfg.horizon}), KL "
+          f"steps, {forecasts} forecasts x {cfg.samples} samples, horizon {cfg.horizon}), KL "
           f"threshold {threshold:.4g} nats ({source}) in {time.perf_counter() - start:.1f} s; open it with "
           f"'rerun {args.out}'")
     return 0
 
 
-def compute(model, describe: dict, recs, arrays, cfg, threshold: float, source: str, progress=None):
-    """RunRollout of every recording (arrays: their (obs, action)) and one-line notes for the user."""
-    from worldmodel.rerun import rollout
-
-    results, notes = [], []
-    columns = tuple(tuple(c) for c in describe["columns"])
-    for rec, (obs, act) in zip(recs, arrays):
-        anchors = rollout.anchors_of(len(obs), cfg)
-        filtered = rollout.filter_run(model, obs, act, anchors)
-        fc = rollout.forecast(model, filtered, act, anchors, cfg, progress=progress)
-        t_ns = rec.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
-        units = {(t, f.name): f.unit for t in describe["obs_topics"] for f in rec.channel(t).spec.fields}
-        bodies = rollout.body_poses(rec, columns, fc.latest()[0])
-        if bodies is not None and bodies["ghost_xpos"] is None:
-            notes.append(f"{Path(rec.path).stem}: the model does not predict /physics qpos (train with --obs /obs "
-                         "/physics for imagined bodies); drawing the real bodies only")
-        results.append(rollout.RunRollout(
-            rec.path, str(rec.metadata.get("plant", "")), t_ns, columns, units, obs, filtered["pred"],
-            filtered["kl"], filtered["kl_terms"], fc, rollout.event_intervals(rec, t_ns), bodies, threshold, source))
-    return results, notes
-
-
-def write(path, results, props: dict, cfg) -> None:
-    from worldmodel.rerun import writer as rerun_writer
-
-    with rerun_writer.recording(path, props) as (rec, layout):
-        for r in results:
-            layout["runs"].append(rerun_writer.log_run(rec, r, cfg.every, cfg.quantiles))
-
-
 def cmd_whatif(args) -> int:
     from plants.recording import read
 
-    from worldmodel.rerun import rollout, whatif, writer as rerun_writer
+    from worldmodel.rerun import rollout, whatif, writer
 
     _check_out("whatif", args)
     specs = args.actions or ["recorded", "hold"]
@@ -247,9 +190,7 @@ def cmd_whatif(args) -> int:
     t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
     props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
              "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}
-    with rerun_writer.recording(args.out, props) as (stream, layout):
-        layout["runs"].append(rerun_writer.log_whatif(stream, w, obs, act, t_ns, state["data"]["columns"],
-                                                      args.before, cfg.quantiles))
+    writer.write_whatif(args.out, w, obs, act, t_ns, state["data"]["columns"], args.before, props, cfg.quantiles)
     print(f"wrote {args.out}: {len(specs)} action sequences ({', '.join(specs)}) from step {args.at} of "
           f"{Path(rec.path).stem}, horizon {cfg.horizon}, {cfg.samples} samples; open it with 'rerun {args.out}'")
     return 0

@@ -12,6 +12,7 @@ For one run of T steps (real values straight from the MCAP columns, physical uni
                  after torch.manual_seed(SeedSequence([seed, group])): the same seed gives the same values
     summaries    quantiles (Q, N, H + 1, O), mean and variance (N, H + 1, O) over the K samples
 
+:func:`run_rollouts` draws recorded runs so, with a KL alarm threshold (:func:`validation_threshold`).
 Counterfactuals are worldmodel/rerun/whatif.py. Pure torch / numpy; the Rerun side is worldmodel/rerun/writer.py.
 Shapes: T steps, O observation columns, A action size, N anchors, K samples.
 """
@@ -19,12 +20,14 @@ Shapes: T steps, O observation columns, A action size, N anchors, K samples.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from worldmodel.errors import DataError
+from worldmodel.monitoring.threshold import threshold
 
 
 @dataclass(frozen=True)
@@ -294,3 +297,82 @@ def body_poses(rec, columns, ghost_obs: np.ndarray | None) -> dict | None:
         xpos[t], xquat[t] = data.xpos[1:], data.xquat[1:]
     out["ghost_xpos"], out["ghost_xquat"] = xpos, xquat
     return out
+
+
+# --- the rollout of recorded runs, with its KL threshold ------------------------------------------------------
+
+KL_FALSE_ALARM_RATE = 0.01
+"""Without a given or calibrated KL threshold, the share of the validation runs' steps above it: the threshold is
+their 99th percentile of KL (interpolated, every step counted)."""
+MAX_THRESHOLD_RUNS = 32
+"""The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
+
+
+def kl_threshold(model, runs, rate: float = KL_FALSE_ALARM_RATE) -> tuple[float, str]:
+    """(threshold, nats; "Nth percentile of KL") of runs [(obs (T, O), action (T, A))]: the (1 - rate) quantile of
+    their filtered KL over every step (``monitoring.threshold``, interpolated as np.percentile)."""
+    kl = [filter_run(model, obs, act, [])["kl"] for obs, act in runs]
+    return threshold(kl, rate, warmup=0, method="linear"), f"{100 * (1 - rate):g}th percentile of KL"
+
+
+def validation_threshold(model, state: dict, checkpoint, data, files, kl: float | None = None, source: str = "",
+                         names: bool = False) -> tuple[list[str] | None, float | None, str]:
+    """(validation run names or None, KL threshold (nats) or None, where it came from) for a rollout of runs of the
+    recordings ``files`` (found in ``data``) with the checkpoint ``state`` (read from ``checkpoint``).
+
+    The threshold: ``kl`` (from ``source``) where given; else the KL threshold stored with the checkpoint's monitor
+    calibration (the KL that its calibration runs pass at its false-alarm rate; the calibration's "threshold" is on
+    the smoothed monitor score, another scale); else :func:`kl_threshold` of the first MAX_THRESHOLD_RUNS
+    validation runs. The validation runs (as training split the data) are loaded where the threshold or their
+    ``names`` are asked for and the data hold two recordings or more; with one, the threshold is None where it is
+    neither given nor stored (``run_rollouts`` takes it from the drawn runs). Raises CheckpointError where the
+    data's channels are not the checkpoint's.
+    """
+    from worldmodel.config import run_config_from_dict
+    from worldmodel.errors import CheckpointError
+    from worldmodel.training.data import load
+
+    monitor = state.get("monitor")
+    if kl is None and isinstance(monitor, dict) and "kl_threshold" in monitor:
+        kl, source = float(monitor["kl_threshold"]), "the checkpoint's monitor calibration"
+    if not (names or kl is None) or len(files) < 2:
+        return None, kl, source
+    run_cfg = run_config_from_dict(state["config"])
+    ds = load(data, run_cfg.data, run_cfg.train.seq)
+    if ds.describe() != state["data"]:
+        raise CheckpointError(f"{checkpoint}: the data's channels differ from the checkpoint's")
+    if kl is None:
+        runs = ds.val[:MAX_THRESHOLD_RUNS]
+        kl, source = kl_threshold(model, [(e.obs, e.action) for e in runs])
+        source = f"{source} on {len(runs)} validation runs"
+    return [e.name for e in ds.val], kl, source
+
+
+def run_rollouts(model, describe: dict, recs, cfg: RolloutConfig, kl: float | None = None, source: str = "",
+                 progress=None) -> tuple[list[RunRollout], list[str]]:
+    """The :class:`RunRollout` of every recording (``plants.recording.Recording``) in the checkpoint's column
+    layout ``describe``, with the KL threshold ``kl`` (nats, from ``source``; None: :func:`kl_threshold` of these
+    runs), and one-line notes for the user. progress: a tqdm-like bar, ``reset(total forecasts)`` and
+    ``update(forecasts done)``."""
+    arrays = [run_arrays(rec, describe) for rec in recs]
+    if kl is None:
+        kl, source = kl_threshold(model, arrays)
+        source = f"{source} on the drawn runs (no validation split: one recording)"
+    if progress is not None:
+        progress.reset(total=sum(len(anchors_of(len(obs), cfg)) for obs, _ in arrays))
+    results, notes = [], []
+    columns = tuple(tuple(c) for c in describe["columns"])
+    for rec, (obs, act) in zip(recs, arrays):
+        anchors = anchors_of(len(obs), cfg)
+        filtered = filter_run(model, obs, act, anchors)
+        fc = forecast(model, filtered, act, anchors, cfg, progress=None if progress is None else progress.update)
+        t_ns = rec.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
+        units = {(t, f.name): f.unit for t in describe["obs_topics"] for f in rec.channel(t).spec.fields}
+        bodies = body_poses(rec, columns, fc.latest()[0])
+        if bodies is not None and bodies["ghost_xpos"] is None:
+            notes.append(f"{Path(rec.path).stem}: the model does not predict /physics qpos (train with --obs /obs "
+                         "/physics for imagined bodies); drawing the real bodies only")
+        results.append(RunRollout(
+            rec.path, str(rec.metadata.get("plant", "")), t_ns, columns, units, obs, filtered["pred"],
+            filtered["kl"], filtered["kl_terms"], fc, event_intervals(rec, t_ns), bodies, kl, source))
+    return results, notes

@@ -95,6 +95,21 @@ def recording(path, properties: dict, recording_id: str | None = None):
         tmp.unlink(missing_ok=True)
 
 
+def write_rollouts(path, results, properties: dict, cfg) -> None:
+    """The recording ``path`` of rollouts (``rollout.RunRollout``s, drawn as ``cfg``, a ``RolloutConfig``, made them)
+    with ``properties``: one tab per run."""
+    with recording(path, properties) as (rec, layout):
+        for r in results:
+            layout["runs"].append(log_run(rec, r, cfg.every, cfg.quantiles))
+
+
+def write_whatif(path, w, real: np.ndarray, real_action: np.ndarray, t_ns: np.ndarray, columns, before: int,
+                 properties: dict, quantiles=(0.1, 0.5, 0.9)) -> None:
+    """The recording ``path`` of one counterfactual (see :func:`log_whatif`) with ``properties``."""
+    with recording(path, properties) as (rec, layout):
+        layout["runs"].append(log_whatif(rec, w, real, real_action, t_ns, columns, before, quantiles))
+
+
 # --- one run -----------------------------------------------------------------------------------------------
 
 def lanes(horizon: int, every: int) -> int:
