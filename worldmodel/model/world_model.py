@@ -16,8 +16,9 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from worldmodel.config import PRECISIONS, ModelConfig
-from .rssm import RSSM, LinearNormAct, categorical_kl_terms, mlp_apply, one_hot_index, sg
-from .fused import _bag
+from . import latent
+from .layers import mlp, mlp_apply
+from .rssm import RSSM
 
 
 AUTO_BFLOAT16_WIDTH = 256
@@ -29,10 +30,9 @@ def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelC
     AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
     been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
 
-    Measured on this project's 2-core AMX CPU by benchmarks/bench_precision.py (training step, batch 16 x 64, a
-    reactor's 133 observations): bfloat16 takes 0.84-0.86x float32's time at width 256, 0.86-1.02x at 128, and
-    1.07-1.19x at 32 in four of five runs (the casts cost more than the small matmuls save). Reactor models
-    trained either way, five seed pairs at widths 128 and 256, predicted equally well (README, "Speed")."""
+    The width is where bfloat16 pays: below it the casts cost more than the small matmuls save
+    (benchmarks/bench_precision.py times a reactor-sized training step both ways at widths 32, 128 and 256; the
+    figures, and the accuracy of models trained either way, are in docs/results.md)."""
     if name not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
     if name != "auto":
@@ -58,15 +58,6 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.expm1(x.abs())
 
 
-def mlp(n_in: int, n_out: int, layers: int, units: int) -> nn.Sequential:
-    mods, n = [], n_in
-    for _ in range(layers):
-        mods.append(LinearNormAct(n, units))
-        n = units
-    mods.append(nn.Linear(n, n_out))
-    return nn.Sequential(*mods)
-
-
 class _LatentLinear(torch.autograd.Function):
     """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
     ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
@@ -80,7 +71,7 @@ class _LatentLinear(torch.autograd.Function):
         ctx.save_for_backward(h, z, weight)
         ctx.lo = lo
         D = h.shape[-1]
-        x = _bag(index, weight[:, D:].t().contiguous())
+        x = latent.bag(index, weight[:, D:].t().contiguous())
         if lo == h.dtype:
             return x.addmm_(h, weight[:, :D].t())
         return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
@@ -129,7 +120,7 @@ def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torc
         if i2 is None:
             x = mlp_apply(net, torch.cat([h2[rows], z2[rows]], -1), lo)
         else:
-            x0 = _bag(i2[rows], table)
+            x0 = latent.bag(i2[rows], table)
             x0 = x0.addmm_(h2[rows], W_h) if lo == h.dtype else x0.add_(torch.mm(h2[rows].to(lo), W_h))
             x = mlp_apply(net, net[0][2](net[0][1](x0)), lo, first=1)
         if out is None:
@@ -187,7 +178,7 @@ class WorldModel(nn.Module):
     def set_precision(self, name: str, device: str | torch.device = "cpu") -> "WorldModel":
         """The operand type of the matmuls that run on many rows at once: encoder, decoders, heads, the prior on
         all steps, the weight gradients of the filtering loop, and every step of categorical ``imagine``.
-        'float32' or 'bfloat16': mixed precision, about 5x faster matmuls on CPUs with AMX (bf16 tile units);
+        'float32' or 'bfloat16': mixed precision, faster matmuls on CPUs with AMX (bf16 tile units);
         weights, states, norms, softmax, sampling, KL and loss stay float32. The filtering loop's own per-step
         matmuls (batch-sized, latency-bound) stay float32. 'auto': see ``resolve_precision`` for ``device``;
         ``self.precision`` names the one chosen."""
@@ -226,7 +217,7 @@ class WorldModel(nn.Module):
         index = traj.pop("z_index", None)
         if self.cfg.stochastic != "categorical" or self.cfg.decoder_layers < 1:
             return None
-        return one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
+        return latent.one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
 
     def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
         """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
@@ -254,10 +245,10 @@ class WorldModel(nn.Module):
         raw = self._decode_latent(h, z, index)
         out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last}
         if self.cfg.stochastic == "categorical":
-            to_prior, to_post = out["kl_terms"] = categorical_kl_terms(post["post"], prior, self.cfg, post_probs)
-            out["kl"] = to_prior + (to_post - sg(to_post))  # the value once, the gradient to both sides
+            out["kl_terms"] = latent.kl_terms(post["post"], prior, self.cfg, post_probs)
+            out["kl"] = latent.kl_of_terms(*out["kl_terms"])
         else:
-            out["kl"] = self.dynamics.kl(post["post"], prior)
+            out["kl"] = latent.kl(post["post"], prior, self.cfg)
         if self.reward_head is not None:
             out["reward_raw"] = _on_latent(self.reward_head, h, z, index, self.matmul_dtype).squeeze(-1)  # symlog
             out["reward"] = symexp(out["reward_raw"])
