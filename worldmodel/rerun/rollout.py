@@ -6,27 +6,28 @@ For one run of T steps (real values straight from the MCAP columns, physical uni
                  keeping the dynamics state after every anchor; pred (T, O) the posterior reconstruction, kl (T,)
                  KL(posterior || prior) summed over the latent variables, kl_terms (T, S) per variable
     anchors      a_n = C - 1 + n R  (a_n <= T - 2): observe steps 0..a_n, then imagine a_n + 1 .. a_n + H under
-                 the recorded actions a_{a_n} .. a_{a_n + H - 1} (worldmodel/evaluation/openloop.py's alignment); step a_n of
-                 the forecast is the reconstruction pred[a_n], so a forecast covers a_n .. a_n + H
+                 the recorded actions a_{a_n} .. a_{a_n + H - 1} (worldmodel/evaluation/openloop.py's alignment);
+                 step a_n of the forecast is the reconstruction pred[a_n], so a forecast covers a_n .. a_n + H
     samples      K prior trajectories per anchor, anchors in groups of 64 whose states are imagined in one batch
                  after torch.manual_seed(SeedSequence([seed, group])): the same seed gives the same values
     summaries    quantiles (Q, N, H + 1, O), mean and variance (N, H + 1, O) over the K samples
 
-Counterfactuals (:func:`whatif`) fork the posterior state at one step and imagine alternative action sequences
-(:func:`parse_actions`) with the same random numbers for every sequence. Pure torch / numpy; the Rerun side is
-worldmodel/rerun/writer.py. Shapes: T steps, O observation columns, A action size, N anchors, K samples.
+:func:`run_rollouts` draws recorded runs so, with a KL alarm threshold (:func:`validation_threshold`).
+Counterfactuals are worldmodel/rerun/whatif.py. Pure torch / numpy; the Rerun side is worldmodel/rerun/writer.py.
+Shapes: T steps, O observation columns, A action size, N anchors, K samples.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from worldmodel.errors import DataError
 from worldmodel.model.latent import kl_per_variable
+from worldmodel.monitoring.threshold import threshold
 
 
 @dataclass(frozen=True)
@@ -284,78 +285,80 @@ def body_poses(rec, columns, ghost_obs: np.ndarray | None) -> dict | None:
     return out
 
 
-# --- counterfactual action sequences ---------------------------------------------------------------------------
+# --- the rollout of recorded runs, with its KL threshold ------------------------------------------------------
 
-_SPEC = re.compile(r"^(recorded|hold|const|step|offset|ramp)(?::([^@]+))?(?:@(\d+))?$")
+KL_FALSE_ALARM_RATE = 0.01
+"""Without a given or calibrated KL threshold, the share of the validation runs' steps above it: the threshold is
+their 99th percentile of KL (interpolated, every step counted)."""
+MAX_THRESHOLD_RUNS = 32
+"""The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
 
 
-def parse_actions(spec: str, recorded: np.ndarray, at: int, horizon: int) -> np.ndarray:
-    """The action sequence (H, A) that SPEC gives for imagined steps at + 1 .. at + H, from the recorded actions
-    (T, A) of the run (held after its last step). Raises ValueError for a bad SPEC.
+def kl_threshold(model, runs, rate: float = KL_FALSE_ALARM_RATE) -> tuple[float, str]:
+    """(threshold, nats; "Nth percentile of KL") of runs [(obs (T, O), action (T, A))]: the (1 - rate) quantile of
+    their filtered KL over every step (``monitoring.threshold``, interpolated as np.percentile)."""
+    kl = [filter_run(model, obs, act, [])["kl"] for obs, act in runs]
+    return threshold(kl, rate, warmup=0, method="linear"), f"{100 * (1 - rate):g}th percentile of KL"
 
-    SPEC: ``recorded``; ``hold`` (the action at the fork step held); ``const:V``; ``step:D[@K]`` (the fork step's
-    action, plus D from imagined step K on); ``offset:D`` (recorded plus D); ``ramp:D`` (the fork step's action plus
-    D per step). V, D: one value for all action dimensions or one per dimension, comma-separated, action units.
+
+def validation_threshold(model, state: dict, checkpoint, data, files, kl: float | None = None, source: str = "",
+                         names: bool = False) -> tuple[list[str] | None, float | None, str]:
+    """(validation run names or None, KL threshold (nats) or None, where it came from) for a rollout of runs of the
+    recordings ``files`` (found in ``data``) with the checkpoint ``state`` (read from ``checkpoint``).
+
+    The threshold: ``kl`` (from ``source``) where given; else the KL threshold stored with the checkpoint's monitor
+    calibration (the KL that its calibration runs pass at its false-alarm rate; the calibration's "threshold" is on
+    the smoothed monitor score, another scale); else :func:`kl_threshold` of the first MAX_THRESHOLD_RUNS
+    validation runs. The validation runs (as training split the data) are loaded where the threshold or their
+    ``names`` are asked for and the data hold two recordings or more; with one, the threshold is None where it is
+    neither given nor stored (``run_rollouts`` takes it from the drawn runs). Raises CheckpointError where the
+    data's channels are not the checkpoint's.
     """
-    m = _SPEC.match(spec.strip())
-    if not m:
-        raise ValueError(f"bad action spec {spec!r}: expected recorded, hold, const:V, step:D[@K], offset:D or ramp:D")
-    kind, values, delay = m.group(1), m.group(2), m.group(3)
-    A = recorded.shape[1]
-    if (values is None) != (kind in ("recorded", "hold")) or (delay is not None and kind != "step"):
-        raise ValueError(f"bad action spec {spec!r}: {kind} takes "
-                         + ("no value" if kind in ("recorded", "hold") else "a value") + ("" if kind == "step"
-                                                                                      else " and no @K"))
-    v = np.zeros(A)
-    if values is not None:
-        try:
-            parts = [float(x) for x in values.split(",")]
-        except ValueError:
-            raise ValueError(f"bad action spec {spec!r}: {values!r} is not a number list") from None
-        if len(parts) not in (1, A) or not np.isfinite(parts).all():
-            raise ValueError(f"bad action spec {spec!r}: give 1 or {A} finite values")
-        v = np.broadcast_to(np.asarray(parts, np.float64), (A,))
-    j = np.arange(horizon)[:, None]
-    rec = recorded[np.minimum(at + j[:, 0], len(recorded) - 1)]
-    fork = np.broadcast_to(recorded[at], (horizon, A))
-    if kind == "recorded":
-        return rec.copy()
-    if kind == "hold":
-        return fork.copy()
-    if kind == "const":
-        return np.broadcast_to(v, (horizon, A)).copy()
-    if kind == "offset":
-        return rec + v
-    if kind == "ramp":
-        return fork + v * (j + 1)
-    return fork + v * (j >= int(delay or 0))
+    from worldmodel.config import run_config_from_dict
+    from worldmodel.errors import CheckpointError
+    from worldmodel.training.data import load
+
+    monitor = state.get("monitor")
+    if kl is None and isinstance(monitor, dict) and "kl_threshold" in monitor:
+        kl, source = float(monitor["kl_threshold"]), "the checkpoint's monitor calibration"
+    if not (names or kl is None) or len(files) < 2:
+        return None, kl, source
+    run_cfg = run_config_from_dict(state["config"])
+    ds = load(data, run_cfg.data, run_cfg.train.seq)
+    if ds.describe() != state["data"]:
+        raise CheckpointError(f"{checkpoint}: the data's channels differ from the checkpoint's")
+    if kl is None:
+        runs = ds.val[:MAX_THRESHOLD_RUNS]
+        kl, source = kl_threshold(model, [(e.obs, e.action) for e in runs])
+        source = f"{source} on {len(runs)} validation runs"
+    return [e.name for e in ds.val], kl, source
 
 
-@dataclass
-class WhatIf:
-    name: str
-    at: int
-    specs: list[str]
-    actions: np.ndarray
-    """(S, H, A): each spec's actions for imagined steps at + 1 .. at + H."""
-    quantiles: np.ndarray
-    """(Q, S, H + 1, O) float32; [:, s, 0] is the reconstruction at the fork step."""
-    mean: np.ndarray
-    """(S, H + 1, O)."""
-
-
-@torch.no_grad()
-def whatif(model, obs: np.ndarray, action: np.ndarray, at: int, specs: list[str], cfg: RolloutConfig,
-           name: str = "") -> WhatIf:
-    """Observe steps 0..at, then imagine H steps under every spec's actions, K samples each, each spec after
-    ``torch.manual_seed(SeedSequence([seed, at]))``: the same random numbers for every spec."""
-    if not 0 <= at <= len(obs) - 1:
-        raise DataError(f"--at {at} is outside the run's steps 0..{len(obs) - 1}")
-    acts = np.stack([parse_actions(s, action, at, cfg.horizon) for s in specs])
-    filtered = filter_run(model, obs[:at + 1], action[:at + 1], [at])
-    state = filtered["states"][0]
-    K = cfg.samples
-    traj = np.stack([imagine_from(model, state, a[None], K, cfg.seed, at)[:, 0] for a in acts], 1)  # (K, S, H, O)
-    start = np.broadcast_to(filtered["pred"][at], (K, len(specs), 1, traj.shape[-1]))
-    traj = np.concatenate([start, traj], 2)
-    return WhatIf(name, at, list(specs), acts, quantiles(traj, cfg.quantiles).astype(np.float32), traj.mean(0))
+def run_rollouts(model, describe: dict, recs, cfg: RolloutConfig, kl: float | None = None, source: str = "",
+                 progress=None) -> tuple[list[RunRollout], list[str]]:
+    """The :class:`RunRollout` of every recording (``plants.recording.Recording``) in the checkpoint's column
+    layout ``describe``, with the KL threshold ``kl`` (nats, from ``source``; None: :func:`kl_threshold` of these
+    runs), and one-line notes for the user. progress: a tqdm-like bar, ``reset(total forecasts)`` and
+    ``update(forecasts done)``."""
+    arrays = [run_arrays(rec, describe) for rec in recs]
+    if kl is None:
+        kl, source = kl_threshold(model, arrays)
+        source = f"{source} on the drawn runs (no validation split: one recording)"
+    if progress is not None:
+        progress.reset(total=sum(len(anchors_of(len(obs), cfg)) for obs, _ in arrays))
+    results, notes = [], []
+    columns = tuple(tuple(c) for c in describe["columns"])
+    for rec, (obs, act) in zip(recs, arrays):
+        anchors = anchors_of(len(obs), cfg)
+        filtered = filter_run(model, obs, act, anchors)
+        fc = forecast(model, filtered, act, anchors, cfg, progress=None if progress is None else progress.update)
+        t_ns = rec.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
+        units = {(t, f.name): f.unit for t in describe["obs_topics"] for f in rec.channel(t).spec.fields}
+        bodies = body_poses(rec, columns, fc.latest()[0])
+        if bodies is not None and bodies["ghost_xpos"] is None:
+            notes.append(f"{Path(rec.path).stem}: the model does not predict /physics qpos (train with --obs /obs "
+                         "/physics for imagined bodies); drawing the real bodies only")
+        results.append(RunRollout(
+            rec.path, str(rec.metadata.get("plant", "")), t_ns, columns, units, obs, filtered["pred"],
+            filtered["kl"], filtered["kl_terms"], fc, event_intervals(rec, t_ns), bodies, kl, source))
+    return results, notes
