@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from plants.recording import RecordingError, read  # noqa: E402
-from worldmodel.atomic import write_atomic  # noqa: E402
+from plants.files import write_atomic  # noqa: E402
 from worldmodel.cli import main as worldmodel  # noqa: E402
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import common
 from plants.reactor.forecast import DISTURBANCES, forecast
 from plants.recording import RecordingError, read
-from worldmodel.atomic import write_text_atomic
+from plants.files import write_text_atomic
 from worldmodel.training.checkpoint import CheckpointError
 from worldmodel.evaluation.evaluate import score
 from worldmodel.training.trainer import load_model

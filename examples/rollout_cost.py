@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from worldmodel import __version__  # noqa: E402
-from worldmodel.atomic import write_atomic, write_text_atomic  # noqa: E402
+from plants.files import write_atomic, write_text_atomic  # noqa: E402
 from worldmodel.config import ModelConfig  # noqa: E402
 from worldmodel.model.world_model import DataSpec, WorldModel  # noqa: E402
 

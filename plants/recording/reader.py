@@ -21,6 +21,8 @@ from mcap.records import Channel as McapChannel
 from mcap.records import Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
+from plants.files import replacing
+
 from . import codec
 from .schema import ChannelSpec, message_class_from_schema
 from .writer import FORMAT_VERSION, METADATA_NAME
@@ -268,15 +270,14 @@ def _save_cache(entry: Path, runs: list[Recording]) -> None:
             layout[topic] = (ch.spec, refs)
         skeletons.append((Recording(rec.path, rec.metadata, {}, rec.events, rec.message_counts, rec.schemas,
                                     rec.truncated, rec.warnings), layout))
-    tmp = entry.with_name(f"{entry.name}.tmp-{os.getpid()}")
-    tmp.mkdir(parents=True)
-    names = {}
-    for i, (gkey, parts) in enumerate(groups.items()):
-        names[gkey] = f"c{i}.npy"
-        np.save(tmp / names[gkey], np.concatenate(parts) if parts else np.zeros(0))
-    with open(tmp / "index.pkl", "wb") as f:
-        pickle.dump((names, skeletons), f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(tmp, entry)
+    with replacing(entry) as tmp:
+        tmp.mkdir(parents=True)
+        names = {}
+        for i, (gkey, parts) in enumerate(groups.items()):
+            names[gkey] = f"c{i}.npy"
+            np.save(tmp / names[gkey], np.concatenate(parts) if parts else np.zeros(0))
+        with open(tmp / "index.pkl", "wb") as f:
+            pickle.dump((names, skeletons), f, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _load_cache(entry: Path) -> list[Recording]:

@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
+
+from plants.files import replacing
 
 from . import codec
 from .schema import ChannelSpec
@@ -56,7 +60,6 @@ class RecordingWriter:
         self.metadata = {k: json.dumps(v, sort_keys=True)
                          for k, v in {"format_version": FORMAT_VERSION, **metadata}.items()}
         self.library = library
-        self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
         self._file = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
@@ -64,26 +67,25 @@ class RecordingWriter:
 
     def __enter__(self) -> "RecordingWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self._tmp, "wb")
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=self.library)
-        self._writer.add_metadata(METADATA_NAME, self.metadata)
+        with ExitStack() as files:  # on exit: close the file, then rename it into place (clean exit) or remove it
+            self._file = files.enter_context(open(files.enter_context(replacing(self.path)), "wb"))
+            self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library=self.library)
+            self._writer.add_metadata(METADATA_NAME, self.metadata)
+            self._files = files.pop_all()
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        complete = False  # renamed only once finished and on disk: not when Ctrl-C lands inside finish or fsync
-        try:
-            if exc_type is None:
+        # renamed only once finished and on disk: not when Ctrl-C lands inside finish or fsync
+        if exc_type is None:
+            try:
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
-                complete = True
-        finally:
-            self._file.close()
-            if complete:
-                os.replace(self._tmp, self.path)
-            else:
-                self._tmp.unlink(missing_ok=True)
+            except BaseException:
+                self._files.__exit__(*sys.exc_info())
+                raise
+        self._files.__exit__(exc_type, exc, tb)
 
     def channel(self, spec: ChannelSpec) -> int:
         """Register a channel (and its schema) once; returns its id."""

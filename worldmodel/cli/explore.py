@@ -17,7 +17,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from worldmodel.atomic import write_atomic, write_text_atomic
+from plants.files import write_atomic, write_text_atomic
 from . import UsageError, _nonneg_int, _positive_float, _positive_int
 
 _FOLDERS = ("start", "calibration", "real", "scoring")

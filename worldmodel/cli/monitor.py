@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodel.atomic import write_text_atomic
+from plants.files import write_text_atomic
 from . import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_float, _positive_int
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"

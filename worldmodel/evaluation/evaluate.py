@@ -64,7 +64,7 @@ import torch
 
 from worldmodel import __version__
 from . import metrics
-from worldmodel.atomic import write_text_atomic
+from plants.files import write_text_atomic
 from .baselines import ARX, persistence, select_lags
 from worldmodel.config import run_config_from_dict
 from worldmodel.training.data import Dataset, load

@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - after the backend choice
 import numpy as np  # noqa: E402
 
-from worldmodel.atomic import write_atomic  # noqa: E402
+from plants.files import write_atomic  # noqa: E402
 
 
 def _save(fig, path: Path) -> None:

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import norm
 
-from worldmodel.atomic import write_atomic, write_text_atomic
+from plants.files import write_atomic, write_text_atomic
 
 ABRUPT = ("cooling_failure", "sensor_bias", "stuck_valve")
 SLOW = ("catalyst_decay", "fouling", "sensor_drift")

@@ -10,7 +10,6 @@ JSON in the recording property ``worldmodel``, so :func:`log_alarms` can rebuild
 from __future__ import annotations
 
 import json
-import os
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
+from plants.files import replacing
 
 APP_ID = "worldmodel"
 MAX_SERIES_VIEWS = 16
@@ -69,28 +70,26 @@ def recording(path, properties: dict, recording_id: str | None = None):
     The recording id is derived from ``properties`` unless given, so the same inputs give the same id."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     rid = recording_id or str(uuid.uuid5(uuid.NAMESPACE_URL, json.dumps(properties, sort_keys=True, default=str)))
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     layout: dict = {"runs": []}
     done = False
-    try:
-        rec.save(tmp)
-        yield rec, layout
-        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
-            k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
-            for k, v in properties.items()}))
-        rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
-                                + ", ".join(r["name"] for r in layout["runs"]))
-        rec.send_blueprint(blueprint(layout))
-        rec.flush()
-        rec.disconnect()
-        done = True
-        os.replace(tmp, path)
-    finally:
-        if not done:
+    with replacing(path) as tmp:
+        try:
+            rec.save(tmp)
+            yield rec, layout
+            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
+                k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
+                for k, v in properties.items()}))
+            rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
+                                    + ", ".join(r["name"] for r in layout["runs"]))
+            rec.send_blueprint(blueprint(layout))
+            rec.flush()
             rec.disconnect()
-        tmp.unlink(missing_ok=True)
+            done = True
+        finally:
+            if not done:
+                rec.disconnect()
 
 
 # --- one run -----------------------------------------------------------------------------------------------
@@ -325,20 +324,17 @@ def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str 
     run = run or layout["runs"][0]["name"]
     if run not in [r["name"] for r in layout["runs"]]:  # a run the file does not draw yet: a tab of its own
         layout["runs"].append({"name": run, "series": [], "images": [], "world": False, "horizon": 1, "dt_s": 1.0})
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     rec = rr.RecordingStream(entry.application_id, recording_id=entry.recording_id, send_properties=False)
-    try:
-        rec.save(tmp, default_blueprint=blueprint(layout))
-        rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
-                                                                 "/__properties/worldmodel"]))
-        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
-        _log_alarms(rec, run, alarms, threshold_series, score_series)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    finally:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
+    with replacing(path) as tmp:
+        try:
+            rec.save(tmp, default_blueprint=blueprint(layout))
+            rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
+                                                                     "/__properties/worldmodel"]))
+            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
+            _log_alarms(rec, run, alarms, threshold_series, score_series)
+            rec.flush()
+        finally:
+            rec.disconnect()
 
 
 def _properties(stream) -> dict:

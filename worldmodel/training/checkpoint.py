@@ -10,24 +10,27 @@ import os
 from pathlib import Path
 
 import torch
+
+from plants.files import replacing
 from worldmodel.errors import CheckpointError  # noqa: F401 - raised here, importable from here
 
 FORMAT = "worldmodel-checkpoint"
 VERSION = 1
+FILENAME = "checkpoint.pt"
+"""A run folder's checkpoint (the latest; see :mod:`worldmodel.training.trainer`)."""
 
-
+def resolve(path: str | os.PathLike) -> Path:
+    """A checkpoint file, or the run folder that holds one (its ``checkpoint.pt``) -> the checkpoint file."""
+    path = Path(path)
+    return path / FILENAME if path.is_dir() else path
 
 
 def save(path: str | os.PathLike, payload: dict) -> None:
     """Write ``payload`` (plus the format marker) to ``path`` via a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
+    with replacing(path) as tmp:
         torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def load(path: str | os.PathLike, map_location: str = "cpu") -> dict:

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from worldmodel import __version__
 from . import checkpoint
 from .allocator import keep_freed_memory
-from worldmodel.atomic import write_text_atomic
+from plants.files import write_text_atomic
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
 from .data import Dataset, SequenceSampler
 from worldmodel.model.loss import world_model_loss
