@@ -72,7 +72,7 @@ def add_evaluate(sub) -> None:
 
 def cmd_evaluate(args) -> int:
     from worldmodel.evaluation import plots
-    from worldmodel.evaluation.evaluate import EvalConfig, checkpoint_path, evaluate, write_json
+    from worldmodel.evaluation.evaluate import EvalConfig, checkpoint_path, evaluate, write_report
 
     if not (args.ridge >= 0 and args.ridge < float("inf")):
         raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
@@ -98,7 +98,7 @@ def cmd_evaluate(args) -> int:
     if args.plot_runs:
         written.append(args.out / "traces.png")
         plots.traces(report, arrays, written[-1], runs=args.plot_runs)
-    write_json(metrics_path, report)  # last: a metrics.json means the report is complete
+    write_report(metrics_path, report)  # last: a metrics.json means the report is complete
     print(table(report))
     print(f"wrote {', '.join(str(p) for p in [metrics_path, *written])}")
     return 0

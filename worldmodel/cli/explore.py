@@ -10,14 +10,13 @@ OUT/scoring (the accepted candidates, simulated afterwards only to score them).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import shutil
 import sys
 from pathlib import Path
 
-from plants.files import write_atomic, write_text_atomic
+from plants.files import write_atomic, write_json
 from . import UsageError, _nonneg_int, _positive_float, _positive_int
 
 _FOLDERS = ("start", "calibration", "real", "scoring")
@@ -135,12 +134,11 @@ def write_outputs(out: Path, report: dict, arrays: dict, columns) -> dict[str, P
     import numpy as np
 
     files = {name: out / name for name in _FILES}
-    text = json.dumps(report, indent=1, allow_nan=False)
-    write_text_atomic(files["report.json"], text)
+    write_json(files["report.json"], report, allow_nan=False)
     curve = {"tolerance": report["config"]["tolerance"], "threshold": report["threshold"],
              "note": "real_runs and saved_runs of the N candidates at each threshold (calibration runs not included)",
              "points": report["tradeoff"]}
-    write_text_atomic(files["tradeoff.json"], json.dumps(curve, indent=1, allow_nan=False))
+    write_json(files["tradeoff.json"], curve, allow_nan=False)
 
     def npz(p: Path) -> None:
         with open(p, "wb") as f:

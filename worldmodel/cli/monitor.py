@@ -7,7 +7,6 @@ truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the 
 
 from __future__ import annotations
 
-import json
 import platform
 import sys
 import time
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plants.files import write_text_atomic
+from plants.files import write_json
 from . import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_float, _positive_int
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
@@ -189,19 +188,6 @@ def _bar(total, desc: str, quiet: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True, delay=1.0)
-
-
-def write_json(path: Path, obj) -> None:
-    """Atomic JSON write: a temporary file in the same folder, then a rename."""
-    write_text_atomic(path, json.dumps(obj, indent=1, default=_jsonable))
-
-
-def _jsonable(v):
-    if isinstance(v, (np.integer, np.floating, np.bool_)):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    return str(v)
 
 
 def cmd_monitor(args) -> int:

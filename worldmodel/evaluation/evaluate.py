@@ -51,10 +51,8 @@ Non-finite numbers (a diverging baseline) are written as null.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +62,7 @@ import torch
 
 from worldmodel import __version__
 from . import metrics
-from plants.files import write_text_atomic
+from plants.files import write_json
 from .baselines import ARX, persistence, select_lags
 from worldmodel.config import run_config_from_dict
 from worldmodel.training.data import Dataset, load
@@ -434,9 +432,7 @@ def _checkpoint_entry(ck: Loaded) -> dict:
             "train_steps": ck.state["config"]["train"].get("steps")}
 
 
-def write_json(path: Path, report: dict) -> None:
-    """Write ``report`` atomically (temporary name in the same folder, then a rename); strict JSON."""
-    text = json.dumps(report, indent=1, allow_nan=False)
-    # lists of numbers on one line each (a matrix: one row per line), the rest indented
-    text = re.sub(r"\[\s+([-+0-9.eEnul,\s]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text)
-    write_text_atomic(path, text + "\n")
+def write_report(path: Path, report: dict) -> None:
+    """metrics.json: strict JSON (no NaN), lists of numbers on one line each (a matrix: one row per line), the rest
+    indented; written atomically."""
+    write_json(path, report, allow_nan=False, compact_lists=True, newline=True)

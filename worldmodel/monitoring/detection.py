@@ -27,15 +27,14 @@ which the fault has, by then, changed the readings beyond their noise.
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import norm
 
-from plants.files import write_atomic, write_text_atomic
+from plants.files import write_atomic, write_json  # noqa: F401 - write_json: detection.write_json for the examples
 
 ABRUPT = ("cooling_failure", "sensor_bias", "stuck_valve")
 SLOW = ("catalyst_decay", "fouling", "sensor_drift")
@@ -227,21 +226,6 @@ def format_table(tab: dict) -> str:
     lines.append(f"{'FAR % (normal)':<16}" + "".join(
         f"{'-' if far[d] is None else f'{100 * far[d]:.2f}':>{w + 2}}" for d in dets))
     return "\n".join(lines)
-
-
-def write_json(path: Path, obj: dict) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(obj, indent=1, default=_plain))
-
-
-def _plain(v):
-    if isinstance(v, (np.integer, np.floating, np.bool_)):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if hasattr(v, "__dataclass_fields__"):
-        return asdict(v)
-    return str(v)
 
 
 def write_png(path: Path, tab: dict, title: str = "") -> None:

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from worldmodel import __version__
 from . import checkpoint
 from .allocator import keep_freed_memory
-from plants.files import write_text_atomic
+from plants.files import write_json
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
 from .data import Dataset, SequenceSampler
 from worldmodel.model.loss import world_model_loss
@@ -120,7 +120,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions(),
+        write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions(),
                                           "matmul_precision": model.precision})
 
     def save() -> None:
@@ -256,10 +256,6 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
 def _append(path: Path, record: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(record) + "\n")
-
-
-def _write_json(path: Path, data: dict) -> None:
-    write_text_atomic(path, json.dumps(data, indent=1, default=str))
 
 
 def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
