@@ -21,7 +21,6 @@ import shutil
 import statistics
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -77,14 +76,10 @@ def cpu_model() -> str:
 
 
 def versions() -> str:
+    from plants import provenance
+
     names = ("numpy", "scipy", "mcap", "mcap-protobuf-support", "protobuf", "worldmodel-workbench")
-    found = []
-    for name in names:
-        try:
-            found.append(f"{name} {metadata.version(name)}")
-        except metadata.PackageNotFoundError:
-            found.append(f"{name} (not installed)")
-    return ", ".join(found)
+    return ", ".join(f"{name} {v}" for name, v in provenance.versions(*names).items())
 
 
 def spread(items: list, n: int) -> list:

@@ -29,8 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from plants import provenance
 from plants.mujoco import plants as mp
 from plants.mujoco.recording import write_episode
+
+VERSIONS = ("python", "numpy", "plants", "mujoco", "dm_control", "gymnasium", "mcap", "protobuf")
+"""As a MuJoCo campaign records them (plants.mujoco.plants.run_campaign)."""
 
 
 class Report:
@@ -60,7 +64,7 @@ class Report:
 def bench_plant(rep: Report, plant: str, steps: int, repeats: int, folder: Path) -> None:
     sim = mp.make_sim(plant, mp.EpisodeConfig(steps))
     env, n = sim.env, steps - 1
-    versions = mp._versions()
+    versions = provenance.versions(*VERSIONS)
     physics, simulate, write, sizes = [], [], [], []
     for r in range(repeats + 1):  # the first round warms caches and is dropped
         actions = np.random.default_rng(r).uniform(sim.action_space.minimum, sim.action_space.maximum,
@@ -135,7 +139,7 @@ def main(argv=None) -> None:
     rep = Report(args.json)
     rep.info("machine", f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                         f"Python {platform.python_version()}")
-    rep.info("versions", ", ".join(f"{k} {v}" for k, v in mp._versions().items() if k != "python"))
+    rep.info("versions", ", ".join(f"{k} {v}" for k, v in provenance.versions(*VERSIONS).items() if k != "python"))
     rep.info("episodes", f"{args.steps} samples, median of {args.repeats}")
     folder = Path(tempfile.mkdtemp(prefix="bench_mujoco_"))
     try:

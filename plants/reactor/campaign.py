@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import signal
 import time
 from contextlib import contextmanager, nullcontext
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plants import __version__
+from plants import __version__, provenance
 from . import cstr, disturbances, policies, sensors
 from plants.recording import ChannelSpec, FieldSpec, RecordingWriter
 from .simulate import InitialStateConfig, ReactorCampaign, RunResult, measure, simulate
@@ -85,15 +84,7 @@ def channels(cfg: ReactorCampaign) -> dict[str, ChannelSpec]:
 
 def versions(*packages: str) -> dict[str, str]:
     """Versions of python, numpy, plants and the named distributions, for a recording's metadata."""
-    from importlib import metadata
-
-    out = {"python": platform.python_version(), "numpy": np.__version__, "plants": __version__}
-    for dist in packages:
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "absent"
-    return out
+    return provenance.versions("python", "numpy", "plants", *packages)
 
 
 def config_dict(cfg: ReactorCampaign) -> dict:

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import shutil
 import sys
 from pathlib import Path
 
 from plants.files import write_atomic, write_json
+from plants.provenance import versions
 from . import UsageError, _nonneg_int, _positive_float, _positive_int
 
 _FOLDERS = ("start", "calibration", "real", "scoring")
@@ -115,18 +115,6 @@ def load_ensemble(paths, device: str):
         if s["data"] != states[0]["data"]:
             raise CheckpointError(f"{p}: trained on other channels than {paths[0]}; an ensemble needs the same data")
     return list(models), states[0]
-
-
-def versions() -> dict:
-    import numpy
-    import scipy
-    import torch
-
-    import plants
-
-    from worldmodel import __version__
-    return {"worldmodel": __version__, "plants": plants.__version__, "torch": str(torch.__version__),
-            "numpy": numpy.__version__, "scipy": scipy.__version__, "python": platform.python_version()}
 
 
 def write_outputs(out: Path, report: dict, arrays: dict, columns) -> dict[str, Path]:
@@ -237,7 +225,7 @@ def cmd_explore(args) -> int:
               "checkpoint_config": state.get("config"), "checkpoint_versions": state.get("versions"),
               "start": {"source": start.source, "context_steps": cfg.context, "state": start.x,
                         "candidate_initial_state": W.candidate_initial_state(start)},
-              "versions": versions()}
+              "versions": versions("worldmodel", "plants", "torch", "numpy", "scipy", "python")}
     files = write_outputs(args.out, report, arrays, columns)
     print(format_report(report))
     print(f"wrote {files['report.json']}, {files['tradeoff.json']}, {files['tradeoff.png']}, "

@@ -7,13 +7,13 @@ truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the 
 
 from __future__ import annotations
 
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from plants import provenance
 from plants.files import write_json
 from . import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_float, _positive_int
 
@@ -131,12 +131,7 @@ def store_calibration(ckpt_path: Path, state: dict, cal, extra: dict | None = No
 
 
 def versions() -> dict:
-    import torch
-
-    from worldmodel import __version__
-
-    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": np.__version__,
-            "python": platform.python_version()}
+    return provenance.versions("worldmodel", "torch", "numpy", "python")
 
 
 def calibrate_model(model, state: dict, episodes, cfg, device: str = "cpu", progress=None):

@@ -6,10 +6,11 @@ The computation is worldmodel/rerun/rollout.py, the file worldmodel/rerun/writer
 from __future__ import annotations
 
 import dataclasses
-import platform
 import sys
 import time
 from pathlib import Path
+
+from plants.provenance import versions
 
 from . import UsageError, _nonneg_int, _positive_float, _positive_int
 
@@ -22,6 +23,8 @@ ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork st
 THRESHOLD_PERCENTILE = 99.0
 MAX_THRESHOLD_RUNS = 32
 """The KL threshold's percentile is taken over at most this many validation runs (the first by name)."""
+VERSIONS = ("worldmodel", "torch", "numpy", "rerun-sdk", "python")
+"""Packages whose versions a recording's properties name."""
 
 
 def _common(p, what: str) -> None:
@@ -90,17 +93,6 @@ def _load(checkpoint: Path, device: str):
     path = checkpoint / "checkpoint.pt" if checkpoint.is_dir() else checkpoint
     model, state = load_model(path, device)
     return path, model, state
-
-
-def _versions() -> dict:
-    import numpy
-    import rerun
-    import torch
-
-    from worldmodel import __version__
-
-    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": numpy.__version__,
-            "rerun-sdk": rerun.__version__, "python": platform.python_version()}
 
 
 def _select(tokens, files: list[Path], validation: list[str] | None, cmd: str) -> list[Path]:
@@ -182,7 +174,7 @@ def cmd_rollout(args) -> int:
     bar.close()
     props = {"command": "rollout", "checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
              "runs": [r.name for r in results], "config": dataclasses.asdict(cfg), "threshold_nats": threshold,
-             "threshold_source": source, "seed": cfg.seed, "versions": _versions()}
+             "threshold_source": source, "seed": cfg.seed, "versions": versions(*VERSIONS)}
     write(args.out, results, props, cfg)
     for n in notes:
         print(f"worldmodel rollout: note: {n}", file=sys.stderr)
@@ -245,7 +237,7 @@ def cmd_whatif(args) -> int:
     w = rollout.whatif(model, obs, act, args.at, specs, cfg, name=rec.path)
     t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
     props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
-             "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}
+             "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": versions(*VERSIONS)}
     with rerun_writer.recording(args.out, props) as (stream, layout):
         layout["runs"].append(rerun_writer.log_whatif(stream, w, obs, act, t_ns, state["data"]["columns"],
                                                       args.before, cfg.quantiles))

@@ -52,7 +52,6 @@ Non-finite numbers (a diverging baseline) are written as null.
 from __future__ import annotations
 
 import os
-import platform
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,13 +59,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from worldmodel import __version__
-from . import metrics
 from plants.files import write_json
-from .baselines import ARX, persistence, select_lags
+from plants.provenance import versions
 from worldmodel.config import run_config_from_dict
-from worldmodel.training.data import Dataset, load
 from worldmodel.errors import CheckpointError, DataError
+from worldmodel.training.data import Dataset, load
+
+from . import metrics
+from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
 
 SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 2
@@ -195,16 +195,6 @@ def _same_normalisation(model, obs_mean: np.ndarray, obs_std: np.ndarray) -> boo
                                                          atol=1e-6 * (np.abs(theirs).max() + 1e-12)):
             return False
     return True
-
-
-def _versions() -> dict:
-    import matplotlib
-
-    from plants import __version__ as plants_version
-
-    return {"worldmodel": __version__, "plants": plants_version, "torch": str(torch.__version__),
-            "numpy": str(np.__version__), "matplotlib": str(matplotlib.__version__),
-            "python": platform.python_version()}
 
 
 def _list(x) -> list | float | None:
@@ -392,7 +382,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
                  "windows": [{"run": data.val[i].name, "start": s} for i, s in wins],
                  "training_split_matches_checkpoint": same_split},
         "checkpoints": [_checkpoint_entry(ck) for ck in [main, *others]],
-        "versions": _versions(),
+        "versions": versions("worldmodel", "plants", "torch", "numpy", "matplotlib", "python"),
         "models": entries,
     }
     arrays = {"context_obs": obs[:, :context], "truth": truth, "runs": runs, "points": points, "samples": samples,

@@ -12,26 +12,26 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 
-from worldmodel import __version__
-from . import checkpoint
-from .allocator import keep_freed_memory
 from plants.files import write_json
+from plants.provenance import versions
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
-from .data import Dataset, SequenceSampler
+from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
+from worldmodel.evaluation.openloop import horizon_nmse
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
-from worldmodel.evaluation.openloop import horizon_nmse
-from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
 
+from . import checkpoint
+from .allocator import keep_freed_memory
+from .data import Dataset, SequenceSampler
 
+VERSIONS = ("worldmodel", "torch", "numpy", "python")
+"""Packages whose versions a run folder's config.json and checkpoints record."""
 
 
 def _distributed(device: str) -> tuple[int, int, str]:
@@ -71,11 +71,6 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
         return min(1.0, (step + 1) / warm)
     progress = min(1.0, (step - warm + 1) / max(1, cfg.steps - warm))
     return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-def _versions() -> dict:
-    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": str(np.__version__),
-            "python": platform.python_version()}
 
 
 def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
@@ -120,7 +115,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": _versions(),
+        write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": versions(*VERSIONS),
                                           "matmul_precision": model.precision})
 
     def save() -> None:
@@ -133,7 +128,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             checkpoint.save(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "sampler": samplers, "torch_rng": torch.get_rng_state(), "step": step, "config": to_dict(cfg),
-                "data": data.describe(), "versions": _versions(), "matmul_precision": model.precision,
+                "data": data.describe(), "versions": versions(*VERSIONS), "matmul_precision": model.precision,
                 "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
                                                                           "act_std")}})
 
