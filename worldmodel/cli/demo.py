@@ -11,7 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
-from . import REACTOR_DEFAULTS, _nonneg_int, _positive_int, cmd_info, cmd_simulate
+from .args import nonneg_int, positive_int
 
 
 def add_demo(sub) -> None:
@@ -25,12 +25,12 @@ def add_demo(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("recordings/demo"), help="recordings folder (replaced)")
     p.add_argument("--model-out", type=Path, default=Path("recordings/demo-model"),
                    help="training run folder (replaced)")
-    p.add_argument("--runs", type=_positive_int, default=48, help="runs to simulate")
-    p.add_argument("--steps", type=_positive_int, default=600, help="samples per run (0.1 min each)")
+    p.add_argument("--runs", type=positive_int, default=48, help="runs to simulate")
+    p.add_argument("--steps", type=positive_int, default=600, help="samples per run (0.1 min each)")
     p.add_argument("--rrd", type=Path, default=Path("recordings/demo.rrd"), help="Rerun recording (replaced)")
-    p.add_argument("--train-steps", type=_positive_int, default=2000, help="optimiser steps of the small model")
-    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="campaign and training seed")
+    p.add_argument("--train-steps", type=positive_int, default=2000, help="optimiser steps of the small model")
+    p.add_argument("--workers", type=positive_int, default=2, help="worker processes")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="campaign and training seed")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -52,13 +52,12 @@ def cmd_demo(args) -> int:
     from worldmodel.training.trainer import train
 
     started = time.perf_counter()
-    ns = argparse.Namespace(plant="cstr", runs=args.runs, steps=args.steps, seed=args.seed, out=args.out,
-                            policy="mixed", **{**REACTOR_DEFAULTS, "fault": ["random"]}, pixels=False,
-                            workers=args.workers, shard=(0, 1), overwrite=True, quiet=args.quiet, live=None)
+    quiet = ["--quiet"] if args.quiet else []
     print(f"[1/6] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
-    cmd_simulate(ns)
+    _run(["simulate", "cstr", "--runs", str(args.runs), "--steps", str(args.steps), "--seed", str(args.seed),
+          "--out", str(args.out), "--fault", "random", "--workers", str(args.workers), "--overwrite", *quiet])
     print("[2/6] what was recorded:")
-    cmd_info(argparse.Namespace(path=args.out, json=False, all=False))
+    _run(["info", str(args.out)], check=False)  # a warning about a recording is printed, not fatal here
     cfg = demo_config(args.train_steps, args.seed)
     print(f"[3/6] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
           f"categorical) for {args.train_steps} steps into {args.model_out}")
@@ -70,7 +69,6 @@ def cmd_demo(args) -> int:
     print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE {nmse} "
           f"(1.0 = no better than the training mean)")
     ckpt, report = args.model_out / "checkpoint.pt", args.model_out / "evaluation"
-    quiet = ["--quiet"] if args.quiet else []
     print(f"[4/6] evaluating against persistence and ARX on the held-out runs into {report}")
     horizon = min(50, args.steps - cfg.train.context)
     _run(["evaluate", str(ckpt), str(args.out), "--out", str(report), "--horizon", str(horizon), "--samples", "8",
@@ -94,11 +92,11 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _run(argv: list[str]) -> None:
+def _run(argv: list[str], check: bool = True) -> None:
     """One worldmodel subcommand, in this process, with its flags parsed as on the command line."""
     from . import COMMANDS, build_parser
 
     args = build_parser().parse_args(argv)
     code = COMMANDS[args.command](args)
-    if code:
+    if code and check:
         raise RuntimeError(f"'worldmodel {' '.join(argv)}' failed with exit code {code}")

@@ -6,9 +6,10 @@ The flags map onto :class:`worldmodel.evaluation.evaluate.EvalConfig`; the repor
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
-from . import UsageError, _nonneg_int, _positive_float, _positive_int
+from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int
 
 
 def _lags(text: str) -> tuple[int | None, int | None]:
@@ -26,6 +27,18 @@ def _lags(text: str) -> tuple[int | None, int | None]:
     return parts[0], parts[1]
 
 
+def _named_checkpoint(text: str) -> tuple[str | None, Path]:
+    """'NAME=PATH' or 'PATH' (a checkpoint file or its run folder) -> (NAME or None, checkpoint file)."""
+    from worldmodel.training import checkpoint
+
+    name, sep, rest = text.partition("=")
+    if sep and name and "/" not in name and os.sep not in name:
+        text = rest
+    else:
+        name = None
+    return name, checkpoint.resolve(text)
+
+
 def add_evaluate(sub) -> None:
     p = sub.add_parser(
         "evaluate", help="score open-loop prediction of world models against baselines on held-out runs",
@@ -41,14 +54,14 @@ def add_evaluate(sub) -> None:
     p.add_argument("data", nargs="+", type=Path, metavar="DATA",
                    help="the recordings it was trained on (.mcap files or folders)")
     p.add_argument("--out", type=Path, required=True, help="report folder")
-    p.add_argument("--context", type=_positive_int, default=None,
+    p.add_argument("--context", type=positive_int, default=None,
                    help="observed steps before imagining (default: the checkpoint's training context)")
-    p.add_argument("--horizon", type=_positive_int, default=50, help="imagined steps, all scored (default 50)")
-    p.add_argument("--samples", type=_positive_int, default=16,
+    p.add_argument("--horizon", type=positive_int, default=50, help="imagined steps, all scored (default 50)")
+    p.add_argument("--samples", type=positive_int, default=16,
                    help="samples of the predictive distribution; 1: point predictions only (default 16)")
-    p.add_argument("--windows-per-run", type=_positive_int, default=4,
+    p.add_argument("--windows-per-run", type=positive_int, default=4,
                    help="evenly spaced windows per held-out run (default 4)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the sampling (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sampling (default 0)")
     p.add_argument("--compare", nargs="+", action="extend", default=[], metavar="[NAME=]CKPT",
                    help="further checkpoints trained on the same data and split, scored in the same report "
                         "(give it after DATA)")
@@ -56,15 +69,15 @@ def add_evaluate(sub) -> None:
                    help="ARX output and input lags, or auto: p = q chosen on the training runs (default 2,2)")
     p.add_argument("--ridge", type=float, default=1e-4,
                    help="ARX ridge penalty per training row on standardised regressors (default 1e-4)")
-    p.add_argument("--min-runs", type=_positive_int, default=2,
+    p.add_argument("--min-runs", type=positive_int, default=2,
                    help="fewest held-out runs long enough for context + horizon (default 2)")
-    p.add_argument("--threshold", type=_positive_float, default=0.1,
+    p.add_argument("--threshold", type=positive_float, default=0.1,
                    help="normalised MSE that ends the useful horizon (default 0.1, the Lab criterion)")
     p.add_argument("--no-observation-noise", action="store_true",
                    help="score world models' latent samples alone: without each reading's one-step error as noise "
                         "(their intervals then leave out the instruments' noise)")
-    p.add_argument("--plot-runs", type=_nonneg_int, default=3, help="runs in the trace figure, 0: none (default 3)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--plot-runs", type=nonneg_int, default=3, help="runs in the trace figure, 0: none (default 3)")
+    p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an earlier report in OUT")
     p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -72,12 +85,10 @@ def add_evaluate(sub) -> None:
 
 def cmd_evaluate(args) -> int:
     from worldmodel.evaluation import plots
-    from worldmodel.evaluation.evaluate import EvalConfig, checkpoint_path, evaluate, write_report
+    from worldmodel.evaluation.evaluate import EvalConfig, evaluate, write_report
 
     if not (args.ridge >= 0 and args.ridge < float("inf")):
         raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
-    if args.device not in ("cpu", "cuda") and not args.device.startswith("cuda:"):
-        raise UsageError(f"worldmodel evaluate: error: --device must be cpu or cuda, got {args.device!r}")
     if args.device.startswith("cuda"):
         import torch
 
@@ -90,7 +101,7 @@ def cmd_evaluate(args) -> int:
                      windows_per_run=args.windows_per_run, seed=args.seed, arx_p=args.arx_lags[0],
                      arx_q=args.arx_lags[1], ridge=args.ridge, min_runs=args.min_runs, lab_threshold=args.threshold,
                      device=args.device, observation_noise=not args.no_observation_noise)
-    checkpoints = [checkpoint_path(args.checkpoint)] + [checkpoint_path(c) for c in args.compare]
+    checkpoints = [_named_checkpoint(args.checkpoint)] + [_named_checkpoint(c) for c in args.compare]
     report, arrays = evaluate(checkpoints, args.data, cfg, progress=not args.quiet, cache=not args.no_cache)
     args.out.mkdir(parents=True, exist_ok=True)
     written = [args.out / "nmse_vs_horizon.png"]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from plants.files import write_atomic, write_json
 from plants.provenance import versions
-from . import UsageError, _nonneg_int, _positive_float, _positive_int
+from .args import DEVICE_HELP, UsageError, device, fraction, nonneg_int, positive_float, positive_int, usage_error
 
 _FOLDERS = ("start", "calibration", "real", "scoring")
 _FILES = ("report.json", "tradeoff.json", "tradeoff.png", "outcomes.npz")
@@ -32,16 +32,6 @@ def _threshold(text: str) -> float | None:
         raise argparse.ArgumentTypeError(f"expected 'auto' or a number >= 0 (inf allowed), got {text!r}") from None
     if not value >= 0:  # NaN too
         raise argparse.ArgumentTypeError(f"expected 'auto' or a number >= 0 (inf allowed), got {text}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number within 0-1, got {text!r}") from None
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number within 0-1, got {text}")
     return value
 
 
@@ -61,37 +51,37 @@ def add_explore(sub) -> None:
     p.add_argument("checkpoint", nargs="+", type=Path, metavar="CKPT",
                    help="checkpoint.pt of a model trained on reactor recordings; several: an ensemble")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--candidates", type=_positive_int, default=16, help="candidate experiments (default 16)")
+    p.add_argument("--candidates", type=positive_int, default=16, help="candidate experiments (default 16)")
     p.add_argument("--threshold", type=_threshold, default=None, metavar="X|auto",
                    help="uncertainty above which a candidate runs for real; 0 runs all, inf none; auto (default) "
                         "calibrates it on --calibration extra real runs")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of candidates, runs and samples (default 0)")
-    p.add_argument("--samples", type=_positive_int, default=16, help="imagined samples per candidate, >= 2 (16)")
-    p.add_argument("--horizon", type=_positive_int, default=50, help="experiment length, samples (default 50)")
-    p.add_argument("--context", type=_positive_int, default=16, help="real readings observed first (default 16)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of candidates, runs and samples (default 0)")
+    p.add_argument("--samples", type=positive_int, default=16, help="imagined samples per candidate, >= 2 (16)")
+    p.add_argument("--horizon", type=positive_int, default=50, help="experiment length, samples (default 50)")
+    p.add_argument("--context", type=positive_int, default=16, help="real readings observed first (default 16)")
     p.add_argument("--policy", choices=FAMILIES, default="prbs",
                    help="candidate family: prbs coolant steps (default), sine sweeps, constant steps, or open-loop "
                         "(the three in turn)")
     p.add_argument("--reference", type=Path, default=None, metavar="MCAP",
                    help="a reactor recording whose first --context samples are the plant's present, and whose "
                         "configuration the candidates use (default: simulate a short start run into OUT/start)")
-    p.add_argument("--calibration", type=_positive_int, default=8,
+    p.add_argument("--calibration", type=positive_int, default=8,
                    help="calibration cases for --threshold auto: simulated runs of the candidate family (counted "
                         "as real runs), or windows of --calibration-data (default 8)")
     p.add_argument("--calibration-data", nargs="+", type=Path, default=None, metavar="MCAP",
                    help="auto: calibrate on windows of these held-out reactor recordings (files or folders; "
                         "--calibration windows in all, not counted as real runs) instead of simulated runs")
-    p.add_argument("--tolerance", type=_positive_float, default=0.1,
+    p.add_argument("--tolerance", type=positive_float, default=0.1,
                    help="acceptable normalised MSE of an accepted prediction (default 0.1)")
-    p.add_argument("--risk", type=_fraction, default=0.1,
+    p.add_argument("--risk", type=fraction, default=0.1,
                    help="auto: largest share of accepted calibration runs above --tolerance (default 0.1)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an earlier exploration in OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _usage(message: str) -> UsageError:
-    return UsageError(f"worldmodel explore: error: {message} (see 'worldmodel explore --help')")
+    return usage_error("explore", message)
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
@@ -190,8 +180,6 @@ def cmd_explore(args) -> int:
         raise _usage("--calibration-data calibrates --threshold auto; it cannot go with a given threshold")
     if args.samples < 2:
         raise _usage("--samples must be >= 2: the uncertainty is the spread of the samples")
-    if args.device not in ("cpu", "cuda") and not args.device.startswith("cuda:"):
-        raise _usage(f"--device must be cpu or cuda, got {args.device!r}")
     try:
         cfg = W.WorkbenchConfig(candidates=args.candidates, threshold=args.threshold, samples=args.samples,
                                 horizon=args.horizon, context=args.context, policy=args.policy, seed=args.seed,

@@ -15,15 +15,16 @@ import numpy as np
 
 from plants import provenance
 from plants.files import write_json
-from . import UsageError, _checked, _nonneg_float, _nonneg_int, _positive_float, _positive_int
+from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonneg_int, positive_float, positive_int,
+                   usage_error)
 
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
 _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "combine", "smoothing": "smoothing",
           "alpha": "alpha", "shift_lambda": "shift_lambda",
           "cusum_k": "cusum_k", "false_alarm_rate": "false_alarm_rate", "warmup": "warmup",
           "merge_gap": "merge_gap", "seed": "seed"}
-_rate = _checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
-_alpha = _checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
+_rate = checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
+_alpha = checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
 
 
 def add_monitor(sub) -> None:
@@ -49,35 +50,35 @@ def add_monitor(sub) -> None:
     p.add_argument("--false-alarm-rate", type=_rate, default=None, help="target false-alarm rate (default 0.01)")
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
-    p.add_argument("--cusum-k", type=_nonneg_float, default=None, help="CUSUM allowance, standard deviations (0.5)")
+    p.add_argument("--cusum-k", type=nonneg_float, default=None, help="CUSUM allowance, standard deviations (0.5)")
     p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift"), default=None,
                    help="surprise terms (kl nll shift): KL, predictive likelihood, the residuals' running mean")
     p.add_argument("--shift-lambda", type=_alpha, default=None,
                    help="EWMA weight of the newest residual in the shift term (0.1)")
     p.add_argument("--combine", choices=("max", "sum"), default=None,
                    help="terms -> score: the most surprising one (max, default) or their sum over sqrt(n)")
-    p.add_argument("--samples", type=_checked(int, lambda v: v >= 2, "an integer >= 2"), default=None,
+    p.add_argument("--samples", type=checked(int, lambda v: v >= 2, "an integer >= 2"), default=None,
                    help="prior samples per step K (16)")
-    p.add_argument("--floor", type=_positive_float, default=None, help="smallest predictive std, normalised (0.02)")
-    p.add_argument("--warmup", type=_nonneg_int, default=None, help="steps never flagged at a run's start (30)")
-    p.add_argument("--merge-gap", type=_nonneg_int, default=None, help="join alarms this few steps apart (10)")
-    p.add_argument("--seed", type=_nonneg_int, default=None, help="seed of the prior samples (0)")
+    p.add_argument("--floor", type=positive_float, default=None, help="smallest predictive std, normalised (0.02)")
+    p.add_argument("--warmup", type=nonneg_int, default=None, help="steps never flagged at a run's start (30)")
+    p.add_argument("--merge-gap", type=nonneg_int, default=None, help="join alarms this few steps apart (10)")
+    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of the prior samples (0)")
     p.add_argument("--rrd", type=Path, default=None,
                    help="Rerun recording for the alarms: an existing rollout recording (from 'worldmodel "
                         "rollout') gets them added, another name is created (default OUT/monitor.rrd)")
-    p.add_argument("--poll-seconds", type=_positive_float, default=0.5, help="--follow: seconds between reads")
-    p.add_argument("--idle-timeout", type=_positive_float, default=60.0,
+    p.add_argument("--poll-seconds", type=positive_float, default=0.5, help="--follow: seconds between reads")
+    p.add_argument("--idle-timeout", type=positive_float, default=60.0,
                    help="--follow: stop after this many seconds without new bytes (default 60)")
-    p.add_argument("--stall-steps", type=_positive_int, default=20,
+    p.add_argument("--stall-steps", type=positive_int, default=20,
                    help="a channel this many samples behind the others (and silent for --stall-seconds) has "
                         "stopped: go on without it (default 20)")
-    p.add_argument("--stall-seconds", type=_nonneg_float, default=5.0, help="see --stall-steps (default 5)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--stall-seconds", type=nonneg_float, default=5.0, help="see --stall-steps (default 5)")
+    p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _usage(message: str) -> UsageError:
-    return UsageError(f"worldmodel monitor: error: {message} (see 'worldmodel monitor --help')")
+    return usage_error("monitor", message)
 
 
 def monitor_config(args, stored: dict | None):
@@ -190,14 +191,13 @@ def cmd_monitor(args) -> int:
     from plants.recording.reader import MAGIC
 
     from worldmodel.monitoring.stream import RunMonitor
+    from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
 
     if args.follow and len(args.data) != 1:
         raise _usage("--follow takes exactly one DATA file")
     if args.follow and args.data[0].is_dir():
         raise _usage(f"--follow takes one file, not a folder ({args.data[0]})")
-    if args.device not in ("cpu", "cuda") and not args.device.startswith("cuda:"):
-        raise _usage(f"--device must be cpu or cuda, got {args.device!r}")
     if args.out.exists() and not args.out.is_dir():
         raise FileExistsError(f"{args.out} exists and is not a folder")
     files = args.data if args.follow else find(args.data)
@@ -206,7 +206,7 @@ def cmd_monitor(args) -> int:
             with open(f, "rb") as fh:
                 if fh.read(len(MAGIC)) != MAGIC:
                     raise RecordingError(f"{f}: not an MCAP file (it does not start with the MCAP magic bytes)")
-    ckpt = args.checkpoint / "checkpoint.pt" if args.checkpoint.is_dir() else args.checkpoint
+    ckpt = checkpoint.resolve(args.checkpoint)
     model, state = load_model(ckpt, args.device)
     cal = _calibration(args, ckpt, model, state)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from plants.provenance import versions
 
-from . import UsageError, _nonneg_int, _positive_float, _positive_int
+from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int, usage_error
 
 ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork step held; const:V: V held; "
                 "step:D[@K]: the action at the fork step, plus D from imagined step K on (default 0); offset:D: the "
@@ -30,10 +30,10 @@ VERSIONS = ("worldmodel", "torch", "numpy", "rerun-sdk", "python")
 def _common(p, what: str) -> None:
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
     p.add_argument("--out", type=Path, required=True, help=f"the {what} to write, e.g. recordings/NAME.rrd")
-    p.add_argument("--horizon", type=_positive_int, default=20, help="imagined steps H (default 20)")
-    p.add_argument("--samples", type=_positive_int, default=16, help="imagined trajectories K (default 16)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the imagined samples (default 0)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--horizon", type=positive_int, default=20, help="imagined steps H (default 20)")
+    p.add_argument("--samples", type=positive_int, default=16, help="imagined trajectories K (default 16)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the imagined samples (default 0)")
+    p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -55,11 +55,11 @@ def add_rollout(sub) -> None:
     p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
                    help="runs to draw: indices into DATA's recordings (sorted by path) or names (run-00003); "
                         "default the first validation run")
-    p.add_argument("--context", type=_positive_int, default=None,
+    p.add_argument("--context", type=positive_int, default=None,
                    help="steps observed before the first forecast (default: the checkpoint's validation context)")
-    p.add_argument("--every", type=_positive_int, default=10,
+    p.add_argument("--every", type=positive_int, default=10,
                    help="re-anchor a forecast every this many steps, at most --horizon (default 10)")
-    p.add_argument("--threshold", type=_positive_float, default=None, help="KL alarm threshold, nats")
+    p.add_argument("--threshold", type=positive_float, default=None, help="KL alarm threshold, nats")
 
 
 def add_whatif(sub) -> None:
@@ -70,14 +70,14 @@ def add_whatif(sub) -> None:
                     "to a Rerun recording. SPEC grammar: " + ACTION_SPECS)
     _common(p, "recording")
     p.add_argument("run", type=Path, help="one recording (.mcap)")
-    p.add_argument("--at", type=_nonneg_int, required=True, help="the fork step: observed up to and including it")
+    p.add_argument("--at", type=nonneg_int, required=True, help="the fork step: observed up to and including it")
     p.add_argument("--actions", action="append", default=None, metavar="SPEC",
                    help="an action sequence (repeatable; default: recorded and hold)")
-    p.add_argument("--before", type=_nonneg_int, default=100, help="recorded steps shown before --at (default 100)")
+    p.add_argument("--before", type=nonneg_int, default=100, help="recorded steps shown before --at (default 100)")
 
 
 def _usage(cmd: str, message: str) -> UsageError:
-    return UsageError(f"worldmodel {cmd}: error: {message} (see 'worldmodel {cmd} --help')")
+    return usage_error(cmd, message)
 
 
 def _check_out(cmd: str, args) -> None:
@@ -87,10 +87,11 @@ def _check_out(cmd: str, args) -> None:
         raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it")
 
 
-def _load(checkpoint: Path, device: str):
+def _load(path: Path, device: str):
+    from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
 
-    path = checkpoint / "checkpoint.pt" if checkpoint.is_dir() else checkpoint
+    path = checkpoint.resolve(path)
     model, state = load_model(path, device)
     return path, model, state
 

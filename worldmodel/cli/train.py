@@ -1,15 +1,16 @@
-"""``worldmodel train`` and ``worldmodel bench``: the flags map onto :mod:`worldmodel.config` dataclasses."""
+"""``worldmodel train``: the flags map onto :mod:`worldmodel.config` dataclasses, run by
+:func:`worldmodel.training.trainer.train`."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
-from . import UsageError, _nonneg_int, _positive_float, _positive_int
 from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
                                DataConfig, ModelConfig, RunConfig, TrainConfig)
+
+from .args import DEVICE_HELP, device, nonneg_int, positive_float, positive_int, usage_error
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
@@ -38,22 +39,22 @@ def add_train(sub) -> None:
                    help="observation channels (default: the recordings' observation_channels)")
     p.add_argument("--action", nargs="+", default=None, metavar="TOPIC",
                    help="action channels (default: the recordings' action_channels)")
-    p.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default 2000)")
-    p.add_argument("--batch", type=_positive_int, default=None, help="sequences per batch (default 16)")
-    p.add_argument("--seq", type=_positive_int, default=None, help="sequence length T (default 64)")
-    p.add_argument("--lr", type=_positive_float, default=None, help="peak learning rate (default 3e-4)")
-    p.add_argument("--warmup", type=_nonneg_int, default=None, help="warm-up steps (default 200)")
+    p.add_argument("--steps", type=positive_int, default=None, help="optimiser steps (default 2000)")
+    p.add_argument("--batch", type=positive_int, default=None, help="sequences per batch (default 16)")
+    p.add_argument("--seq", type=positive_int, default=None, help="sequence length T (default 64)")
+    p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (default 3e-4)")
+    p.add_argument("--warmup", type=nonneg_int, default=None, help="warm-up steps (default 200)")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None,
                    help="after the warm-up: constant (default, as DreamerV3) or cosine (decays to 5%% of --lr by "
                         "the last step; finer reconstructions)")
-    p.add_argument("--seed", type=_nonneg_int, default=None, help="seed of weights and batches (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of weights and batches (default 0)")
     p.add_argument("--model", choices=MODEL_KINDS, default=None, help="latent dynamics (default rssm)")
     p.add_argument("--stochastic", choices=STOCHASTIC_KINDS, default=None,
                    help="stochastic state: categorical (default), gaussian, none")
-    p.add_argument("--deter", type=_positive_int, default=None, help="deterministic state size (default 256)")
-    p.add_argument("--hidden", type=_positive_int, default=None, help="hidden units (default 256)")
-    p.add_argument("--stoch", type=_positive_int, default=None, help="categorical variables (default 32)")
-    p.add_argument("--classes", type=_positive_int, default=None, help="classes per variable (default 32)")
+    p.add_argument("--deter", type=positive_int, default=None, help="deterministic state size (default 256)")
+    p.add_argument("--hidden", type=positive_int, default=None, help="hidden units (default 256)")
+    p.add_argument("--stoch", type=positive_int, default=None, help="categorical variables (default 32)")
+    p.add_argument("--classes", type=positive_int, default=None, help="classes per variable (default 32)")
     p.add_argument("--obs-loss", choices=OBS_LOSSES, default=None,
                    help="reconstruction loss (default symlog_mse)")
     p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
@@ -63,12 +64,12 @@ def add_train(sub) -> None:
     p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
     p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")
     p.add_argument("--validation-fraction", type=float, default=None, help="runs held out (default 0.1)")
-    p.add_argument("--context", type=_positive_int, default=None, help="validation context steps (default 16)")
-    p.add_argument("--validate-every", type=_positive_int, default=None, help="steps between validations (250)")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=None, help="steps between checkpoints (500)")
-    p.add_argument("--checkpoint-minutes", type=_positive_float, default=None,
+    p.add_argument("--context", type=positive_int, default=None, help="validation context steps (default 16)")
+    p.add_argument("--validate-every", type=positive_int, default=None, help="steps between validations (250)")
+    p.add_argument("--checkpoint-every", type=positive_int, default=None, help="steps between checkpoints (500)")
+    p.add_argument("--checkpoint-minutes", type=positive_float, default=None,
                    help="also checkpoint after this many minutes (10)")
-    p.add_argument("--device", default=None, help="cpu (default) or cuda")
+    p.add_argument("--device", type=device, default=None, help=DEVICE_HELP)
     p.add_argument("--precision", choices=PRECISIONS, default=None,
                    help="matmul operands: auto (default: bfloat16 for models 256 wide or more on CPUs with AMX, "
                         "else float32), float32, or bfloat16 (mixed precision)")
@@ -87,7 +88,7 @@ def _config(args, base: RunConfig) -> RunConfig:
                          data=dataclasses.replace(base.data, **sections["data"]),
                          train=dataclasses.replace(base.train, **sections["train"]))
     except ValueError as exc:
-        raise UsageError(f"worldmodel train: error: {exc} (see 'worldmodel train --help')") from None
+        raise usage_error("train", str(exc)) from None
 
 
 def cmd_train(args) -> int:
@@ -106,8 +107,6 @@ def cmd_train(args) -> int:
             raise checkpoint.CheckpointError(f"{args.out / 'checkpoint.pt'}: its configuration is not readable "
                                              "by this version") from None
     cfg = _config(args, base)
-    if cfg.train.device not in ("cpu", "cuda") and not cfg.train.device.startswith("cuda:"):
-        raise UsageError(f"worldmodel train: error: --device must be cpu or cuda, got {cfg.train.device!r}")
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -126,30 +125,4 @@ def cmd_train(args) -> int:
     result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
     print(f"done: {args.out / 'checkpoint.pt'}; validation open-loop normalised MSE {nmse}")
-    return 0
-
-
-def add_bench(sub) -> None:
-    p = sub.add_parser("bench", help="time the world model's standard work (training step, imagination)",
-                       description="Standard work: obs 8, action 2, deter 256, hidden 256, 32 x 32 categorical, "
-                                   "MLP decoder 2 x 256; a training step on batch 16 x 50 steps, and imagination "
-                                   "of 1000 trajectories x 50 steps with decoding. Medians of --repeats.")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--repeats", type=_positive_int, default=20,
-                   help="timed training steps, after 5 untimed (default 20; half as many imaginations)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
-                   help="matmul operands, as 'train --precision' (default auto: bfloat16 on CPUs with AMX, else "
-                        "float32, for this 256-wide model)")
-
-
-def cmd_bench(args) -> int:
-    from worldmodel.training.bench import standard_work
-
-    figures = standard_work(repeats=args.repeats, device=args.device, precision=args.precision)
-    if args.json:
-        print(json.dumps(figures))
-    else:
-        for key, value in figures.items():
-            print(f"{key:<22} {value}")
     return 0

@@ -51,7 +51,6 @@ Non-finite numbers (a diverging baseline) are written as null.
 
 from __future__ import annotations
 
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,17 +112,6 @@ class Loaded:
     path: str
     model: torch.nn.Module
     state: dict
-
-
-def checkpoint_path(text: str) -> tuple[str | None, Path]:
-    """'NAME=PATH' or 'PATH' (a checkpoint file or its run folder) -> (NAME or None, checkpoint file)."""
-    name, sep, rest = text.partition("=")
-    if sep and name and "/" not in name and os.sep not in name:
-        text = rest
-    else:
-        name = None
-    path = Path(text)
-    return name, path / "checkpoint.pt" if path.is_dir() else path
 
 
 def _load_checkpoint(name: str, path: Path, device: str) -> Loaded:

@@ -1,0 +1,128 @@
+"""``worldmodel info``: describe recordings (channels, counts, duration, metadata, faults), as text or JSON."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def add_info(sub) -> None:
+    p = sub.add_parser("info", help="describe recordings: channels, counts, duration, metadata, faults",
+                       description="Describe one recording, or every recording in a folder.")
+    p.add_argument("path", type=Path, help="an .mcap file or a folder of them")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--all", action="store_true", help="for a folder, list every run (default: the first 20)")
+
+
+def _describe(rec) -> dict:
+    meta = rec.metadata
+    return {
+        "path": rec.path, "format_version": meta.get("format_version"), "plant": meta.get("plant"),
+        "run_index": meta.get("run_index"), "seed": meta.get("seed"), "steps": meta.get("steps"),
+        "sample_period_s": meta.get("sample_period_s"), "duration_s": rec.duration_s, "policy": meta.get("policy"),
+        "faults": meta.get("faults", []), "truncated": rec.truncated, "warnings": rec.warnings,
+        "channels": [{"topic": t, "schema": rec.schemas.get(t, ""), "messages": n,
+                      "role": rec.channels[t].role if t in rec.channels else None,
+                      "fields": ({f.name: {"unit": f.unit, "shape": list(f.shape)} for f in rec.channels[t].spec.fields}
+                                 if t in rec.channels else None)} for t, n in sorted(rec.message_counts.items())],
+        "events": [{k: v for k, v in e.items() if k != "topic"} for e in rec.events],
+        "return": next((float(c.data["reward"].sum()) for c in rec.channels.values() if c.role == "reward"), None),
+        "versions": meta.get("versions", {}),
+    }
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.2f} h"
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.1f} s"
+
+
+def _print_run(d: dict) -> None:
+    print(f"{d['path']}")
+    print(f"  plant {d['plant']}  run {d['run_index']}  seed {d['seed']}  policy {d['policy']}  "
+          f"format {d['format_version']}")
+    period = d["sample_period_s"] or 0
+    print(f"  {d['steps']} steps every {period:g} s, duration {_duration(d['duration_s'])}"
+          + ("  (TRUNCATED)" if d["truncated"] else ""))
+    print("  channels:")
+    for c in d["channels"]:
+        fields = ", ".join(f"{n}{'[' + 'x'.join(map(str, f['shape'])) + ']' if f['shape'] else ''}"
+                           f"{' ' + f['unit'] if f['unit'] else ''}" for n, f in (c["fields"] or {}).items())
+        print(f"    {c['topic']:<16} {c['schema']:<26} {c['role'] or '':<12} {c['messages']:>6} msgs  {fields}")
+    if d["return"] is not None:
+        print(f"  return (sum of rewards): {d['return']:.4g}")
+    if d["plant"] == "cstr" and d["faults"]:
+        print("  faults:")
+        for f in d["faults"]:
+            target = f" on {f['sensor']}" if f["kind"].startswith("sensor") else ""
+            print(f"    {f['kind']}{target} from t = {f['onset_min']:.2f} min, magnitude {f['magnitude']:.4g}")
+    elif d["plant"] == "cstr":
+        print("  faults: none")
+    runaway = [e for e in d["events"] if e.get("kind") == "runaway"]
+    if runaway:
+        print(f"  runaway: T = {runaway[0]['magnitude']:.1f} K at t = {runaway[0]['t_s'] / 60:.2f} min")
+    for w in d["warnings"]:
+        print(f"  warning: {w}")
+
+
+def cmd_info(args) -> int:
+    from plants.recording import RecordingError, find, read
+
+    files = find(args.path)
+    runs, errors = [], []
+    for f in files:
+        try:
+            runs.append(_describe(read(f, check_finite=True)))
+        except RecordingError as exc:
+            if len(files) == 1:
+                raise
+            errors.append(str(exc))
+    if args.json:
+        print(json.dumps({"runs": runs, "errors": errors} if args.path.is_dir() else runs[0], indent=1, default=str))
+    elif not args.path.is_dir():
+        _print_run(runs[0])
+    else:
+        _print_folder(args.path, runs, errors, args.all)
+    warnings = [w for r in runs for w in r["warnings"]]
+    if errors:
+        print(f"worldmodel info: error: {len(errors)} unreadable file(s), first: {errors[0]}", file=sys.stderr)
+    elif warnings:
+        more = f" (and {len(warnings) - 1} more)" if len(warnings) > 1 else ""
+        print(f"worldmodel info: warning: {warnings[0]}{more}", file=sys.stderr)
+    return 1 if errors or warnings else 0
+
+
+def _print_folder(path, runs, errors, show_all) -> None:
+    from collections import Counter
+
+    print(f"{path}: {len(runs)} recordings" + (f", {len(errors)} unreadable" if errors else ""))
+    if not runs:
+        return
+    first = runs[0]
+    total = sum(c["messages"] for r in runs for c in r["channels"])
+    print(f"  plant {first['plant']}, format {first['format_version']}, {total} messages, "
+          f"{_duration(sum(r['duration_s'] for r in runs))} simulated")
+    print("  channels: " + ", ".join(f"{c['topic']} ({c['schema']})" for c in first["channels"]))
+    policies = Counter(r["policy"] for r in runs)
+    print("  policies: " + ", ".join(f"{k} {v}" for k, v in sorted(policies.items())))
+    if first["plant"] == "cstr":
+        fault_kinds = Counter(f["kind"] for r in runs for f in r["faults"])
+        print("  faults: " + (", ".join(f"{k} {v}" for k, v in sorted(fault_kinds.items())) or "none")
+              + f"; runs without a fault {sum(not r['faults'] for r in runs)}")
+        print(f"  runaways: {sum(any(e.get('kind') == 'runaway' for e in r['events']) for r in runs)}")
+    returns = [r["return"] for r in runs if r["return"] is not None]
+    if returns:
+        print(f"  returns: mean {sum(returns) / len(returns):.4g}, min {min(returns):.4g}, max {max(returns):.4g}")
+    shown = runs if show_all else runs[:20]
+    for r in shown:
+        if r["plant"] == "cstr":
+            faults = ",".join(f["kind"] for f in r["faults"]) or "-"
+            runaway = "runaway" if any(e.get("kind") == "runaway" for e in r["events"]) else ""
+            what = f"faults {faults:<16} {runaway}"
+        else:
+            what = f"return {r['return']:.4g}" if r["return"] is not None else ""
+        print(f"    {Path(r['path']).name}  {r['steps']} steps  {r['policy']:<8} {what}"
+              + (" TRUNCATED" if r["truncated"] else ""))
+    if len(runs) > len(shown):
+        print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
