@@ -1,31 +1,8 @@
-"""The workbench loop: ask the world model for the outcome of candidate experiments, and run the real plant only
-where the model is unsure of its answer.
-
-    start        the plant's present: C real readings o_0 .. o_{C-1} (a reference recording, or a short run
-                 simulated here) and the true state x_{C-1}, from which every candidate experiment starts
-    candidate    an open-loop coolant schedule a'_0 .. a'_{H-1} of the reactor's policy family (plants.reactor.policies),
-                 run i of a campaign whose initial state is pinned to x_{C-1}: (seed, i) draws the schedule, the
-                 feed disturbances and the sensor noise
-    imagine      K trajectories per candidate (per checkpoint of an ensemble): filter the context (a posterior
-                 sample at t = C-1 each), then roll the prior under the schedule: obs (K, H, O) for o'_1 .. o'_H
-    uncertainty  u = mean over the H steps and O dimensions of the variance across the samples of obs / obs_std,
-                 obs_std the training split's: the units of the normalised MSE (1.0 = the spread of the training
-                 data). With several checkpoints the samples are pooled, so u holds their disagreement too.
-    decide       u > threshold: run the real simulator (counted); else accept the imagined mean
-    score        accepted candidates are simulated afterwards for scoring only (not counted); every candidate's
-                 normalised MSE (imagined mean against the recorded readings) gives the accepted error and the
-                 threshold's trade-off curve
-
-``threshold=None`` calibrates it first, on ``calibration`` extra candidates of the same family (real runs,
-counted) or on windows of held-out recordings that exist already (not counted): the largest calibration
-uncertainty at which at most a share ``risk`` of the accepted calibration cases has a normalised MSE above
-``tolerance``. Every real run goes through plants.reactor.campaign's MCAP recording and is read back with
-plants.recording, as a user's data would be.
-"""
+"""The loop: imagine every candidate experiment, measure the model's uncertainty, run the plant only above the
+threshold (calibrated first when not given), and score what was accepted (see :mod:`worldmodel.workbench`)."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from plants.reactor import campaign, simulate
-from plants.recording import Recording, read
+from plants.reactor import simulate
+from plants.recording import read
+from worldmodel.errors import CheckpointError, DataError
 
-from .errors import DataError
+from .plant import Candidate, Start, candidate_campaign, readings, recorded_truth, simulate_candidates
 
 OPEN_LOOP = ("prbs", "sine", "constant")
 """The reactor policies whose actions are known before the run (PI control closes the loop on the readings)."""
@@ -87,104 +65,20 @@ class WorkbenchConfig:
             raise ValueError("tolerance must be positive and finite, risk within 0-1")
 
 
-@dataclass
-class Start:
-    """The plant's present: what the model observes and where the candidate experiments begin."""
+def load_ensemble(paths, device: str):
+    """(models, first checkpoint's state) for one or more checkpoints trained on the same channels, with one
+    action (the coolant input the candidates plan)."""
+    from worldmodel.training.trainer import load_model
 
-    source: str
-    """The recording the context comes from."""
-    base: simulate.ReactorCampaign | None
-    """The plant configuration the candidates inherit (policy ranges, sample period, sensors, disturbances)."""
-    obs: np.ndarray
-    """(C, O) float32 readings o_0 .. o_{C-1}, physical units, in the model's column order."""
-    action: np.ndarray
-    """(C, A) float32 actions a_0 .. a_{C-1} (a_{C-1} is not used: the candidates replace it)."""
-    x: dict[str, float]
-    """True state at t_{C-1}: Ca_mol_per_L, Cb_mol_per_L (mol/L), T_K, Tj_K (K)."""
-
-
-@dataclass
-class Candidate:
-    index: int
-    """Run index in the campaign (seed, index)."""
-    kind: str
-    """Coolant policy: prbs, sine or constant."""
-    campaign: simulate.ReactorCampaign
-    action: np.ndarray
-    """(H, A) float32 planned actions a'_0 .. a'_{H-1}, the policy's commanded coolant input."""
-
-
-def readings(rec: Recording, columns, action_topics) -> tuple[np.ndarray, np.ndarray]:
-    """A recording's observations (T, O) in the model's ``columns`` [(topic, field, size)] and actions (T, A)."""
-    obs = []
-    for topic, name, size in columns:
-        values = rec.channel(topic).data.get(name)
-        if values is None or values.reshape(len(values), -1).shape[1] != size:
-            raise DataError(f"{rec.path}: {topic} field {name} of size {size} is not there; the recording's "
-                            "channels differ from the checkpoint's")
-        obs.append(values.reshape(len(values), -1))
-    action = [rec.channel(t).matrix() for t in action_topics]
-    n = min(len(x) for x in obs + action)
-    return (np.concatenate([x[:n] for x in obs], 1).astype(np.float32),
-            np.concatenate([x[:n] for x in action], 1).astype(np.float32))
-
-
-def start_from_recording(path, columns, action_topics, context: int) -> Start:
-    """The start from a reactor recording: its first ``context`` readings and its true state at t_{C-1}."""
-    rec = read(path)
-    if rec.metadata.get("plant") != campaign.PLANT:
-        raise DataError(f"{path}: explore runs reactor (cstr) experiments; this recording is of "
-                        f"{rec.metadata.get('plant')!r}")
-    try:
-        base = campaign.config_from_dict(rec.metadata["config"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DataError(f"{path}: its campaign configuration is not readable by this version "
-                        f"({type(exc).__name__})") from None
-    obs, action = readings(rec, columns, action_topics)
-    if len(obs) < context:
-        raise DataError(f"{path}: {len(obs)} samples, fewer than the {context} context steps; lower --context")
-    state = rec.channel("/cstr/state").data
-    x = {k: float(state[k][context - 1]) for k in ("Ca_mol_per_L", "Cb_mol_per_L", "T_K", "Tj_K")}
-    return Start(str(path), base, obs[:context], action[:context], x)
-
-
-def simulated_start(columns, action_topics, context: int, seed: int, out_dir) -> Start:
-    """A start of our own: run 0 of a ``context``-sample campaign at one constant coolant input, recorded to
-    out_dir/run-00000.mcap: the reactor's default configuration with the checkpoint's spectrometer size and a
-    nominal feed (no disturbances), which the candidates inherit."""
-    from plants.reactor import disturbances, sensors
-
-    sizes = {(t, f): n for t, f, n in columns}
-    if ("/cstr/spectrum", "absorbance") not in sizes:
-        raise DataError("explore runs reactor (cstr) experiments; this checkpoint was trained on "
-                        f"{', '.join(sorted({t for t, _, _ in columns}))}")
-    # a nominal feed keeps Ca + Cb = Caf, so the candidates' pinned initial state is exactly x_{C-1}, and the
-    # candidates see the same feed as the context did
-    base = simulate.ReactorCampaign(sensors=sensors.SensorConfig(n_wavelengths=sizes["/cstr/spectrum", "absorbance"]),
-                                    disturbances=disturbances.DisturbanceConfig(enabled=False))
-    cfg = dataclasses.replace(base, steps=context, policy=dataclasses.replace(base.policy, kind="constant"))
-    run = simulate.simulate(cfg, seed, [0])[0]
-    path = campaign.run_path(out_dir, 0)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    campaign.write_run(cfg, run, path, seed, 1)
-    return dataclasses.replace(start_from_recording(path, columns, action_topics, context), base=base)
-
-
-def candidate_campaign(start: Start, kind: str, horizon: int) -> simulate.ReactorCampaign:
-    """The start's plant, fault-free, with ``kind`` coolant schedules of H + 1 samples from x_{C-1}.
-
-    Cb is set by the campaign as Caf - Ca (exact without feed disturbances); the feed disturbances start afresh.
-    """
-    Ca, T, Tj = start.x["Ca_mol_per_L"], start.x["T_K"], start.x["Tj_K"]
-    initial = simulate.InitialStateConfig(Ca_mol_per_L=(Ca, Ca), T_K=(T, T), Tj_below_T_K=(T - Tj, T - Tj))
-    return dataclasses.replace(start.base, steps=horizon + 1, policy=dataclasses.replace(start.base.policy, kind=kind),
-                               faults=(), initial=initial)
-
-
-def candidate_initial_state(start: Start) -> dict[str, float]:
-    """Where the candidates begin: x_{C-1}, except Cb = Caf - Ca (nominal Caf), the campaign's convention."""
-    Ca = start.x["Ca_mol_per_L"]
-    return {**start.x, "Cb_mol_per_L": max(start.base.plant.Caf_mol_per_L - Ca, 0.0)}
+    models, states = zip(*(load_model(p, device) for p in paths))
+    for p, s in zip(paths[1:], states[1:]):
+        if s["data"] != states[0]["data"]:
+            raise CheckpointError(f"{p}: trained on other channels than {paths[0]}; an ensemble needs the same data")
+    data = states[0]["data"]
+    if data["spec"]["action_size"] != 1:
+        raise DataError(f"{paths[0]}: explore plans one coolant input; this model takes "
+                        f"{data['spec']['action_size']} actions")
+    return list(models), states[0]
 
 
 def plan_candidates(start: Start, cfg: WorkbenchConfig, indices) -> list[Candidate]:
@@ -299,36 +193,11 @@ def simulated_calibration(models, start: Start, columns, action_topics, cfg: Wor
     calib = plan_candidates(start, cfg, range(CALIBRATION_BASE, CALIBRATION_BASE + cfg.calibration))
     preds = _imagine_all(models, start, calib, cfg, step)
     paths = simulate_candidates(calib, out_dir, cfg.seed, len(calib), step)
-    err = [nmse(p.mean(0), _truth(c, paths[c.index], columns, action_topics, cfg.horizon), obs_std)
+    err = [nmse(p.mean(0), recorded_truth(c, paths[c.index], columns, action_topics, cfg.horizon), obs_std)
            for c, p in zip(calib, preds)]
     return {"source": "simulated", "runs": len(calib), "indices": [c.index for c in calib],
             "policies": [c.kind for c in calib], "uncertainty": [uncertainty(p, obs_std) for p in preds],
             "nmse": err, "files": [str(paths[c.index]) for c in calib]}
-
-
-def simulate_candidates(cands: list[Candidate], out_dir, seed: int, campaign_runs: int, progress=None) -> dict:
-    """Run the real simulator for candidates, one MCAP file each in out_dir; {index: path}."""
-    paths = {}
-    if not cands:
-        return paths
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    for kind in sorted({c.kind for c in cands}):
-        group = [c for c in cands if c.kind == kind]
-        for run in simulate.simulate(group[0].campaign, seed, [c.index for c in group]):
-            path = campaign.run_path(out_dir, run.plan.index)
-            campaign.write_run(group[0].campaign, run, path, seed, campaign_runs)
-            paths[run.plan.index] = path
-            if progress:
-                progress(1)
-    return paths
-
-
-def _truth(c: Candidate, path, columns, action_topics, horizon: int) -> np.ndarray:
-    """The experiment's readings o'_1 .. o'_H (H, O) from its recording; checks the recorded actions."""
-    obs, action = readings(read(path), columns, action_topics)
-    if len(obs) < horizon + 1 or not np.array_equal(action[:horizon], c.action):
-        raise DataError(f"{path}: the recorded run is not the planned experiment (length or actions differ)")
-    return obs[1:horizon + 1]
 
 
 def explore(models, columns, action_topics, start: Start, cfg: WorkbenchConfig, out, bar=None,
@@ -364,7 +233,7 @@ def explore(models, columns, action_topics, start: Start, cfg: WorkbenchConfig, 
     score_paths = simulate_candidates([c for c, r in zip(cands, real) if not r], out / "scoring", cfg.seed,
                                       len(cands), step)
     files = {**real_paths, **score_paths}
-    truth = np.stack([_truth(c, files[c.index], columns, action_topics, cfg.horizon) for c in cands])
+    truth = np.stack([recorded_truth(c, files[c.index], columns, action_topics, cfg.horizon) for c in cands])
     mean = np.stack([p.mean(0) for p in preds]).astype(np.float32)
     err = np.array([nmse(m, t, obs_std) for m, t in zip(mean, truth)])
     report = summary(u, err, real, threshold, cfg, calibration)
