@@ -67,6 +67,7 @@ from worldmodel.training.data import Dataset, load
 from . import metrics
 from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
+from .scoring import json_numbers, json_spread, score
 
 SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 2
 _MAX_SAMPLE_BYTES = 2 << 30
@@ -185,61 +186,6 @@ def _same_normalisation(model, obs_mean: np.ndarray, obs_std: np.ndarray) -> boo
     return True
 
 
-def _list(x) -> list | float | None:
-    """numpy -> JSON lists, non-finite values as None."""
-    a = np.asarray(x, np.float64)
-    if a.ndim == 0:
-        return float(a) if np.isfinite(a) else None
-    return [_list(v) for v in a]
-
-
-def _spread(per_run_values: np.ndarray) -> dict:
-    return {k: _list(v) for k, v in metrics.spread(per_run_values).items()}
-
-
-def score(point: np.ndarray, samples: np.ndarray | None, truth: np.ndarray, std: np.ndarray, runs: np.ndarray,
-          channels: dict[str, list[int]], threshold: float, latent: np.ndarray | None = None,
-          noise: np.ndarray | None = None) -> dict:
-    """The report entry of one predictor: point (N, H, O), samples (K, N, H, O) or None, truth (N, H, O) physical
-    units, std (O,) normalisation, runs (N,) run id of every window, channels {topic: [lo, hi)}; latent (K, N, H,
-    O): a world model's samples before the observation noise (O,) was added to make ``samples``."""
-    with np.errstate(over="ignore", invalid="ignore"):  # a diverging baseline scores inf / NaN, written as null
-        return _score(point, samples, truth, std, runs, channels, threshold, latent, noise)
-
-
-def _score(point, samples, truth, std, runs, channels, threshold, latent=None, noise=None) -> dict:
-    sq = metrics.squared_error(point, truth, std)  # (N, H, O)
-    by_run = metrics.per_run(sq, runs)  # (R, H, O)
-    overall = by_run.mean(-1)  # (R, H)
-    entry = {"nmse": {**_spread(overall), "per_run": _list(overall)}}
-    entry["lab_horizon"] = metrics.lab_horizon(overall.mean(0), threshold)
-    entry["channels"] = {}
-    for topic, (lo, hi) in channels.items():
-        ch = by_run[..., lo:hi].mean(-1)
-        entry["channels"][topic] = {"nmse": _spread(ch), "lab_horizon": metrics.lab_horizon(ch.mean(0), threshold)}
-    entry["dimensions"] = {"nmse_mean": _list(by_run.mean(0))}
-    entry["samples"] = None
-    if samples is not None and samples.shape[0] >= 2:
-        own = samples if latent is None else latent
-        mean_sq = metrics.per_run(metrics.squared_error(own.mean(0), truth, std), runs).mean(-1)
-        cov50 = metrics.per_run(metrics.coverage(samples, truth, 0.5), runs)
-        cov90 = metrics.per_run(metrics.coverage(samples, truth, 0.9), runs)
-        crps = metrics.per_run(metrics.crps(samples / std, truth / std), runs)  # CRPS scales with the units
-        sharpness = metrics.per_run(samples.std(0) / std, runs).mean(-1)
-        latent_sharpness = metrics.per_run(own.std(0) / std, runs).mean(-1)  # 0 for a deterministic model
-        entry["samples"] = {
-            "nmse_of_mean": _spread(mean_sq), "coverage_50": _spread(cov50.mean(-1)),
-            "coverage_90": _spread(cov90.mean(-1)), "crps": _spread(crps.mean(-1)), "sharpness": _spread(sharpness),
-            "latent_sharpness": _spread(latent_sharpness),
-            "observation_noise": None if noise is None else _list(noise / std),
-            "overall": {"coverage_50": _list(cov50.mean()), "coverage_90": _list(cov90.mean()),
-                        "crps": _list(crps.mean())},
-            "channels": {t: {"crps": _list(crps[..., lo:hi].mean((0, 2))),
-                             "coverage_90": _list(cov90[..., lo:hi].mean((0, 2)))}
-                         for t, (lo, hi) in channels.items()}}
-    return entry
-
-
 def one_step_noise(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: EvalConfig) -> np.ndarray:
     """(O,) physical units: the RMS error of the model's one-step (mode) prediction of each of the last
     ``NOISE_STEPS`` context steps of every window, from the context steps before it. What a world model's samples
@@ -341,8 +287,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     entries[arx_name] = {"kind": "arx", **score(points[arx_name], samples.get(arx_name), truth, std, runs, channels,
                                                 cfg.lab_threshold),
                          "p": arx.p, "q": arx.q, "ridge": arx.ridge, "rows": arx.rows,
-                         "spectral_radius": _list(arx.spectral_radius()),
-                         "lag_scores": {str(k): _list(v) for k, v in lag_scores.items()} if lag_scores else None}
+                         "spectral_radius": json_numbers(arx.spectral_radius()),
+                         "lag_scores": {str(k): json_numbers(v) for k, v in lag_scores.items()} if lag_scores else None}
     bar.update(1)
     for ck in [main, *others]:
         point, smp, mode, latent, noise = _model_predictions(ck.model, obs, act, cfg, context)
@@ -353,7 +299,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
                                                            cfg.lab_threshold, latent, noise),
                             "point": "mean of samples" if smp is not None else "mode rollout",
-                            "nmse_mode": _spread(mode_by_run)}
+                            "nmse_mode": json_spread(mode_by_run)}
         bar.update(1)
     bar.close()
     report = {
