@@ -92,20 +92,20 @@ def _config(args, base: RunConfig) -> RunConfig:
 
 
 def cmd_train(args) -> int:
-    from worldmodel.training import checkpoint
     from worldmodel.config import run_config_from_dict
-    from worldmodel.training.data import load
     from worldmodel.model.world_model import resolve_precision
+    from worldmodel.training import checkpoint
+    from worldmodel.training.data import load
     from worldmodel.training.trainer import train
 
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
+    ckpt = args.out / checkpoint.FILENAME
     if args.resume:
-        saved = checkpoint.load(args.out / "checkpoint.pt")
+        saved = checkpoint.load(ckpt)
         try:
             base = run_config_from_dict(saved["config"])
         except (KeyError, TypeError, ValueError):
-            raise checkpoint.CheckpointError(f"{args.out / 'checkpoint.pt'}: its configuration is not readable "
-                                             "by this version") from None
+            raise checkpoint.CheckpointError(f"{ckpt}: its configuration is not readable by this version") from None
     cfg = _config(args, base)
     bar = None
     if not args.quiet:
@@ -124,5 +124,5 @@ def cmd_train(args) -> int:
           f"{resolve_precision(cfg.train.precision, cfg.train.device, cfg.model)}")
     result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
-    print(f"done: {args.out / 'checkpoint.pt'}; validation open-loop normalised MSE {nmse}")
+    print(f"done: {ckpt}; validation open-loop normalised MSE {nmse}")
     return 0

@@ -90,7 +90,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.train))
     sampler = SequenceSampler(data.train, cfg.train.seq, cfg.train.batch, cfg.train.seed, rank)
     step = 0
-    ckpt_path = out / "checkpoint.pt"
+    ckpt_path = out / checkpoint.FILENAME
     if resume:
         state = checkpoint.load(ckpt_path)
         try:
