@@ -19,7 +19,7 @@ where the model is unsure of its answer.
 ``threshold=None`` calibrates it first, on ``calibration`` extra candidates of the same family (real runs,
 counted) or on windows of held-out recordings that exist already (not counted): the largest calibration
 uncertainty at which at most a share ``risk`` of the accepted calibration cases has a normalised MSE above
-``tolerance``. Every real run goes through plants.reactor.campaign's MCAP recording and is read back with
+``tolerance``. Every real run goes through plants.reactor.recording's MCAP recording and is read back with
 plants.recording, as a user's data would be.
 
 The package: :mod:`.plant` (the start, the candidates' campaigns and their real runs), :mod:`.loop` (imagine,
