@@ -25,6 +25,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from plants.files import write_text_atomic
+
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results.md"
 """The project's results file (in a source checkout)."""
 
@@ -110,13 +112,7 @@ def write_section(name: str, body: str, path: str | os.PathLike = RESULTS, comma
     old = path.read_text() if path.exists() else HEADER
     text = replace_section(old, name, heading(command or command_line(), cpu, date) + "\n\n" + body.strip())
     path.parent.mkdir(parents=True, exist_ok=True)
-    # TODO(issue 16): plants/files.py's write_text_atomic, once it is on main, instead of these lines
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(path, text)
     return path
 
 
