@@ -1,20 +1,19 @@
 """``worldmodel monitor``: score runs with a trained model as they arrive, raise calibrated alarms.
 
-The filter is worldmodel/monitoring/filter.py, the scores and the calibration worldmodel/monitoring/score.py; following a
-file that is still being written is plants/recording/follow.py. Outputs in ``--out DIR``: ``alarms.json`` (every run: alarms, monitor events, ground
-truth), ``<run>.scores.csv`` (one line per step) and a Rerun recording with the alarms (``--rrd``).
+The filter is worldmodel/monitoring/filter.py, the scores worldmodel/monitoring/score.py, the calibration
+worldmodel/monitoring/calibration.py, the runs as they arrive worldmodel/monitoring/stream.py. Outputs in ``--out
+DIR``: ``alarms.json`` (every run: alarms, monitor events, ground truth), ``<run>.scores.csv`` (one line per step)
+and a Rerun recording with the alarms (``--rrd``, worldmodel/rerun/alarms.py).
 """
 
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
-from plants import provenance
 from plants.files import write_json
+from plants.provenance import versions
+
 from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonneg_int, positive_float, positive_int,
                    usage_error)
 
@@ -81,100 +80,25 @@ def _usage(message: str) -> UsageError:
     return usage_error("monitor", message)
 
 
-def monitor_config(args, stored: dict | None):
-    """The MonitorConfig the flags ask for: flags given, else the stored calibration's settings, else defaults."""
-    from worldmodel.monitoring.filter import MonitorConfig
+def _calibration(args, ckpt: Path, model, state: dict):
+    from worldmodel.monitoring import calibration as C
 
-    base = dict(stored["config"]) if stored else MonitorConfig().to_dict()
-    for flag, name in _FLAGS.items():
-        value = getattr(args, flag, None)
-        if value is not None:
-            base[name] = list(value) if isinstance(value, (list, tuple)) else value
-    try:
-        return MonitorConfig.from_dict(base)
+    try:  # the flags given, else the stored calibration's settings, else the defaults
+        cfg = C.monitor_config(C.stored_entry(state), {name: getattr(args, f, None) for f, name in _FLAGS.items()})
     except (TypeError, ValueError) as exc:
         raise _usage(str(exc)) from None
-
-
-def normal_validation_runs(paths, state: dict):
-    """The validation runs (as training split them) of ``paths`` that have no fault events, and warnings."""
-    from plants.recording import read_many
-
-    from worldmodel.config import run_config_from_dict
-    from worldmodel.training.data import load
-    from worldmodel.errors import CheckpointError, DataError
-
-    run_cfg = run_config_from_dict(state["config"])
-    ds = load(paths, run_cfg.data, run_cfg.train.seq)
-    if ds.describe() != state["data"]:
-        raise CheckpointError("the calibration data's channels differ from the checkpoint's")
-    faulted = {r.path for r in read_many(paths) if any(e.get("kind") == "fault" for e in r.events)
-               or r.metadata.get("faults")}
-    normal = [e for e in ds.val if e.name not in faulted]
-    if not normal:
-        raise DataError(f"none of the {len(ds.val)} validation runs is free of faults: nothing to calibrate on")
-    warnings = []
-    mean = np.asarray(state.get("normalisation", {}).get("obs_mean", ds.obs_mean), dtype=np.float32)
-    if not np.allclose(ds.obs_mean, mean, rtol=1e-4, atol=1e-6):
-        warnings.append("the calibration data's training split is not the checkpoint's (other recordings?); "
-                        "calibrating on its validation runs anyway")
-    return normal, warnings
-
-
-def store_calibration(ckpt_path: Path, state: dict, cal, extra: dict | None = None) -> dict:
-    """Write the calibration into the checkpoint under "monitor" (atomically); returns that dict."""
-    from worldmodel.training import checkpoint
-
-    entry = {**cal.to_dict(), "versions": versions(), **(extra or {})}
-    state["monitor"] = entry
-    checkpoint.save(ckpt_path, {k: v for k, v in state.items() if k not in ("format", "version")})
-    return entry
-
-
-def versions() -> dict:
-    return provenance.versions("worldmodel", "torch", "numpy", "python")
-
-
-def calibrate_model(model, state: dict, episodes, cfg, device: str = "cpu", progress=None):
-    """Calibration (see monitor_score.calibrate) on normal episodes, plus the KL threshold at the same rate."""
-    from worldmodel.monitoring.filter import trace_run
-    from worldmodel.monitoring.score import calibrate
-
-    traces = []
-    for ep in episodes:
-        traces.append(trace_run(model, ep.obs, ep.action, cfg, device))
-        if progress:
-            progress(1)
-    cal = calibrate(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes])
-    kl = np.concatenate([t.kl[cfg.warmup:] for t in traces])
-    kl_threshold = float(np.quantile(kl, 1 - cfg.false_alarm_rate, method="higher"))
-    return cal, kl_threshold, traces
-
-
-def _calibration(args, ckpt: Path, model, state: dict):
-    from worldmodel.monitoring.score import Calibration
-
-    stored = state.get("monitor") if isinstance(state.get("monitor"), dict) else None
-    cfg = monitor_config(args, stored)
-    if stored and not args.calibrate:
-        try:
-            cal = Calibration.from_dict(stored)
-        except (KeyError, TypeError, ValueError):
-            cal = None
-        if cal is not None and cal.config == cfg:
-            return cal
-        why = "its stored calibration has other settings" if cal is not None else "its calibration is unreadable"
-    else:
-        why = "recalibration was asked for" if stored else "it holds no monitor calibration"
+    cal, why = C.stored_calibration(state, cfg, recalibrate=args.calibrate)
+    if cal is not None:
+        return cal
     if args.calibration_data is None:
         raise _usage(f"{ckpt}: {why}; pass --calibration-data with the recordings the model was trained on")
-    episodes, warnings = normal_validation_runs(args.calibration_data, state)
+    episodes, warnings = C.normal_validation_runs(args.calibration_data, state)
     for w in warnings:
         print(f"worldmodel monitor: warning: {w}", file=sys.stderr)
     bar = _bar(len(episodes), "calibrate", args.quiet)
-    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, args.device, bar.update)
+    cal, kl_threshold, _ = C.calibrate_model(model, state, episodes, cfg, args.device, bar.update)
     bar.close()
-    store_calibration(ckpt, state, cal, {"kl_threshold": kl_threshold})
+    C.store_calibration(ckpt, state, cal, versions(*C.VERSIONS), {"kl_threshold": kl_threshold})
     print(f"calibrated on {len(episodes)} normal validation runs ({cal.steps} steps): threshold {cal.threshold:.4g} "
           f"for a {cfg.false_alarm_rate:.2%} false-alarm rate ({cal.achieved_rate:.2%} there); stored in {ckpt}")
     return cal
@@ -187,10 +111,12 @@ def _bar(total, desc: str, quiet: bool):
 
 
 def cmd_monitor(args) -> int:
-    from plants.recording import RecordingError, find
-    from plants.recording.reader import MAGIC
+    from plants.recording import find
+    from plants.recording.reader import check_magic
 
-    from worldmodel.monitoring.stream import RunMonitor
+    from worldmodel.monitoring import calibration as C
+    from worldmodel.monitoring.stream import ReadConfig, monitor_runs
+    from worldmodel.rerun.alarms import write_monitor
     from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
 
@@ -203,9 +129,8 @@ def cmd_monitor(args) -> int:
     files = args.data if args.follow else find(args.data)
     for f in [] if args.follow else files:  # before the model loads: a file that is not MCAP is one line at once
         if Path(f).is_file():
-            with open(f, "rb") as fh:
-                if fh.read(len(MAGIC)) != MAGIC:
-                    raise RecordingError(f"{f}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            check_magic(f)
+    read_cfg = ReadConfig(args.follow, args.poll_seconds, args.idle_timeout, args.stall_steps, args.stall_seconds)
     ckpt = checkpoint.resolve(args.checkpoint)
     model, state = load_model(ckpt, args.device)
     cal = _calibration(args, ckpt, model, state)
@@ -213,51 +138,30 @@ def cmd_monitor(args) -> int:
     report = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)), "threshold": cal.threshold,
               "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
                                                               "achieved_rate": cal.achieved_rate},
-              "versions": versions(), "runs": []}
-    rrd_runs = []
+              "versions": versions(*C.VERSIONS), "runs": []}
+
+    def save(summaries) -> None:
+        report["runs"] = list(summaries)
+        write_json(args.out / "alarms.json", report)
+
+    done = []
     bar = _bar(len(files), "monitor", args.quiet or args.follow)
     try:
-        for path in files:
-            run = RunMonitor(path, model, cal, state["data"], args.device, args.stall_steps, args.stall_seconds,
-                             csv_path=args.out / f"{Path(path).name.removesuffix('.mcap')}.scores.csv")
-            report["runs"].append(run.summary())
-            try:
-                if args.follow:
-                    _follow(run, args, report)
-                else:
-                    run.read_finished()
-            finally:
-                report["runs"][-1] = run.summary()
-                write_json(args.out / "alarms.json", report)
-                run.close()
-            rrd_runs.append(run)
+        for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
+            done.append(run)
             _print_run(run)
             bar.update(1)
     finally:
         bar.close()
-        if rrd_runs:
-            _write_rrd(args, rrd_runs, report)
+        if done:
+            rrd = args.rrd or args.out / "monitor.rrd"
+            props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
+                     "config": report["config"], "versions": report["versions"]}
+            write_monitor(rrd, done, props, add=args.rrd is not None and rrd.exists())
     n_alarms = sum(len(r["alarms"]) for r in report["runs"])
     print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
           f"{cal.threshold:.4g}")
     return 0
-
-
-def _follow(run, args, report) -> None:
-    last_bytes = time.monotonic()
-    while True:
-        got, steps = run.poll()
-        if got.new_bytes:
-            last_bytes = time.monotonic()
-        if steps or got.events or got.problems:
-            report["runs"][-1] = run.summary()
-            write_json(args.out / "alarms.json", report)
-        if run.done:
-            return
-        if time.monotonic() - last_bytes > args.idle_timeout:
-            run.stop(f"no new data for {args.idle_timeout:g} s")
-            return
-        time.sleep(args.poll_seconds)
 
 
 def _print_run(run) -> None:
@@ -269,28 +173,3 @@ def _print_run(run) -> None:
           + (f"; faults: {truth}" if truth else "") + (f"; {len(s['events'])} monitor event(s)" if s["events"] else ""))
     for e in s["events"]:
         print(f"worldmodel monitor: {s['name']}: {e['message']}", file=sys.stderr)
-
-
-def _write_rrd(args, runs, report) -> None:
-    """Alarms, score and threshold of every run into a Rerun recording, where the rollout writer exists."""
-    try:
-        from worldmodel.rerun import writer as rerun_writer
-    except ImportError:
-        return
-    if not hasattr(rerun_writer, "log_alarms"):
-        return
-    path = args.rrd or args.out / "monitor.rrd"
-    if path.exists() and args.rrd is not None:
-        for r in runs:
-            rerun_writer.log_alarms(path, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                                    score_series=r.series("smoothed"))
-        return
-    props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
-             "config": report["config"], "versions": report["versions"]}
-    with rerun_writer.recording(path, props) as (rec, layout):
-        for r in runs:
-            rerun_writer.log_alarms(rec, r.summary()["alarms"], r.threshold_series(), run=r.name,
-                                    score_series=r.series("smoothed"))
-            layout["runs"].append({"name": r.name, "series": [], "images": [], "world": False, "horizon": 1,
-                                   "dt_s": r.dt_s})
-
