@@ -22,7 +22,6 @@ import shutil
 import statistics
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -82,14 +81,10 @@ def median_time(fn, repeats: int):
 
 
 def versions() -> str:
+    from plants import provenance
+
     names = ("numpy", "scipy", "mcap", "mcap-protobuf-support", "protobuf", "worldmodel-workbench")
-    found = []
-    for name in names:
-        try:
-            found.append(f"{name} {metadata.version(name)}")
-        except metadata.PackageNotFoundError:
-            found.append(f"{name} (not installed)")
-    return ", ".join(found)
+    return ", ".join(f"{name} {v}" for name, v in provenance.versions(*names).items())
 
 
 def spread(items: list, n: int) -> list:

@@ -8,14 +8,13 @@ A recording's ``config`` metadata turns back into the campaign that recorded it 
 from __future__ import annotations
 
 import json
-import platform
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from plants import __version__
+from plants import __version__, provenance
 from plants.pool import deferred_interrupt
 from plants.recording import ChannelSpec, FieldSpec, RecordingWriter
 from . import cstr, disturbances, policies, sensors
@@ -78,15 +77,7 @@ def channels(cfg: ReactorCampaign) -> dict[str, ChannelSpec]:
 
 def versions(*packages: str) -> dict[str, str]:
     """Versions of python, numpy, plants and the named distributions, for a recording's metadata."""
-    from importlib import metadata
-
-    out = {"python": platform.python_version(), "numpy": np.__version__, "plants": __version__}
-    for dist in packages:
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "absent"
-    return out
+    return provenance.versions("python", "numpy", "plants", *packages)
 
 
 def config_dict(cfg: ReactorCampaign) -> dict:

@@ -7,12 +7,13 @@ docs/rerun-layout.md.
 from __future__ import annotations
 
 import dataclasses
-import platform
 import sys
 import time
 from pathlib import Path
 
-from . import UsageError, _nonneg_int, _positive_float, _positive_int
+from plants.provenance import versions
+
+from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int, usage_error
 
 ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork step held; const:V: V held; "
                 "step:D[@K]: the action at the fork step, plus D from imagined step K on (default 0); offset:D: the "
@@ -20,15 +21,17 @@ ACTION_SPECS = ("recorded: the recorded actions; hold: the action at the fork st
                 "action's units, one value for every action dimension or one per dimension, comma-separated "
                 "(const:295, step:+5@3, offset:-2,0.1).")
 """The --actions grammar (worldmodel.rerun.whatif.parse_actions)."""
+VERSIONS = ("worldmodel", "torch", "numpy", "rerun-sdk", "python")
+"""Packages whose versions a recording's properties name."""
 
 
 def _common(p, what: str) -> None:
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
     p.add_argument("--out", type=Path, required=True, help=f"the {what} to write, e.g. recordings/NAME.rrd")
-    p.add_argument("--horizon", type=_positive_int, default=20, help="imagined steps H (default 20)")
-    p.add_argument("--samples", type=_positive_int, default=16, help="imagined trajectories K (default 16)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the imagined samples (default 0)")
-    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--horizon", type=positive_int, default=20, help="imagined steps H (default 20)")
+    p.add_argument("--samples", type=positive_int, default=16, help="imagined trajectories K (default 16)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the imagined samples (default 0)")
+    p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -50,11 +53,11 @@ def add_rollout(sub) -> None:
     p.add_argument("--runs", nargs="+", default=None, metavar="RUN",
                    help="runs to draw: indices into DATA's recordings (sorted by path) or names (run-00003); "
                         "default the first validation run")
-    p.add_argument("--context", type=_positive_int, default=None,
+    p.add_argument("--context", type=positive_int, default=None,
                    help="steps observed before the first forecast (default: the checkpoint's validation context)")
-    p.add_argument("--every", type=_positive_int, default=10,
+    p.add_argument("--every", type=positive_int, default=10,
                    help="re-anchor a forecast every this many steps, at most --horizon (default 10)")
-    p.add_argument("--threshold", type=_positive_float, default=None, help="KL alarm threshold, nats")
+    p.add_argument("--threshold", type=positive_float, default=None, help="KL alarm threshold, nats")
 
 
 def add_whatif(sub) -> None:
@@ -65,14 +68,14 @@ def add_whatif(sub) -> None:
                     "to a Rerun recording. SPEC grammar: " + ACTION_SPECS)
     _common(p, "recording")
     p.add_argument("run", type=Path, help="one recording (.mcap)")
-    p.add_argument("--at", type=_nonneg_int, required=True, help="the fork step: observed up to and including it")
+    p.add_argument("--at", type=nonneg_int, required=True, help="the fork step: observed up to and including it")
     p.add_argument("--actions", action="append", default=None, metavar="SPEC",
                    help="an action sequence (repeatable; default: recorded and hold)")
-    p.add_argument("--before", type=_nonneg_int, default=100, help="recorded steps shown before --at (default 100)")
+    p.add_argument("--before", type=nonneg_int, default=100, help="recorded steps shown before --at (default 100)")
 
 
 def _usage(cmd: str, message: str) -> UsageError:
-    return UsageError(f"worldmodel {cmd}: error: {message} (see 'worldmodel {cmd} --help')")
+    return usage_error(cmd, message)
 
 
 def _check_out(cmd: str, args) -> None:
@@ -82,23 +85,13 @@ def _check_out(cmd: str, args) -> None:
         raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it")
 
 
-def _load(checkpoint: Path, device: str):
+def _load(path: Path, device: str):
+    from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
 
-    path = checkpoint / "checkpoint.pt" if checkpoint.is_dir() else checkpoint
+    path = checkpoint.resolve(path)
     model, state = load_model(path, device)
     return path, model, state
-
-
-def _versions() -> dict:
-    import numpy
-    import rerun
-    import torch
-
-    from worldmodel import __version__
-
-    return {"worldmodel": __version__, "torch": str(torch.__version__), "numpy": numpy.__version__,
-            "rerun-sdk": rerun.__version__, "python": platform.python_version()}
 
 
 def _select(tokens, files: list[Path], validation: list[str] | None, cmd: str) -> list[Path]:
@@ -155,7 +148,7 @@ def cmd_rollout(args) -> int:
     threshold, source = results[0].threshold, results[0].threshold_source
     props = {"command": "rollout", "checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)),
              "runs": [r.name for r in results], "config": dataclasses.asdict(cfg), "threshold_nats": threshold,
-             "threshold_source": source, "seed": cfg.seed, "versions": _versions()}
+             "threshold_source": source, "seed": cfg.seed, "versions": versions(*VERSIONS)}
     writer.write_rollouts(args.out, results, props, cfg)
     for n in notes:
         print(f"worldmodel rollout: note: {n}", file=sys.stderr)
@@ -189,7 +182,7 @@ def cmd_whatif(args) -> int:
     w = whatif.whatif(model, obs, act, args.at, specs, cfg, name=rec.path)
     t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
     props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
-             "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": _versions()}
+             "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": versions(*VERSIONS)}
     writer.write_whatif(args.out, w, obs, act, t_ns, state["data"]["columns"], args.before, props, cfg.quantiles)
     print(f"wrote {args.out}: {len(specs)} action sequences ({', '.join(specs)}) from step {args.at} of "
           f"{Path(rec.path).stem}, horizon {cfg.horizon}, {cfg.samples} samples; open it with 'rerun {args.out}'")
