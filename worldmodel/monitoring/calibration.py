@@ -17,6 +17,9 @@ from .filter import MonitorConfig, trace_run
 from .score import Calibration, calibrate
 from .threshold import threshold
 
+VERSIONS = ("worldmodel", "torch", "numpy", "python")
+"""The packages whose versions (``plants.provenance.versions``) a calibration and the monitor's outputs record."""
+
 
 def stored_entry(state: dict) -> dict | None:
     """The checkpoint's ``"monitor"`` entry, None where it holds none (or something that is not one)."""

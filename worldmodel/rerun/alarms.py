@@ -9,11 +9,12 @@ a temporary name, its layout property (see :mod:`.writer`) and blueprint rebuilt
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
+
+from plants.files import replacing
 
 from .writer import blueprint, entity, recording, timelines
 
@@ -62,20 +63,17 @@ def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str 
     run = run or layout["runs"][0]["name"]
     if run not in [r["name"] for r in layout["runs"]]:  # a run the file does not draw yet: a tab of its own
         layout["runs"].append({"name": run, "series": [], "images": [], "world": False, "horizon": 1, "dt_s": 1.0})
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     rec = rr.RecordingStream(entry.application_id, recording_id=entry.recording_id, send_properties=False)
-    try:
-        rec.save(tmp, default_blueprint=blueprint(layout))
-        rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
-                                                                 "/__properties/worldmodel"]))
-        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
-        _log_alarms(rec, run, alarms, threshold_series, score_series)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    finally:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
+    with replacing(path) as tmp:
+        try:
+            rec.save(tmp, default_blueprint=blueprint(layout))
+            rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
+                                                                     "/__properties/worldmodel"]))
+            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
+            _log_alarms(rec, run, alarms, threshold_series, score_series)
+            rec.flush()
+        finally:
+            rec.disconnect()
 
 
 def _properties(stream) -> dict:

@@ -11,7 +11,6 @@ JSON in the recording property ``worldmodel``, so ``alarms.log_alarms`` can rebu
 from __future__ import annotations
 
 import json
-import os
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from plants.files import replacing
 from plants.recording import Columns
 from plants.recording.columns import group_name
 
@@ -73,28 +73,26 @@ def recording(path, properties: dict, recording_id: str | None = None):
     The recording id is derived from ``properties`` unless given, so the same inputs give the same id."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     rid = recording_id or str(uuid.uuid5(uuid.NAMESPACE_URL, json.dumps(properties, sort_keys=True, default=str)))
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     layout: dict = {"runs": []}
     done = False
-    try:
-        rec.save(tmp)
-        yield rec, layout
-        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
-            k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
-            for k, v in properties.items()}))
-        rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
-                                + ", ".join(r["name"] for r in layout["runs"]))
-        rec.send_blueprint(blueprint(layout))
-        rec.flush()
-        rec.disconnect()
-        done = True
-        os.replace(tmp, path)
-    finally:
-        if not done:
+    with replacing(path) as tmp:
+        try:
+            rec.save(tmp)
+            yield rec, layout
+            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
+                k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
+                for k, v in properties.items()}))
+            rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
+                                    + ", ".join(r["name"] for r in layout["runs"]))
+            rec.send_blueprint(blueprint(layout))
+            rec.flush()
             rec.disconnect()
-        tmp.unlink(missing_ok=True)
+            done = True
+        finally:
+            if not done:
+                rec.disconnect()
 
 
 def write_rollouts(path, results, properties: dict, cfg) -> None:
