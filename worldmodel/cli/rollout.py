@@ -183,7 +183,8 @@ def cmd_whatif(args) -> int:
     t_ns = rec.channel(state["data"]["obs_topics"][0]).t_ns[:len(obs)]
     props = {"command": "whatif", "checkpoint": str(ckpt), "run": rec.path, "at": args.at, "actions": specs,
              "horizon": cfg.horizon, "samples": cfg.samples, "seed": cfg.seed, "versions": versions(*VERSIONS)}
-    writer.write_whatif(args.out, w, obs, act, t_ns, state["data"]["columns"], args.before, props, cfg.quantiles)
+    writer.write_whatif(args.out, w, obs, act, t_ns, state["data"]["columns"], args.before, props, cfg.quantiles,
+                        sample_period_s=rec.sample_period_s)
     print(f"wrote {args.out}: {len(specs)} action sequences ({', '.join(specs)}) from step {args.at} of "
           f"{Path(rec.path).stem}, horizon {cfg.horizon}, {cfg.samples} samples; open it with 'rerun {args.out}'")
     return 0
