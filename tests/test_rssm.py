@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from worldmodel.config import ModelConfig
+from worldmodel.model import latent
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
 
@@ -58,7 +59,8 @@ def test_categorical_samples_are_one_hot_with_straight_through_gradients():
 
 def test_unimix_keeps_every_class_possible():
     m = _model(unimix=0.01)
-    probs = m.dynamics._categorical_probs(torch.tensor([[100.0] + [-100.0] * 19]))
+    probs = latent.categorical_probs(torch.tensor([[100.0] + [-100.0] * 19]), m.cfg.stoch, m.cfg.classes,
+                                    m.cfg.unimix)[1]
     assert probs.min().item() == pytest.approx(0.01 / 5, rel=1e-4)
     assert torch.allclose(probs.sum(-1), torch.ones(1, 4))
 

@@ -74,10 +74,11 @@ def categorical_probs(logits: torch.Tensor, stoch: int, classes: int, unimix: fl
     return softmax, with_unimix(softmax, unimix, out=out)
 
 
-def uniforms(shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-    """The uniforms (*shape, 1) of ``sample_index`` for variables of shape (..., S), like's dtype and device; on the
-    CPU one draw of (T, ..., S, 1) gives the numbers that T draws of (..., S, 1) would."""
-    return torch.rand(*shape, 1, dtype=like.dtype, device=like.device)
+def uniforms(shape: tuple[int, ...], like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The uniforms (*shape, 1) of ``sample_index`` for variables of shape (..., S), like's dtype and device, from
+    ``generator`` (None: torch's default one); on the CPU one draw of (T, ..., S, 1) gives the numbers that T draws
+    of (..., S, 1) would."""
+    return torch.rand(*shape, 1, generator=generator, dtype=like.dtype, device=like.device)
 
 
 def sample_index(probs: torch.Tensor, uniform: torch.Tensor | None, cdf: torch.Tensor | None = None,
@@ -208,9 +209,3 @@ class Latent:
     def kl(self, post: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
         """``kl`` with the model's config."""
         return kl(post, prior, self.cfg)
-
-    def _categorical_probs(self, params: torch.Tensor) -> torch.Tensor:
-        """(..., S, K) probabilities with unimix of logits (..., Z) (monitoring/filter.py samples with them)."""
-        return categorical_probs(params, self.cfg.stoch, self.cfg.classes, self.cfg.unimix)[1]
-
-    _gaussian = staticmethod(gaussian)

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from plants.recording import Columns
+from worldmodel.model import latent
 from worldmodel.model.world_model import WorldModel
 
 SMOOTHING = ("ewma", "cusum", "none")
@@ -220,23 +221,25 @@ def _step_generator(seed: int, t: int, device: str) -> torch.Generator:
 
 
 def prior_samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int) -> torch.Tensor:
-    """K samples z (K, n, Z) from prior parameters (n, P) of steps t0 .. t0+n-1; step t draws from (seed, t)."""
-    dyn, cfg, dev = model.dynamics, model.cfg, prior.device
+    """K samples z (K, n, Z) from prior parameters (n, P) of steps t0 .. t0+n-1; step t draws from (seed, t).
+
+    The distribution and the sampling are the model's (model/latent.py); only the random numbers differ: K per
+    step, from that step's own generator."""
+    cfg, dev = model.cfg, prior.device
     n, K = prior.shape[0], samples
     if cfg.stochastic == "none":
         return torch.tanh(prior).expand(K, n, -1)
     if cfg.stochastic == "gaussian":
-        mean, std = dyn._gaussian(prior)
+        mean, std = latent.gaussian(prior)
         eps = torch.stack([torch.randn(K, mean.shape[-1], generator=_step_generator(seed, t0 + i, dev.type),
                                        device=dev) for i in range(n)], 1)
         return mean + std * eps
-    probs = dyn._categorical_probs(prior)  # (n, S, C) with unimix, as the model samples them
+    probs = latent.categorical_probs(prior, cfg.stoch, cfg.classes, cfg.unimix)[1]  # (n, S, C) with unimix
     S, C = probs.shape[-2:]
-    u = torch.stack([torch.rand(K, S, 1, generator=_step_generator(seed, t0 + i, dev.type), device=dev)
+    u = torch.stack([latent.uniforms((K, S), probs, _step_generator(seed, t0 + i, dev.type))
                      for i in range(n)], 1)  # (K, n, S, 1)
-    cdf = probs[..., :-1].cumsum(-1).expand(K, n, S, C - 1).contiguous()
-    index = torch.searchsorted(cdf, u.contiguous()).squeeze(-1)  # inverse-CDF sampling, as RSSM.sample
-    return torch.zeros(K, n, S, C, device=dev).scatter_(-1, index.unsqueeze(-1), 1.0).flatten(-2)
+    rows = latent.sample_index(probs.expand(K, n, S, C), u) + latent.class_offsets(S, C, dev)  # (K, n, S)
+    return latent.one_hot(rows, S * C, probs)
 
 
 def predictive(model: WorldModel, h: torch.Tensor, prior: torch.Tensor, samples: int, seed: int,
