@@ -66,8 +66,15 @@ class Channel:
 
     def matrix(self, fields: list[str] | None = None) -> np.ndarray:
         """Fields side by side as (n, total size) float64, arrays flattened, in spec order by default."""
-        names = fields or [f.name for f in self.spec.fields]
-        return np.concatenate([self.data[n].reshape(len(self), -1).astype(np.float64) for n in names], axis=1)
+        return matrix(self.spec, self.data, fields)
+
+
+def matrix(spec: ChannelSpec, data: dict[str, np.ndarray], fields: list[str] | None = None) -> np.ndarray:
+    """One channel's samples data[field] (n, *shape) as rows (n, total size) float64: the fields ``fields`` (default
+    all, in spec order) side by side, arrays flattened row-major (the layout of :class:`.columns.Columns`).
+    ``Channel.matrix`` of a whole recording, and the monitor of a followed one for each update's new samples."""
+    names = fields or [f.name for f in spec.fields]
+    return np.concatenate([data[n].reshape(len(data[n]), -1).astype(np.float64) for n in names], axis=1)
 
 
 @dataclass

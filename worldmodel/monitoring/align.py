@@ -14,15 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plants.recording import ChannelSpec
-
-
-def matrix(spec: ChannelSpec, columns: dict[str, np.ndarray]) -> np.ndarray:
-    """One channel's new samples (a follower update's {field: (n, *shape)}) as rows (n, total size) float64, the
-    fields side by side in spec order, arrays flattened (as ``Channel.matrix``)."""
-    n = len(next(iter(columns.values())))
-    return np.concatenate([columns[f.name].reshape(n, -1).astype(np.float64) for f in spec.fields], axis=1)
-
 
 @dataclass
 class Steps:

@@ -21,10 +21,11 @@ import numpy as np
 from plants.recording import Columns, RecordingError
 from plants.recording.columns import sample_period_s
 from plants.recording.follow import Follower
+from plants.recording.reader import matrix
 
 from worldmodel.errors import DataError
 from worldmodel.model.world_model import WorldModel
-from .align import Aligner, matrix
+from .align import Aligner
 from .filter import SurpriseFilter, fields_of
 from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
 from .shift import ShiftTracker
