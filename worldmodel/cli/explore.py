@@ -74,6 +74,7 @@ def _usage(message: str) -> UsageError:
 def cmd_explore(args) -> int:
     from tqdm import tqdm
 
+    from plants.recording import Columns
     from worldmodel import workbench as W
 
     if args.calibration_data and args.threshold is not None:
@@ -88,7 +89,7 @@ def cmd_explore(args) -> int:
         raise _usage(str(exc)) from None
     models, state = W.load_ensemble(args.checkpoint, args.device)
     data = state["data"]
-    columns = [tuple(c) for c in data["columns"]]
+    columns = Columns.of(data["columns"])
     if args.reference is not None:  # checked before anything in OUT is touched
         start = W.start_from_recording(args.reference, columns, data["action_topics"], cfg.context)
         W.prepare_output(args.out, args.overwrite)

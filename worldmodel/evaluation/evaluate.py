@@ -134,12 +134,11 @@ def describe_difference(trained: dict, data: dict) -> str:
         if list(trained[key]) != list(data[key]):
             return (f"the data's {what} are {', '.join(data[key]) or 'none'}, the checkpoint's "
                     f"{', '.join(trained[key]) or 'none'}")
-    cols_t = [tuple(c) for c in trained["columns"]]
-    cols_d = [tuple(c) for c in data["columns"]]
+    cols_t, cols_d = Columns.of(trained["columns"]), Columns.of(data["columns"])
     for ct, cd in zip(cols_t, cols_d):
         if ct != cd:
-            return (f"observation field {cd[0]}.{cd[1]} has size {cd[2]} in the data, the checkpoint has "
-                    f"{ct[0]}.{ct[1]} of size {ct[2]}")
+            return (f"observation field {cd.topic}.{cd.field} has size {cd.size} in the data, the checkpoint has "
+                    f"{ct.topic}.{ct.field} of size {ct.size}")
     if len(cols_t) != len(cols_d):
         return f"the data has {len(cols_d)} observation fields, the checkpoint {len(cols_t)}"
     for key, value in trained["spec"].items():

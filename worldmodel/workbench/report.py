@@ -16,6 +16,7 @@ import numpy as np
 
 from plants.files import write_atomic, write_json
 from plants.provenance import versions
+from plants.recording import Columns
 
 from .loop import WorkbenchConfig
 from .plant import Start, candidate_initial_state
@@ -58,7 +59,8 @@ def _json_threshold(t: float | None):
 
 
 def write_outputs(out: Path, report: dict, arrays: dict, columns) -> dict[str, Path]:
-    """report.json, tradeoff.json, outcomes.npz, tradeoff.png in ``out``, each written atomically."""
+    """report.json, tradeoff.json, outcomes.npz, tradeoff.png in ``out``, each written atomically. columns: the
+    model's (:class:`plants.recording.Columns` or the stored form), in the npz as "topic:field:size" per field."""
     files = {name: out / name for name in FILES}
     write_json(files["report.json"], report, allow_nan=False)
     curve = {"tolerance": report["config"]["tolerance"], "threshold": report["threshold"],
@@ -68,7 +70,7 @@ def write_outputs(out: Path, report: dict, arrays: dict, columns) -> dict[str, P
 
     def npz(p: Path) -> None:
         with open(p, "wb") as f:
-            np.savez(f, **arrays, columns=np.array([f"{t}:{n}:{s}" for t, n, s in columns]))
+            np.savez(f, **arrays, columns=np.array([f"{c.topic}:{c.field}:{c.size}" for c in Columns.of(columns)]))
     write_atomic(files["outcomes.npz"], npz)
     write_atomic(files["tradeoff.png"], lambda p: plot(report, p))
     return files
