@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from plants.reactor import campaign, faults, policies, recording, simulate
 from plants.provenance import versions
-from plants.recording import RecordingError, read
+from plants.recording import Columns, RecordingError, read
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.training.data import load
@@ -108,7 +108,7 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
 def fault_effect(obs: np.ndarray, twin, describe: dict, sensors) -> np.ndarray:
     """(T, O) what the fault changed in every reading, in units of the reading's noise sigma: the fault run's
     readings obs (T, O) minus those of its fault-free twin (a recording)."""
-    sigma = np.concatenate([np.full(int(size), sensors.sigma(field)) for _, field, size in describe["columns"]])
+    sigma = np.concatenate([np.full(c.size, sensors.sigma(c.field)) for c in Columns.of(describe["columns"])])
     other = arrays(twin, describe)[0]
     n = min(len(obs), len(other))
     return (obs[:n] - other[:n]) / sigma

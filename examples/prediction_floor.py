@@ -26,7 +26,7 @@ import numpy as np
 
 import common
 from plants.reactor.forecast import DISTURBANCES, forecast
-from plants.recording import RecordingError, read
+from plants.recording import Columns, RecordingError, read
 from plants.files import write_text_atomic
 from worldmodel.training.checkpoint import CheckpointError
 from worldmodel.evaluation.evaluate import score
@@ -36,22 +36,22 @@ NAMES = {"known": "physics, known disturbances", "held": "physics, held disturba
 
 
 def pick(channels: dict[str, dict], columns, rows=slice(None)) -> np.ndarray:
-    """(T, O) from {topic: {field: (T,) or (T, n)}} in the order of a checkpoint's columns [(topic, field, size)],
-    the order of the report's dimensions."""
-    parts = [np.asarray(channels[topic][field])[rows] for topic, field, _ in columns]
+    """(T, O) from {topic: {field: (T,) or (T, n)}} in the order of a checkpoint's columns (``Columns`` or the
+    stored [(topic, field, size)]), the order of the report's dimensions."""
+    parts = [np.asarray(channels[c.topic][c.field])[rows] for c in Columns.of(columns)]
     return np.concatenate([p.reshape(len(p), -1) for p in parts], -1).astype(np.float64)
 
 
 def physics_forecasts(report: dict, cols) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """({mode: (N, H, O)} forecasts, truth (N, H, O), run id (N,)) over the report's windows; ``cols`` the first
     checkpoint's columns."""
-    C, H = report["config"]["context"], report["config"]["horizon"]
+    C, H, cols = report["config"]["context"], report["config"]["horizon"], Columns.of(cols)
     recs, preds, truth, runs = {}, {m: [] for m in DISTURBANCES}, [], []
     for w in report["data"]["windows"]:
         if w["run"] not in recs:
             recs[w["run"]] = read(w["run"])
         rec, s = recs[w["run"]], w["start"] + C - 1  # the last observed sample
-        recorded = {t: rec.channel(t).data for t, _, _ in cols}
+        recorded = {t: rec.channel(t).data for t in cols.topics}
         truth.append(pick(recorded, cols, slice(s + 1, s + 1 + H)))
         for mode in DISTURBANCES:
             preds[mode].append(pick(forecast(rec, s, H, mode), cols))

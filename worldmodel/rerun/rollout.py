@@ -353,7 +353,7 @@ def run_rollouts(model, describe: dict, recs, cfg: RolloutConfig, kl: float | No
         filtered = filter_run(model, obs, act, anchors)
         fc = forecast(model, filtered, act, anchors, cfg, progress=None if progress is None else progress.update)
         t_ns = rec.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
-        units = {(t, f.name): f.unit for t in describe["obs_topics"] for f in rec.channel(t).spec.fields}
+        units = Columns.of_recording(rec, describe["obs_topics"]).units
         bodies = body_poses(rec, columns, fc.latest()[0])
         if bodies is not None and bodies["ghost_xpos"] is None:
             notes.append(f"{Path(rec.path).stem}: the model does not predict /physics qpos (train with --obs /obs "
