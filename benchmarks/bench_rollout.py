@@ -2,7 +2,7 @@
 """Speed of ``worldmodel rollout``: Rerun logging alone, and whole rollouts (compute and write) of 1000-step runs.
 
 - write: a 1000-step run with 20 scalar channels, 16 samples, a forecast every 10 steps over 20 (synthetic arrays,
-  so that only the logging and the file are timed: ``rerun_writer.log_run`` through ``send_columns``);
+  so that only the logging and the file are timed: ``worldmodel.rerun.writer.log_run`` through ``send_columns``);
 - rollout cstr: a simulated 1000-step reactor run (5 sensors and a 128-wavelength spectrum), default flags, the
   default model size (deter 256, 32 x 32 categorical; untrained weights: the speed does not depend on training);
 - rollout walker: a 1000-step dmc:walker-walk episode (24 observation columns), the same model size.

@@ -8,7 +8,7 @@
     residuals  one-step prediction residuals e_t = x_t - x_hat_t, scored as sum_c e_c^2 / sigma_c^2 with sigma_c^2
                the mean squared residual on normal runs: from an ARX model o_t = A o_{t-1} + B u_{t-1} + C u_t + c
                fitted by ridge least squares (u_t: the action decided at t, which readings of the applied input at t
-               already show), or from the world model's prior predictive mean (``monitor.corrected``)
+               already show), or from the world model's prior predictive mean (``score.corrected``)
 
 Variables x are the observation columns and the actions (the process variables a plant historian holds).
 Every statistic is (T,) per run, NaN where it is undefined (the first l steps of DPCA); thresholds are set by

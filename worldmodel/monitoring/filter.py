@@ -17,7 +17,7 @@ the action decided at t, which h_t has not seen (reactor recordings of format 1.
 readings are causal and their gain comes out near zero); ``gain`` is the residual's least-squares response to
 a_t - a_{t-1} on normal runs.
 
-Scoring, calibration and alarms are in ``monitor_score``.
+Scoring, calibration and alarms are in ``worldmodel.monitoring.score``.
 
 Observations that are missing (a channel that stopped) or not finite are filled in with the prior's predictive
 mean before the filter sees them, and left out of the score. Shapes: T steps, O observation columns, F fields,

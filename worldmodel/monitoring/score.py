@@ -1,4 +1,4 @@
-"""The monitor's scores, their calibration on normal runs, and alarms (the filter and its trace: ``monitor``).
+"""The monitor's scores, their calibration on normal runs, and alarms (the filter and its trace: ``filter``).
 
 Calibration on normal runs standardises every term (median, robust scale), combines them into one score x_t (their
 maximum, or their sum over sqrt(n); standardised again) and smooths it (EWMA, or a one-sided CUSUM). A third term,
