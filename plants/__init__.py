@@ -1,9 +1,11 @@
-"""Physical systems that produce sensor data, each run recorded to one MCAP file.
+"""Physical plants that produce sensor data, each run recorded to one MCAP file (never importing ``worldmodel``).
 
-- ``plants.reactor``: the stirred-tank reactor: physics (``cstr``), sensors, faults, disturbances, policies,
-  batched simulation and campaign recording, a Gymnasium environment (id ``plants/CSTR-v0``).
-- ``plants.mujoco``: dm_control and Gymnasium rigid-body plants and their recording.
-- ``plants.recording``: the MCAP recording format (the contract with ``worldmodel``).
+- ``files``: atomic writes (temp name, then rename) and JSON output, for both packages
+- ``provenance``: versions of the packages, for metadata
+- ``pool``: the worker pool of the campaigns: run files, shards, chunks, processes, Ctrl-C
+- ``reactor``: the continuous stirred-tank reactor (id ``plants/CSTR-v0`` as a Gymnasium environment)
+- ``mujoco``: the rigid-body plants (dm_control, Gymnasium)
+- ``recording``: the MCAP recording format (the contract with ``worldmodel``)
 
 ``from plants import cstr`` is kept as a short name for ``plants.reactor.cstr`` (imported when first asked for).
 """

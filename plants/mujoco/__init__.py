@@ -1,3 +1,9 @@
-"""Rigid-body plants: dm_control suite tasks and Gymnasium environments behind one interface (simulators), the
-OpenGL backend chosen before dm_control loads (opengl), their exploration policies (exploration), episodes and
-campaigns of them (plants), channels and file writing (recording), and scene geometry for viewers (scene)."""
+"""The rigid-body plants: dm_control suite tasks and Gymnasium environments.
+
+- ``opengl``: the OpenGL backend (``MUJOCO_GL``), chosen before dm_control loads
+- ``simulators``: their environments behind one interface, the plant names
+- ``exploration``: their action policies
+- ``plants``: episodes and their campaigns
+- ``recording``: their channels and file writing
+- ``scene``: geometry, body poses, camera frames
+"""

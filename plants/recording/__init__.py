@@ -2,6 +2,14 @@
 
 This package is the only code that knows the MCAP byte layout. Writers use :class:`RecordingWriter` with
 :class:`ChannelSpec` channel layouts; readers use :func:`read` / :func:`read_many`.
+
+- ``schema``: channel layouts and protobuf schemas
+- ``codec``: columnar protobuf encoding and decoding
+- ``foxglove``: Foxglove's well-known schemas, column-wise
+- ``columns``: the column and sample-clock value objects (Column, Columns)
+- ``writer``: one run to one MCAP file, atomically
+- ``reader``: read, read_many, the decoded-column cache
+- ``follow``: reading a file still being written
 """
 
 from . import foxglove

@@ -4,6 +4,18 @@ A command's module defines ``add_<name>(sub)`` (its flags) and ``cmd_<name>(args
 config, call the library, print); :mod:`.args` holds what they parse with. Usage errors exit 2 with one line on
 stderr; data errors (bad files, existing outputs) exit 1 with one line; Ctrl-C exits 130 and keeps every
 recording that was complete.
+
+- ``__main__``: ``python -m worldmodel.cli``
+- ``args``: argparse types, UsageError, the parser
+- ``simulate``: ``simulate``: a reactor or MuJoCo campaign, one MCAP file per run
+- ``info``: ``info``: describe recordings
+- ``train``: ``train``: train a world model on recordings
+- ``evaluate``: ``evaluate``: open-loop prediction against baselines (metrics.json)
+- ``rollout``: ``rollout`` and ``whatif``: forecasts and counterfactuals as Rerun files
+- ``monitor``: ``monitor``: score runs as they arrive, calibrated alarms
+- ``explore``: ``explore``: the workbench loop
+- ``bench``: ``bench``: time the standard work
+- ``demo``: ``demo``: the whole pipeline on small defaults
 """
 
 from __future__ import annotations

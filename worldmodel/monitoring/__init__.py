@@ -1,3 +1,12 @@
-"""Monitoring: the surprise filter (filter), scores (score), alarm thresholds (threshold), the calibration of a
-checkpoint (calibration), the online stream (stream) with its channel alignment (align), the mean-shift term
-(shift), classical detectors (detectors) and fault-detection figures (detection)."""
+"""Online fault monitoring with the world model, and the classical detectors it is compared with.
+
+- ``filter``: the surprise filter
+- ``score``: scores and alarms
+- ``shift``: the residuals' mean-shift term
+- ``threshold``: alarm thresholds from normal runs
+- ``calibration``: the monitor's calibration, kept in the checkpoint
+- ``stream``: one run through the online monitor
+- ``align``: a followed recording's channels aligned into time steps
+- ``detectors``: PCA, DPCA, residual detectors
+- ``detection``: fault-scenario figures of merit
+"""

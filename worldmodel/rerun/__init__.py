@@ -1,2 +1,7 @@
-"""Rerun recordings: rollouts for inspection (rollout), counterfactuals (whatif), the .rrd writer (writer) and the
-monitor's alarms in it (alarms), the only code that imports rerun."""
+"""Rerun recordings (.rrd); ``writer`` and ``alarms`` are the only code that imports rerun.
+
+- ``rollout``: forecasts and KL of whole runs
+- ``whatif``: counterfactuals: fork a run's state, imagine other actions
+- ``writer``: the .rrd file: entities, timelines, blueprint
+- ``alarms``: the monitor's alarms in a .rrd
+"""

@@ -1,2 +1,8 @@
-"""Training: data from recordings (data), the trainer loop (trainer), checkpoints, allocator tuning, and the timed
-standard work (bench)."""
+"""Training on recordings.
+
+- ``data``: recordings -> split, normalisation, batches
+- ``trainer``: the training loop
+- ``checkpoint``: checkpoints, resume
+- ``allocator``: glibc malloc tuning for training loops
+- ``bench``: the timed standard work
+"""

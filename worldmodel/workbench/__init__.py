@@ -22,8 +22,9 @@ uncertainty at which at most a share ``risk`` of the accepted calibration cases 
 ``tolerance``. Every real run goes through plants.reactor.recording's MCAP recording and is read back with
 plants.recording, as a user's data would be.
 
-The package: :mod:`.plant` (the start, the candidates' campaigns and their real runs), :mod:`.loop` (imagine,
-decide, calibrate, score: :func:`explore`), :mod:`.report` (report.json, the trade-off, the figure, the text).
+- ``plant``: the plant's present (the start), the candidates' campaigns, their real runs
+- ``loop``: imagine, decide, calibrate, score (:func:`explore`)
+- ``report``: report.json, the trade-off, its figure, the text
 """
 
 from .loop import (CALIBRATION_BASE, CANDIDATE_BASE, FAMILIES, OPEN_LOOP, WorkbenchConfig, calibrate, explore,
