@@ -40,11 +40,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from plants.reactor import campaign, faults, policies, recording, simulate
 from plants.provenance import versions
 from plants.recording import RecordingError, read
+from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
 from worldmodel.training.data import load
@@ -93,7 +93,7 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
         paths[name] = sorted(folder.glob("run-*.mcap"))
     specs = scenarios(args.kinds, args.onsets, base.duration_min, args.seed)
     paths["faults"], paths["fault-free"] = [], []
-    for j, (kind, mag, onset) in enumerate(tqdm(specs, desc="fault runs", file=sys.stderr, delay=1.0)):
+    for j, (kind, mag, onset) in enumerate(progress.bar(specs, desc="fault runs")):
         spec = f"{kind}{'' if mag is None else f':{mag:g}'}@{onset:g}"
         name = f"{kind}-{'x' if mag is None else f'{mag:g}'}-{j:03d}.mcap"
         for folder, cfg in (("faults", dataclasses.replace(base, faults=(spec,))), ("fault-free", base)):
@@ -212,7 +212,7 @@ def main() -> None:
     if paths["normal-calibration"]:  # and more normal runs that only calibrate
         extra = load([out / "normal-calibration"], dataclasses.replace(data_cfg, validation_fraction=0.5), 1)
         val = val + extra.train + extra.val
-    bar = tqdm(total=len(val), desc="calibrate", file=sys.stderr, delay=1.0)
+    bar = progress.bar(total=len(val), desc="calibrate")
     cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
     bar.close()
     store_calibration(ckpt, state, cal, versions(*VERSIONS), {"kl_threshold": kl_threshold})
@@ -240,7 +240,7 @@ def main() -> None:
     test = paths["normal-test"] + paths["faults"]
     twin_of = dict(zip(paths["faults"], paths["fault-free"]))
     sensors, bound = campaign_config(args).sensors, []
-    for path in tqdm(test, desc="score", file=sys.stderr, delay=1.0):
+    for path in progress.bar(test, desc="score"):
         rec = read(path)
         sc = detection.scenario_of(rec)
         obs, act = arrays(rec, describe)

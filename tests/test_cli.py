@@ -211,6 +211,23 @@ def test_demo_runs_small(tmp_path):
     assert verify.returncode == 0, verify.stderr
 
 
+def test_progress_bars_are_on_stderr_late_and_none_when_quiet(capsys):
+    from worldmodel import progress
+
+    def run(**options) -> str:
+        bar = progress.bar(total=3, desc="work", unit="run", **options)
+        bar.update(3)
+        bar.close()
+        out, err = capsys.readouterr()
+        assert out == ""
+        return err
+
+    assert "work: 100%" in run(delay=0) and "3/3 [" in run(delay=0) and "run/s" in run(delay=0)
+    assert run() == ""  # done before the delay: no bar at all
+    assert run(quiet=True, delay=0) == ""
+    assert list(progress.bar(range(7), desc="items", quiet=True)) == list(range(7))  # a bar over an iterable
+
+
 def test_help_for_every_command(capsys):
     from worldmodel.cli import COMMANDS, build_parser
 

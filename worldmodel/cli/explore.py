@@ -4,8 +4,9 @@ are described in :mod:`worldmodel.workbench.report`."""
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from worldmodel import progress
 
 from .args import DEVICE_HELP, UsageError, device, fraction, nonneg_int, positive_float, positive_int, usage_error
 
@@ -72,8 +73,6 @@ def _usage(message: str) -> UsageError:
 
 
 def cmd_explore(args) -> int:
-    from tqdm import tqdm
-
     from worldmodel import workbench as W
 
     if args.calibration_data and args.threshold is not None:
@@ -95,7 +94,7 @@ def cmd_explore(args) -> int:
     else:
         W.prepare_output(args.out, args.overwrite)
         start = W.simulated_start(columns, data["action_topics"], cfg.context, cfg.seed, args.out / "start")
-    bar = tqdm(desc="explore", unit="step", disable=args.quiet, file=sys.stderr, dynamic_ncols=True, delay=1.0)
+    bar = progress.bar(desc="explore", unit="step", quiet=args.quiet)
     try:
         report, arrays = W.explore(models, columns, data["action_topics"], start, cfg, args.out, bar,
                                    calibration_data=args.calibration_data)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from plants.files import write_json
 from plants.provenance import versions
+from worldmodel import progress
 
 from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonneg_int, positive_float, positive_int,
                    usage_error)
@@ -95,19 +96,13 @@ def _calibration(args, ckpt: Path, model, state: dict):
     episodes, warnings = C.normal_validation_runs(args.calibration_data, state)
     for w in warnings:
         print(f"worldmodel monitor: warning: {w}", file=sys.stderr)
-    bar = _bar(len(episodes), "calibrate", args.quiet)
+    bar = progress.bar(total=len(episodes), desc="calibrate", unit="run", quiet=args.quiet)
     cal, kl_threshold, _ = C.calibrate_model(model, state, episodes, cfg, args.device, bar.update)
     bar.close()
     C.store_calibration(ckpt, state, cal, versions(*C.VERSIONS), {"kl_threshold": kl_threshold})
     print(f"calibrated on {len(episodes)} normal validation runs ({cal.steps} steps): threshold {cal.threshold:.4g} "
           f"for a {cfg.false_alarm_rate:.2%} false-alarm rate ({cal.achieved_rate:.2%} there); stored in {ckpt}")
     return cal
-
-
-def _bar(total, desc: str, quiet: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True, delay=1.0)
 
 
 def cmd_monitor(args) -> int:
@@ -145,7 +140,7 @@ def cmd_monitor(args) -> int:
         write_json(args.out / "alarms.json", report)
 
     done = []
-    bar = _bar(len(files), "monitor", args.quiet or args.follow)
+    bar = progress.bar(total=len(files), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
         for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)

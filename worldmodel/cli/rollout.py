@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from plants.provenance import versions
+from worldmodel import progress
 
 from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int, usage_error
 
@@ -125,8 +126,6 @@ def _config(args, context: int):
 
 
 def cmd_rollout(args) -> int:
-    from tqdm import tqdm
-
     from plants.recording import find, read
 
     from worldmodel.config import run_config_from_dict
@@ -141,8 +140,7 @@ def cmd_rollout(args) -> int:
     validation, threshold, source = rollout.validation_threshold(
         model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)
     recs = [read(p) for p in _select(args.runs, files, validation, "rollout")]
-    bar = tqdm(total=0, desc="rollout", unit="forecast", disable=args.quiet, file=sys.stderr, dynamic_ncols=True,
-               delay=1.0)
+    bar = progress.bar(total=0, desc="rollout", unit="forecast", quiet=args.quiet)
     results, notes = rollout.run_rollouts(model, state["data"], recs, cfg, threshold, source, progress=bar)
     bar.close()
     threshold, source = results[0].threshold, results[0].threshold_source

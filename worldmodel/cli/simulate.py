@@ -7,9 +7,10 @@ The reactor's flags map onto :class:`plants.reactor.simulate.ReactorCampaign`, r
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
+
+from worldmodel import progress
 
 from .args import UsageError, fraction, nonneg_float, nonneg_int, positive_float, positive_int, shard, usage_error
 
@@ -93,13 +94,6 @@ def _campaign_config(args):
         raise _usage(str(exc)) from None
 
 
-def _progress(total: int, desc: str, quiet: bool):
-    from tqdm import tqdm
-
-    # delay: no bar at all for a command that fails its checks or finishes at once
-    return tqdm(total=total, desc=desc, unit="run", disable=quiet, file=sys.stderr, dynamic_ncols=True, delay=1.0)
-
-
 def _usage(message: str) -> UsageError:
     return usage_error("simulate", message)
 
@@ -133,7 +127,7 @@ def _simulate_reactor(args) -> int:
     cfg = _campaign_config(args)
     indices = shard_indices(args.runs, args.shard)
     start = time.perf_counter()
-    bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
+    bar = progress.bar(total=len(indices), desc=f"simulate {args.plant}", unit="run", quiet=args.quiet)
     try:
         summaries = campaign.run_campaign(cfg, args.out, args.runs, args.seed, workers=args.workers,
                                           shard=args.shard, overwrite=args.overwrite, progress=bar.update,
@@ -164,7 +158,7 @@ def _simulate_mujoco(args) -> int:
         raise _usage(str(exc)) from None
     indices = shard_indices(args.runs, args.shard)
     start = time.perf_counter()
-    bar = _progress(len(indices), f"simulate {args.plant}", args.quiet)
+    bar = progress.bar(total=len(indices), desc=f"simulate {args.plant}", unit="run", quiet=args.quiet)
     try:
         summaries = mujoco_plants.run_campaign(args.plant, args.out, args.runs, args.steps, args.seed, policy=policy,
                                                workers=args.workers, shard=args.shard, overwrite=args.overwrite,

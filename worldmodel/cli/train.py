@@ -7,6 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
                                DataConfig, ModelConfig, RunConfig, TrainConfig)
 
@@ -107,15 +108,9 @@ def cmd_train(args) -> int:
         except (KeyError, TypeError, ValueError):
             raise checkpoint.CheckpointError(f"{ckpt}: its configuration is not readable by this version") from None
     cfg = _config(args, base)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="read recordings", unit="file", file=sys.stderr, delay=1.0)
-    data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache,
-                progress=bar.update if bar is not None else None)
-    if bar is not None:
-        bar.close()
+    bar = progress.bar(desc="read recordings", unit="file", quiet=args.quiet)
+    data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache, progress=bar.update)
+    bar.close()
     for w in data.warnings:
         print(f"worldmodel train: warning: {w}", file=sys.stderr)
     print(f"training on {len(data.train)} runs ({sum(len(e) for e in data.train)} steps), validating on "

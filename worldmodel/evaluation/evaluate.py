@@ -63,6 +63,7 @@ from plants.provenance import versions
 from plants.recording import Columns
 from worldmodel.config import run_config_from_dict
 from worldmodel.errors import CheckpointError, DataError
+from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 from worldmodel.training.data import Dataset, load
 
 from . import metrics
@@ -220,8 +221,6 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
     (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}}).
     """
-    from tqdm import tqdm
-
     from plants.recording import find
 
     names = _names(checkpoints)
@@ -263,8 +262,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     std = main.model.obs_std.cpu().numpy().astype(np.float64)
     columns = Columns.of(main.state["data"]["columns"])
     labels, channels = columns.labels(), {t: [s.start, s.stop] for t, s in columns.groups.items()}
-    bar = tqdm(total=2 + len(names), desc="evaluate", unit="model", disable=not progress, file=sys.stderr,
-               dynamic_ncols=True, delay=1.0)
+    bar = progress_bar(total=2 + len(names), desc="evaluate", unit="model", quiet=not progress)
     points, samples, entries = {}, {}, {}
     points["persistence"] = persistence(obs, context, cfg.horizon)
     entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,

@@ -25,6 +25,7 @@ from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable
 from worldmodel.evaluation.openloop import horizon_nmse
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 
 from . import checkpoint
 from .allocator import keep_freed_memory
@@ -132,10 +133,8 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                 "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
                                                                           "act_std")}})
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.train.steps, initial=step, desc="train", unit="step", disable=not progress or rank != 0,
-               dynamic_ncols=True)
+    bar = progress_bar(total=cfg.train.steps, desc="train", unit="step", quiet=not progress or rank != 0,
+                       initial=step, delay=0)
     last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
     result: dict = {}
     try:
