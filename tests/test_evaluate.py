@@ -199,6 +199,7 @@ def pendulum(setup):
     ("one held-out run", "only 1 held-out run", 1),
     ("other split", "trained on other runs", 1),
     ("corrupt checkpoint", "not a readable checkpoint", 1),
+    ("no columns", "its configuration is not readable by this version", 1),
     ("not mcap", "not an MCAP file", 1),
     ("samples 0", "expected a positive integer", 2),
 ])
@@ -218,6 +219,11 @@ def test_bad_input_is_one_line_and_nonzero(setup, pendulum, case, message, code)
     elif case == "corrupt checkpoint":
         ckpt = root / "corrupt.pt"
         ckpt.write_bytes((root / "rssm" / "checkpoint.pt").read_bytes()[:3000])
+    elif case == "no columns":  # a data description without its columns
+        state = checkpoint.load(root / "rssm" / "checkpoint.pt")
+        del state["data"]["columns"]
+        ckpt = root / "no-columns.pt"
+        checkpoint.save(ckpt, state)
     elif case == "not mcap":
         data = root / "notes.mcap"
         data.write_text("not a recording\n")

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -102,6 +103,16 @@ def test_resume_refuses_a_changed_config_and_other_data(reactor_runs, tmp_path):
     other = D.load([reactor_runs], DataConfig(obs=("/cstr/sensors",)), seq=24)
     with pytest.raises(TrainError, match="channels differ"):
         T.train(other, tmp_path / "r", _cfg(), resume=True, progress=False)
+    path = tmp_path / "r" / checkpoint.FILENAME  # a configuration with a field this version does not have
+    state = checkpoint.load(path)
+    state["config"]["train"]["momentum"] = 0.9
+    checkpoint.save(path, state)
+    with pytest.raises(CheckpointError, match=re.escape(f"{path}: its configuration is not readable by this version")):
+        T.train(ds, tmp_path / "r", _cfg(), resume=True, progress=False)
+    res = worldmodel("train", reactor_runs, "--out", tmp_path / "r", "--resume", "--quiet")
+    assert res.returncode == 1 and res.stderr.splitlines() == [
+        f"worldmodel: error: {path}: its configuration is not readable by this version"], res.stderr
+
 
 
 def test_corrupt_and_foreign_checkpoints(tmp_path):

@@ -128,14 +128,14 @@ def _config(args, context: int):
 def cmd_rollout(args) -> int:
     from plants.recording import find, read
 
-    from worldmodel.config import run_config_from_dict
     from worldmodel.rerun import rollout, writer
+    from worldmodel.training import checkpoint
 
     _check_out("rollout", args)
     start = time.perf_counter()
     _config(args, args.context or 1)  # usage errors before the model loads
     ckpt, model, state = _load(args.checkpoint, args.device)
-    cfg = _config(args, args.context or run_config_from_dict(state["config"]).train.context)
+    cfg = _config(args, args.context or checkpoint.run_config(state, ckpt).train.context)
     files = find(args.data)
     validation, threshold, source = rollout.validation_threshold(
         model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)

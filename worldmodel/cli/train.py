@@ -93,7 +93,6 @@ def _config(args, base: RunConfig) -> RunConfig:
 
 
 def cmd_train(args) -> int:
-    from worldmodel.config import run_config_from_dict
     from worldmodel.model.world_model import resolve_precision
     from worldmodel.training import checkpoint
     from worldmodel.training.data import load
@@ -102,11 +101,7 @@ def cmd_train(args) -> int:
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
     ckpt = args.out / checkpoint.FILENAME
     if args.resume:
-        saved = checkpoint.load(ckpt)
-        try:
-            base = run_config_from_dict(saved["config"])
-        except (KeyError, TypeError, ValueError):
-            raise checkpoint.CheckpointError(f"{ckpt}: its configuration is not readable by this version") from None
+        base = checkpoint.run_config(checkpoint.load(ckpt), ckpt)
     cfg = _config(args, base)
     bar = progress.bar(desc="read recordings", unit="file", quiet=args.quiet)
     data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache, progress=bar.update)

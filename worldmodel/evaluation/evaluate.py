@@ -61,9 +61,9 @@ import torch
 from plants.files import write_json
 from plants.provenance import versions
 from plants.recording import Columns
-from worldmodel.config import run_config_from_dict
-from worldmodel.errors import CheckpointError, DataError
+from worldmodel.errors import DataError
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
+from worldmodel.training import checkpoint
 from worldmodel.training.data import Dataset, load
 
 from . import metrics
@@ -120,12 +120,11 @@ class Loaded:
 def _load_checkpoint(name: str, path: Path, device: str) -> Loaded:
     from worldmodel.training.trainer import load_model
 
-    model, state = load_model(path, device)
+    model, state = load_model(path, device)  # its run configuration is read there (checkpoint.run_config)
     try:
-        run_config_from_dict(state["config"])
         state["data"]["columns"]
-    except (KeyError, TypeError, ValueError):
-        raise CheckpointError(f"{path}: its configuration is not readable by this version") from None
+    except (KeyError, TypeError):
+        raise checkpoint.unreadable(path) from None
     return Loaded(name, str(path), model, state)
 
 
@@ -225,7 +224,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
 
     names = _names(checkpoints)
     main = _load_checkpoint(names[0], checkpoints[0][1], cfg.device)
-    run_cfg = run_config_from_dict(main.state["config"])
+    run_cfg = checkpoint.run_config(main.state, main.path)
     data = load(data_paths, run_cfg.data, run_cfg.train.seq, cache=cache)
     diff = describe_difference(main.state["data"], data.describe())
     if diff:

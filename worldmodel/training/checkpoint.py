@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from plants.files import replacing
+from worldmodel.config import RunConfig, run_config_from_dict
 from worldmodel.errors import CheckpointError  # noqa: F401 - raised here, importable from here
 
 FORMAT = "worldmodel-checkpoint"
@@ -48,3 +49,16 @@ def load(path: str | os.PathLike, map_location: str = "cpu") -> dict:
         raise CheckpointError(f"{path}: checkpoint version {data.get('version')} is not supported "
                               f"(this build reads {VERSION})")
     return data
+
+
+def unreadable(path: str | os.PathLike) -> CheckpointError:
+    """The error for a checkpoint (at ``path``) whose configuration or data description this version cannot read."""
+    return CheckpointError(f"{path}: its configuration is not readable by this version")
+
+
+def run_config(state: dict, path: str | os.PathLike) -> RunConfig:
+    """The run configuration of a loaded checkpoint dict (from ``path``, named in the error if it is unreadable)."""
+    try:
+        return run_config_from_dict(state["config"])
+    except (KeyError, TypeError, ValueError):
+        raise unreadable(path) from None

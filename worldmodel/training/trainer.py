@@ -94,10 +94,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     ckpt_path = out / checkpoint.FILENAME
     if resume:
         state = checkpoint.load(ckpt_path)
-        try:
-            saved = run_config_from_dict(state["config"])
-        except (TypeError, ValueError, KeyError):
-            raise TrainError(f"{ckpt_path}: its configuration is not one this version understands") from None
+        saved = checkpoint.run_config(state, ckpt_path)
         if saved != cfg:
             diff = _config_diff(to_dict(saved), to_dict(cfg))
             raise TrainError(f"--resume with a changed configuration ({diff}); use a new --out or the same flags")
