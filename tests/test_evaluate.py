@@ -8,6 +8,7 @@ import struct
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import worldmodel
 from plants.reactor import campaign, sensors, simulate
@@ -200,6 +201,8 @@ def pendulum(setup):
     ("other split", "trained on other runs", 1),
     ("corrupt checkpoint", "not a readable checkpoint", 1),
     ("no columns", "its configuration is not readable by this version", 1),
+    pytest.param("cuda", "--device cuda asked for, but torch sees no CUDA device", 2,
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a machine without CUDA")),
     ("not mcap", "not an MCAP file", 1),
     ("samples 0", "expected a positive integer", 2),
 ])
@@ -224,6 +227,8 @@ def test_bad_input_is_one_line_and_nonzero(setup, pendulum, case, message, code)
         del state["data"]["columns"]
         ckpt = root / "no-columns.pt"
         checkpoint.save(ckpt, state)
+    elif case == "cuda":
+        args += ["--device", "cuda"]
     elif case == "not mcap":
         data = root / "notes.mcap"
         data.write_text("not a recording\n")

@@ -114,6 +114,13 @@ def test_resume_refuses_a_changed_config_and_other_data(reactor_runs, tmp_path):
         f"worldmodel: error: {path}: its configuration is not readable by this version"], res.stderr
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a machine without CUDA")
+def test_cuda_asked_for_where_there_is_none(reactor_runs, tmp_path):
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    with pytest.raises(TrainError, match="--device cuda asked for, but torch sees no CUDA device"):
+        T.train(ds, tmp_path, _cfg(device="cuda"), progress=False)
+    assert not (tmp_path / "config.json").exists()
+
 
 def test_corrupt_and_foreign_checkpoints(tmp_path):
     bad = tmp_path / "bad.pt"

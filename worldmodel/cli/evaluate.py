@@ -9,6 +9,8 @@ import argparse
 import os
 from pathlib import Path
 
+from worldmodel.device import require_device
+
 from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int
 
 
@@ -89,11 +91,7 @@ def cmd_evaluate(args) -> int:
 
     if not (args.ridge >= 0 and args.ridge < float("inf")):
         raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
-    if args.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise UsageError("worldmodel evaluate: error: --device cuda asked for, but torch sees no CUDA device")
+    require_device(args.device, lambda message: UsageError(f"worldmodel evaluate: error: {message}"))
     metrics_path = args.out / "metrics.json"
     if metrics_path.exists() and not args.overwrite:
         raise FileExistsError(f"{metrics_path} exists: pass --overwrite to replace it, or choose another --out")

@@ -21,6 +21,7 @@ import torch.distributed as dist
 from plants.files import write_json
 from plants.provenance import versions
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
+from worldmodel.device import require_device
 from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
 from worldmodel.evaluation.openloop import horizon_nmse
 from worldmodel.model.loss import world_model_loss
@@ -83,8 +84,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     """
     out = Path(out)
     keep_freed_memory()
-    if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainError("--device cuda asked for, but torch sees no CUDA device")
+    require_device(cfg.train.device, TrainError)
     rank, world, device = _distributed(cfg.train.device)
     model = build_model(cfg, data, device)
     opt = make_optimizer(model, cfg.train.lr, cfg.train.weight_decay)
