@@ -7,17 +7,18 @@ x 50 steps from posterior states, decoded to observations.
 
 from __future__ import annotations
 
-import platform
 import statistics
 import time
 
 import torch
 
 from worldmodel import __version__
-from .allocator import keep_freed_memory
 from worldmodel.config import ModelConfig
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.results import cpu_model
+
+from .allocator import keep_freed_memory
 from .trainer import make_optimizer
 
 
@@ -71,6 +72,6 @@ def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, preci
         "train_step_ms_all": [round(1e3 * s, 2) for s in steps],
         "imagine_s_all": [round(s, 4) for s in imag],
         "precision": model.precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
-        "cpu": platform.processor() or platform.machine(), "worldmodel": __version__,
+        "cpu": cpu_model(), "worldmodel": __version__,
         "parameters": sum(p.numel() for p in model.parameters()),
     }
