@@ -227,8 +227,8 @@ def test_bad_input_is_one_line(setup, tmp_path):
 
 
 def test_parser_families_match_the_workbench():
-    from worldmodel.cli import explore as cli_explore
+    from worldmodel.cli import explore
 
-    assert cli_explore.FAMILIES == W.FAMILIES
+    assert explore.FAMILIES == W.FAMILIES
     res = worldmodel("explore", "--help")
     assert res.returncode == 0 and "--threshold" in res.stdout and "--calibration-data" in res.stdout

@@ -146,7 +146,7 @@ def _simulate_mujoco(args) -> int:
     if reactor_flags:
         raise _usage(f"{', '.join(reactor_flags)} only apply to the reactor (cstr)")
     from plants.pool import shard_indices
-    from plants.mujoco import plants as mujoco_plants
+    from plants.mujoco import plants as mujoco_plants  # a bare 'plants' would read as the package
 
     policy = args.policy or "uniform"
     try:
