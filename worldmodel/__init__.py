@@ -2,6 +2,7 @@
 
 - ``config``: the typed configurations (dataclasses)
 - ``errors``: the errors reported in one line
+- ``device``: the --device check (is CUDA there)
 - ``progress``: the progress bars every command shares
 - ``results``: writes measured tables into docs/results.md
 - ``model``: the world model

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from plants.provenance import versions
+from worldmodel import progress
 
 from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int, usage_error
 
@@ -125,24 +126,21 @@ def _config(args, context: int):
 
 
 def cmd_rollout(args) -> int:
-    from tqdm import tqdm
-
     from plants.recording import find, read
 
-    from worldmodel.config import run_config_from_dict
     from worldmodel.rerun import rollout, writer
+    from worldmodel.training import checkpoint
 
     _check_out("rollout", args)
     start = time.perf_counter()
     _config(args, args.context or 1)  # usage errors before the model loads
     ckpt, model, state = _load(args.checkpoint, args.device)
-    cfg = _config(args, args.context or run_config_from_dict(state["config"]).train.context)
+    cfg = _config(args, args.context or checkpoint.run_config(state, ckpt).train.context)
     files = find(args.data)
     validation, threshold, source = rollout.validation_threshold(
         model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)
     recs = [read(p) for p in _select(args.runs, files, validation, "rollout")]
-    bar = tqdm(total=0, desc="rollout", unit="forecast", disable=args.quiet, file=sys.stderr, dynamic_ncols=True,
-               delay=1.0)
+    bar = progress.bar(total=0, desc="rollout", unit="forecast", quiet=args.quiet)
     results, notes = rollout.run_rollouts(model, state["data"], recs, cfg, threshold, source, progress=bar)
     bar.close()
     threshold, source = results[0].threshold, results[0].threshold_source

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
                                DataConfig, ModelConfig, RunConfig, TrainConfig)
 
@@ -92,7 +93,6 @@ def _config(args, base: RunConfig) -> RunConfig:
 
 
 def cmd_train(args) -> int:
-    from worldmodel.config import run_config_from_dict
     from worldmodel.model.world_model import resolve_precision
     from worldmodel.training import checkpoint
     from worldmodel.training.data import load
@@ -101,21 +101,11 @@ def cmd_train(args) -> int:
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
     ckpt = args.out / checkpoint.FILENAME
     if args.resume:
-        saved = checkpoint.load(ckpt)
-        try:
-            base = run_config_from_dict(saved["config"])
-        except (KeyError, TypeError, ValueError):
-            raise checkpoint.CheckpointError(f"{ckpt}: its configuration is not readable by this version") from None
+        base = checkpoint.run_config(checkpoint.load(ckpt), ckpt)
     cfg = _config(args, base)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(desc="read recordings", unit="file", file=sys.stderr, delay=1.0)
-    data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache,
-                progress=bar.update if bar is not None else None)
-    if bar is not None:
-        bar.close()
+    bar = progress.bar(desc="read recordings", unit="file", quiet=args.quiet)
+    data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache, progress=bar.update)
+    bar.close()
     for w in data.warnings:
         print(f"worldmodel train: warning: {w}", file=sys.stderr)
     print(f"training on {len(data.train)} runs ({sum(len(e) for e in data.train)} steps), validating on "

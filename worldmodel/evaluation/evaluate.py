@@ -61,8 +61,9 @@ import torch
 from plants.files import write_json
 from plants.provenance import versions
 from plants.recording import Columns
-from worldmodel.config import run_config_from_dict
-from worldmodel.errors import CheckpointError, DataError
+from worldmodel.errors import DataError
+from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
+from worldmodel.training import checkpoint
 from worldmodel.training.data import Dataset, load
 
 from . import metrics
@@ -119,12 +120,11 @@ class Loaded:
 def _load_checkpoint(name: str, path: Path, device: str) -> Loaded:
     from worldmodel.training.trainer import load_model
 
-    model, state = load_model(path, device)
+    model, state = load_model(path, device)  # its run configuration is read there (checkpoint.run_config)
     try:
-        run_config_from_dict(state["config"])
         state["data"]["columns"]
-    except (KeyError, TypeError, ValueError):
-        raise CheckpointError(f"{path}: its configuration is not readable by this version") from None
+    except (KeyError, TypeError):
+        raise checkpoint.unreadable(path) from None
     return Loaded(name, str(path), model, state)
 
 
@@ -219,13 +219,11 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
     (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}}).
     """
-    from tqdm import tqdm
-
     from plants.recording import find
 
     names = _names(checkpoints)
     main = _load_checkpoint(names[0], checkpoints[0][1], cfg.device)
-    run_cfg = run_config_from_dict(main.state["config"])
+    run_cfg = checkpoint.run_config(main.state, main.path)
     data = load(data_paths, run_cfg.data, run_cfg.train.seq, cache=cache)
     diff = describe_difference(main.state["data"], data.describe())
     if diff:
@@ -262,8 +260,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     std = main.model.obs_std.cpu().numpy().astype(np.float64)
     columns = Columns.of(main.state["data"]["columns"])
     labels, channels = columns.labels(), {t: [s.start, s.stop] for t, s in columns.groups.items()}
-    bar = tqdm(total=2 + len(names), desc="evaluate", unit="model", disable=not progress, file=sys.stderr,
-               dynamic_ncols=True, delay=1.0)
+    bar = progress_bar(total=2 + len(names), desc="evaluate", unit="model", quiet=not progress)
     points, samples, entries = {}, {}, {}
     points["persistence"] = persistence(obs, context, cfg.horizon)
     entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,

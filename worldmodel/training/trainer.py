@@ -21,10 +21,12 @@ import torch.distributed as dist
 from plants.files import write_json
 from plants.provenance import versions
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
+from worldmodel.device import require_device
 from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
 from worldmodel.evaluation.openloop import horizon_nmse
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 
 from . import checkpoint
 from .allocator import keep_freed_memory
@@ -82,8 +84,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     """
     out = Path(out)
     keep_freed_memory()
-    if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
-        raise TrainError("--device cuda asked for, but torch sees no CUDA device")
+    require_device(cfg.train.device, TrainError)
     rank, world, device = _distributed(cfg.train.device)
     model = build_model(cfg, data, device)
     opt = make_optimizer(model, cfg.train.lr, cfg.train.weight_decay)
@@ -93,10 +94,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     ckpt_path = out / checkpoint.FILENAME
     if resume:
         state = checkpoint.load(ckpt_path)
-        try:
-            saved = run_config_from_dict(state["config"])
-        except (TypeError, ValueError, KeyError):
-            raise TrainError(f"{ckpt_path}: its configuration is not one this version understands") from None
+        saved = checkpoint.run_config(state, ckpt_path)
         if saved != cfg:
             diff = _config_diff(to_dict(saved), to_dict(cfg))
             raise TrainError(f"--resume with a changed configuration ({diff}); use a new --out or the same flags")
@@ -132,10 +130,8 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                 "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
                                                                           "act_std")}})
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.train.steps, initial=step, desc="train", unit="step", disable=not progress or rank != 0,
-               dynamic_ncols=True)
+    bar = progress_bar(total=cfg.train.steps, desc="train", unit="step", quiet=not progress or rank != 0,
+                       initial=step, delay=0)
     last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
     result: dict = {}
     try:
