@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from plants.reactor import campaign, faults, policies, recording, simulate
+from plants.files import write_json
 from plants.provenance import versions
 from plants.recording import Columns, RecordingError, read
 from worldmodel import progress
@@ -262,7 +263,7 @@ def main() -> None:
                     "pca_components": pca.pca.components, "dpca_components": dpca.pca.components,
                     "dpca_lags": args.lags, "seed": args.seed, "versions": versions(*VERSIONS),
                     "seconds": round(time.perf_counter() - started, 1)}
-    detection.write_json(out / "fault_detection.json", tab)
+    write_json(out / "fault_detection.json", tab)
     detection.write_png(out / "fault_detection.png", tab,
                         f"reactor fault detection at a {args.false_alarm_rate:.0%} false-alarm rate "
                         f"({len(paths['faults'])} fault runs, {len(paths['normal-test'])} normal runs)")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plants.files import write_json
 from plants.recording import RecordingError, read
 from worldmodel.monitoring import detection
 from worldmodel.monitoring.threshold import threshold
@@ -96,7 +97,7 @@ def main() -> int:
             lines.append(f"  {kind:<15} m={m:<3} deficit > {ref['threshold']:.3f}: detection {ref['fdr']:.0%}, "
                          f"delay {delay} ({ref['detected']}/{ref['scenarios']})  by magnitude {mags}")
             print(lines[-1])
-    detection.write_json(args.out / "parameter_reference.json", report)
+    write_json(args.out / "parameter_reference.json", report)
     print(f"wrote {args.out / 'parameter_reference.json'}")
     if args.results:
         body = f"On the fault-detection campaign in `{args.out}`.\n\n" + code("\n".join(lines))

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import norm
 
-from plants.files import write_atomic, write_json  # noqa: F401 - write_json: detection.write_json for the examples
+from plants.files import write_atomic
 
 ABRUPT = ("cooling_failure", "sensor_bias", "stuck_valve")
 SLOW = ("catalyst_decay", "fouling", "sensor_drift")

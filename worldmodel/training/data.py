@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plants.recording import Columns, Recording, RecordingError, read_many
-from plants.recording.columns import group_name  # noqa: F401 - the decoder groups' names, importable from here
+from plants.recording.columns import group_name
 
 from worldmodel.config import DataConfig
 from worldmodel.model.world_model import DataSpec
