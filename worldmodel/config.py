@@ -42,6 +42,15 @@ class ModelConfig:
     """How the observation groups (channels) share the reconstruction loss: 'dims' (DreamerV3: every dimension
     alike, so a 128-wavelength spectrum outweighs 5 scalar readings 25 to 1) or 'groups' (every group alike in
     total: a group's sum over its dimensions times O / (G size), O dimensions in G groups)."""
+    decoder_action: bool = False
+    """Decoders (and the reward and continue heads) also see the previous action a_{t-1}, the one h_t was formed
+    from (a departure from DreamerV3, whose heads see (h, z) only): a reading that shows the applied input, such
+    as a coolant inlet temperature, is then decoded from the input itself instead of from what the latent kept."""
+    decoder_basis: int = 0
+    """0: every observation group is decoded column by column (DreamerV3). k > 0: a group wider than k columns is
+    decoded as k coefficients on the leading principal components of its normalised columns on the training split
+    (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
+    noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1
@@ -62,6 +71,8 @@ class ModelConfig:
             raise ValueError(f"obs_loss must be one of {OBS_LOSSES}, got {self.obs_loss!r}")
         if self.recon_weighting not in RECON_WEIGHTINGS:
             raise ValueError(f"recon_weighting must be one of {RECON_WEIGHTINGS}, got {self.recon_weighting!r}")
+        if self.decoder_basis < 0:
+            raise ValueError("decoder_basis must be >= 0")
         for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

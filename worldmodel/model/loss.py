@@ -7,7 +7,9 @@ The dynamics term trains the prior towards the (fixed) posterior; the representa
 close to the (fixed) prior. Each KL is summed over the latent variables before the free-bits clip, then averaged
 over batch and time. Reconstruction: symlog-MSE of the normalised channel group, summed over its dimensions, or a
 Gaussian negative log-likelihood with a learned scale in the same space; with ``recon_weighting`` 'groups' each
-group's sum is scaled by O / (G size), so that every group weighs the same whatever its width.
+group's sum is scaled by O / (G size), so that every group weighs the same whatever its width. A group decoded on a
+principal basis (``decoder_basis``) is measured on its coefficients: the squared error of the normalised columns
+within the basis' subspace.
 """
 
 from __future__ import annotations
@@ -24,21 +26,20 @@ from . import latent
 def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tensor) -> dict[str, torch.Tensor]:
     """Per observation group, the mean over (B, T) of the loss summed over the group's dimensions (times
     O / (G size) with ``recon_weighting`` 'groups')."""
-    target = symlog(model.norm_obs(obs))
+    targets = model.decoder_targets(obs)
     groups = model.spec.obs_groups
-    out, start = {}, 0
+    out = {}
     for name, size in groups:
-        y = target[..., start:start + size]
-        pred = raw[name]
+        y, pred = targets[name], raw[name]
+        n = y.shape[-1]
         if model.cfg.obs_loss == "symlog_mse":
             out[name] = ((pred - y) ** 2).sum(-1).mean()
         else:
-            mean, log_std = pred[..., :size], pred[..., size:].clamp(-5.0, 2.0)
+            mean, log_std = pred[..., :n], pred[..., n:].clamp(-5.0, 2.0)
             nll = 0.5 * ((y - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
             out[name] = nll.sum(-1).mean()
         if model.cfg.recon_weighting == "groups":
             out[name] = out[name] * (model.spec.obs_size / (len(groups) * size))
-        start += size
     return out
 
 

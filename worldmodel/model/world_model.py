@@ -168,10 +168,16 @@ class WorldModel(nn.Module):
             from .transformer import TransformerDynamics
 
             self.dynamics = TransformerDynamics(cfg, cfg.embed, A)
-        feat = cfg.deter + cfg.z_size
+        feat = cfg.deter + cfg.z_size + (A if cfg.decoder_action else 0)
         out = 2 if cfg.obs_loss == "gaussian_nll" else 1
-        self.decoders = nn.ModuleDict({name: mlp(feat, size * out, cfg.decoder_layers, cfg.decoder_units)
-                                       for name, size in spec.obs_groups})
+        self.bases = tuple(name for name, size in spec.obs_groups if 0 < cfg.decoder_basis < size)
+        """Groups decoded as coefficients on a principal basis (``fit_bases``)."""
+        for name, size in spec.obs_groups:
+            if name in self.bases:
+                self.register_buffer(f"basis_{name}", torch.zeros(size, cfg.decoder_basis))
+                self.register_buffer(f"center_{name}", torch.zeros(size))
+        self.decoders = nn.ModuleDict({name: mlp(feat, self.decoded_size(name, size) * out, cfg.decoder_layers,
+                                                 cfg.decoder_units) for name, size in spec.obs_groups})
         self.reward_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_reward else None
         self.cont_head = mlp(feat, 1, cfg.decoder_layers, cfg.decoder_units) if spec.has_continue else None
 
@@ -194,6 +200,44 @@ class WorldModel(nn.Module):
                             ("act_std", act_std)):
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32))
 
+    def decoded_size(self, name: str, size: int) -> int:
+        """What a group's decoder predicts: its ``size`` columns, or k basis coefficients."""
+        return self.cfg.decoder_basis if name in self.bases else size
+
+    def fit_bases(self, train_obs: list) -> None:
+        """The principal basis of every group in ``bases``: the leading ``decoder_basis`` eigenvectors of the
+        covariance of its normalised columns over the training runs ``train_obs`` ([(T, O)] physical; call
+        ``set_normalisation`` first), and their mean. Deterministic: each eigenvector's sign makes its largest
+        entry positive."""
+        import numpy as np
+
+        start = 0
+        for name, size in self.spec.obs_groups:
+            if name in self.bases:
+                cols = slice(start, start + size)
+                mean, std = self.obs_mean[cols].double().cpu().numpy(), self.obs_std[cols].double().cpu().numpy()
+                x = np.concatenate([(np.asarray(o, np.float64)[:, cols] - mean) / std for o in train_obs])
+                center = x.mean(0)
+                _, v = np.linalg.eigh(np.cov((x - center).T))
+                v = v[:, ::-1][:, :self.cfg.decoder_basis]
+                v = v * np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
+                getattr(self, f"basis_{name}").copy_(torch.as_tensor(v.copy(), dtype=torch.float32))
+                getattr(self, f"center_{name}").copy_(torch.as_tensor(center, dtype=torch.float32))
+            start += size
+
+    def decoder_targets(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """What each decoder is trained to predict from physical observations (..., O): symlog of the normalised
+        group, or a basis group's coefficients (normalised columns minus their center, onto the basis)."""
+        target, out, start = self.norm_obs(obs), {}, 0
+        for name, size in self.spec.obs_groups:
+            y = target[..., start:start + size]
+            if name in self.bases:
+                out[name] = (y - getattr(self, f"center_{name}")) @ getattr(self, f"basis_{name}")
+            else:
+                out[name] = symlog(y)
+            start += size
+        return out
+
     def norm_obs(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_mean) / self.obs_std
 
@@ -204,8 +248,21 @@ class WorldModel(nn.Module):
         """e_t (..., E) from physical observations (..., O)."""
         return mlp_apply(self.encoder, symlog(self.norm_obs(obs)), self.matmul_dtype)
 
-    def features(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return torch.cat([h, z], -1)
+    def features(self, h: torch.Tensor, z: torch.Tensor, a_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """What the decoders read: [h, z], or with ``decoder_action`` [h, a_prev, z], a_prev (..., A) the
+        normalised previous action."""
+        return torch.cat([h, z], -1) if a_prev is None else torch.cat([h, a_prev.to(h.dtype), z], -1)
+
+    def previous_action(self, action: torch.Tensor, is_first: torch.Tensor, state=None) -> torch.Tensor | None:
+        """a_{t-1} (B, T, A) for every step of normalised actions (B, T, A) as the dynamics saw it: 0 where a
+        sequence starts, the previous chunk's last action at t = 0 after ``state``; None without
+        ``decoder_action``."""
+        if not self.cfg.decoder_action:
+            return None
+        B = action.shape[0]
+        before = state["a"] if state is not None and "a" in state else action.new_zeros(B, action.shape[-1])
+        prev = torch.cat([before.unsqueeze(1).to(action.dtype), action[:, :-1]], 1)
+        return prev * (~is_first).unsqueeze(-1).to(prev.dtype)
 
     def decode(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
         """Raw decoder outputs per group (..., size or 2 * size), in symlog-normalised space."""
@@ -219,14 +276,24 @@ class WorldModel(nn.Module):
             return None
         return latent.one_hot_index(traj["z"].detach(), self.cfg.stoch, self.cfg.classes) if index is None else index
 
-    def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None) -> dict:
-        """``decode(features(h, z))``, without the concatenation for one-hot z (``index``: its hot rows)."""
+    def _decode_latent(self, h: torch.Tensor, z: torch.Tensor, index: torch.Tensor | None,
+                       a_prev: torch.Tensor | None = None) -> dict:
+        """``decode(features(h, z, a_prev))``, without the concatenation for one-hot z (``index``: its hot rows)."""
+        if a_prev is not None:
+            h = torch.cat([h, a_prev.to(h.dtype)], -1)
         return {name: _on_latent(dec, h, z, index, self.matmul_dtype) for name, dec in self.decoders.items()}
 
     def to_physical(self, raw: dict[str, torch.Tensor]) -> torch.Tensor:
         """Decoder outputs -> predicted observations (..., O) in physical units (the mean for gaussian_nll)."""
-        means = [raw[name][..., :size] for name, size in self.spec.obs_groups]
-        return symexp(torch.cat(means, -1)) * self.obs_std + self.obs_mean
+        means = []
+        for name, size in self.spec.obs_groups:
+            if name in self.bases:
+                k = self.cfg.decoder_basis
+                y = raw[name][..., :k] @ getattr(self, f"basis_{name}").t() + getattr(self, f"center_{name}")
+                means.append(y)
+            else:
+                means.append(symexp(raw[name][..., :size]))
+        return torch.cat(means, -1) * self.obs_std + self.obs_mean
 
     def observe(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state=None,
                 mode: bool = False) -> dict:
@@ -234,26 +301,31 @@ class WorldModel(nn.Module):
 
         Returns {"post": {"h", "z", "post"}, "prior": (B, T, P), "kl": (B, T) KL(posterior || prior) summed over
         the latent variables, "raw": decoder outputs, "pred": (B, T, O) reconstructions, "state": final state,
+        "a_prev": (B, T, A) the normalised a_{t-1} the decoders read (None without ``decoder_action``),
         with a reward head "reward" (physical) and "reward_raw" (symlog space), with a continue head "cont_logit"};
         categorical latents: also "kl_terms", the KL balancing terms (KL(sg(q) || p), KL(q || sg(p))) that the
         loss uses (the same values as "kl", computed with it).
         """
-        post, prior, last = self.dynamics.observe(self.embed(obs), self.norm_action(action), is_first, state, mode)
+        a_norm = self.norm_action(action)
+        a_prev = self.previous_action(a_norm, is_first, state)
+        post, prior, last = self.dynamics.observe(self.embed(obs), a_norm, is_first, state, mode)
         h, z = post["h"], post["z"]
         index = self._latent_index(post)
         post_probs = post.pop("post_probs", None)  # the posterior's (softmax, unimix) where the dynamics made them
-        raw = self._decode_latent(h, z, index)
-        out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last}
+        raw = self._decode_latent(h, z, index, a_prev)
+        out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last,
+               "a_prev": a_prev}
+        hd = h if a_prev is None else torch.cat([h, a_prev.to(h.dtype)], -1)  # what the heads read besides z
         if self.cfg.stochastic == "categorical":
             out["kl_terms"] = latent.kl_terms(post["post"], prior, self.cfg, post_probs)
             out["kl"] = latent.kl_of_terms(*out["kl_terms"])
         else:
             out["kl"] = latent.kl(post["post"], prior, self.cfg)
         if self.reward_head is not None:
-            out["reward_raw"] = _on_latent(self.reward_head, h, z, index, self.matmul_dtype).squeeze(-1)  # symlog
+            out["reward_raw"] = _on_latent(self.reward_head, hd, z, index, self.matmul_dtype).squeeze(-1)  # symlog
             out["reward"] = symexp(out["reward_raw"])
         if self.cont_head is not None:
-            out["cont_logit"] = _on_latent(self.cont_head, h, z, index, self.matmul_dtype).squeeze(-1)
+            out["cont_logit"] = _on_latent(self.cont_head, hd, z, index, self.matmul_dtype).squeeze(-1)
         return out
 
     @torch.no_grad()
@@ -266,7 +338,10 @@ class WorldModel(nn.Module):
         """
         B = action.shape[0]
         rep = {k: v.repeat(samples, *([1] * (v.dim() - 1))) for k, v in start.items()}
-        traj = self.dynamics.imagine(rep, self.norm_action(action).repeat(samples, 1, 1), mode)
+        a_norm = self.norm_action(action).repeat(samples, 1, 1)
+        traj = self.dynamics.imagine(rep, a_norm, mode)
         index = self._latent_index(traj)
-        obs = self.to_physical(self._decode_latent(traj["h"], traj["z"], index))
+        # imagined step t+k was formed from a_{t+k-1}, the k-th action given
+        obs = self.to_physical(self._decode_latent(traj["h"], traj["z"], index,
+                                                   a_norm if self.cfg.decoder_action else None))
         return {k: v.unflatten(0, (samples, B)) for k, v in {**traj, "obs": obs}.items()}

@@ -184,7 +184,9 @@ class SurpriseFilter:
         first[0, 0] = self.t == 0
         res = m.observe(o, a, first, state=self.state, mode=True)
         if given is None:
-            mean, var = predictive(m, res["post"]["h"][0], res["prior"][0], self.cfg.samples, self.cfg.seed, self.t)
+            a_prev = None if res["a_prev"] is None else res["a_prev"][0]
+            mean, var = predictive(m, res["post"]["h"][0], res["prior"][0], self.cfg.samples, self.cfg.seed, self.t,
+                                   a_prev)
         else:
             mean, var = given
         a_norm = m.norm_action(a[0])
@@ -205,7 +207,8 @@ class SurpriseFilter:
         else:
             img = m.imagine(self.state, self.last_action[:, None], samples=1, mode=True)
             h = img["h"][0, :, 0]  # (1, D): h_t from h_{t-1}, z_{t-1}, a_{t-1}
-            given = predictive(m, h, m.dynamics.prior(h), self.cfg.samples, self.cfg.seed, self.t)
+            a_prev = m.norm_action(self.last_action) if m.cfg.decoder_action else None
+            given = predictive(m, h, m.dynamics.prior(h), self.cfg.samples, self.cfg.seed, self.t, a_prev)
             guess = (given[0] * m.obs_std + m.obs_mean)[0].double().cpu().numpy()
             filled = np.where(ok, obs, guess)
         tr = self._observe(filled[None], action[None], given)
@@ -243,10 +246,12 @@ def prior_samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: in
 
 
 def predictive(model: WorldModel, h: torch.Tensor, prior: torch.Tensor, samples: int, seed: int,
-               t0: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and variance (n, O) of the decoded prior samples at h (n, D), prior (n, P), normalised units."""
+               t0: int, a_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance (n, O) of the decoded prior samples at h (n, D), prior (n, P), normalised units; a_prev
+    (n, A): the normalised previous actions, for a model whose decoders read them (``decoder_action``)."""
     z = prior_samples(model, prior, samples, seed, t0)
-    feat = model.features(h.expand(samples, -1, -1), z)
+    a = None if a_prev is None else a_prev.expand(samples, -1, -1)
+    feat = model.features(h.expand(samples, -1, -1), z, a)
     pred = model.norm_obs(model.to_physical(model.decode(feat)))  # (K, n, O)
     return pred.mean(0), pred.var(0, unbiased=False)
 

@@ -54,6 +54,8 @@ def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
     torch.manual_seed(cfg.train.seed)
     model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision, device)
     model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
+    if model.bases:
+        model.fit_bases([ep.obs for ep in data.train])
     return model.to(device)
 
 
