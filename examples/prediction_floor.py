@@ -29,6 +29,7 @@ from plants.reactor.forecast import DISTURBANCES, forecast
 from plants.recording import Columns, RecordingError, read
 from plants.files import write_text_atomic
 from worldmodel.training.checkpoint import CheckpointError
+from worldmodel.evaluation import readings
 from worldmodel.evaluation.evaluate import score
 from worldmodel.training.trainer import load_model
 
@@ -81,11 +82,12 @@ def main() -> int:
         print(f"prediction_floor: {path}: {exc}", file=sys.stderr)
         return 2
     channels = report["data"]["channels"]
+    fitted = readings.from_described(report["data"]["readings"])
     threshold = report["config"]["lab_threshold"]
     merged = {"config": report["config"], "data": report["data"], "models": dict(report["models"])}
     for mode, pred in preds.items():
         merged["models"][NAMES[mode]] = {"kind": "physics", "disturbances": mode,
-                                        **score(pred, None, truth, std, runs, channels, threshold)}
+                                        **score(pred, None, truth, std, runs, channels, threshold, fitted)}
     out = args.out or path.parent
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "floor.json", json.dumps(merged, indent=1))

@@ -57,7 +57,7 @@ def setup(tmp_path_factory):
 
 def test_report_schema_and_configuration(setup):
     root, data, _, res, report = setup
-    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 2
+    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 3
     assert report["config"] | {"arx": None} == {"context": C, "horizon": H, "samples": K, "seed": 0,
                                                 "windows_per_run": 4, "lab_threshold": 0.1, "min_runs": 2,
                                                 "observation_noise": True, "arx": None, "device": "cpu"}
@@ -105,12 +105,48 @@ def test_persistence_nmse_recomputed_from_the_recordings(setup):
         per_run.setdefault(w["run"], []).append(err.mean(1))
     runs = np.array([np.mean(v, 0) for v in per_run.values()])  # (R, H)
     p = report["models"]["persistence"]
-    np.testing.assert_allclose(p["nmse"]["per_run"], runs, rtol=1e-4)
-    np.testing.assert_allclose(p["nmse"]["mean"], runs.mean(0), rtol=1e-4)
-    np.testing.assert_allclose(p["nmse"]["std"], runs.std(0, ddof=1), rtol=1e-3)
+    np.testing.assert_allclose(p["nmse_dims"]["per_run"], runs, rtol=1e-4)
+    np.testing.assert_allclose(p["nmse_dims"]["mean"], runs.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(p["nmse_dims"]["std"], runs.std(0, ddof=1), rtol=1e-3)
     assert p["samples"] is None
-    lab = int(np.argmax(runs.mean(0) > 0.1)) + 1 if (runs.mean(0) > 0.1).any() else None
+
+
+def test_readings_recomputed_from_the_recordings(setup):
+    """Each sensor field is a reading, the spectrum one more, scored on principal components of the training runs;
+    the headline is their plain mean."""
+    root, data, _, _, report = setup
+    norm = checkpoint.load(root / "rssm" / "checkpoint.pt")["normalisation"]
+    mean, std = np.array(norm["obs_mean"], np.float64), np.array(norm["obs_std"], np.float64)
+    assert list(report["data"]["readings"]) == [f"/cstr/sensors.{f}" for f in SENSOR_FIELDS] + \
+        ["/cstr/spectrum.absorbance"]
+    # the spectrum's basis, independently: the fewest eigenvectors of its normalised covariance explaining 99 %
+    split = load([data], DataConfig(validation_fraction=0.25), seq=16)
+    x = (np.concatenate([ep.obs[:, 5:] for ep in split.train]).astype(np.float64) - mean[5:]) / std[5:]
+    w, v = np.linalg.eigh(np.cov(x.T))
+    w, v = w[::-1], v[:, ::-1]
+    k = int(np.argmax(np.cumsum(w) / w.sum() >= 0.99)) + 1
+    spec = report["data"]["readings"]["/cstr/spectrum.absorbance"]
+    assert spec["components"] == k and 1 <= k < 64 and spec["explained"] == pytest.approx(w[:k].sum() / w.sum())
+    obs = _heldout_obs(report)
+    per_run: dict = {}
+    for win in report["data"]["windows"]:
+        y, s = obs[win["run"]], win["start"]
+        d = (y[s + C:s + C + H] - y[s + C - 1]) / std  # (H, O) persistence's normalised error
+        pcs = (d[:, 5:] @ v[:, :k]) ** 2  # (H, k): the signs of the eigenvectors do not matter
+        per_run.setdefault(win["run"], []).append(np.column_stack([d[:, :5] ** 2, pcs.sum(1) / w[:k].sum()]))
+    runs = np.array([np.mean(r, 0) for r in per_run.values()])  # (R, H, 6)
+    p = report["models"]["persistence"]
+    for j, name in enumerate(report["data"]["readings"]):
+        # float32 observations of ~300 K, errors of ~0.1 K: rounding of a few 1e-4
+        np.testing.assert_allclose(p["readings"][name]["nmse"]["mean"], runs[:, :, j].mean(0), rtol=2e-3)
+    np.testing.assert_allclose(p["nmse"]["per_run"], runs.mean(-1), rtol=2e-3)
+    np.testing.assert_allclose(p["nmse"]["mean"], runs.mean((0, 2)), rtol=2e-3)
+    lab = int(np.argmax(runs.mean((0, 2)) > 0.1)) + 1 if (runs.mean((0, 2)) > 0.1).any() else None
     assert p["lab_horizon"] == lab
+    # the spectrum's per-wavelength figure beside it
+    dims = np.array(p["dimensions"]["nmse_mean"])
+    np.testing.assert_allclose(p["readings"]["/cstr/spectrum.absorbance"]["nmse_columns"], dims[:, 5:].mean(1),
+                               rtol=1e-6)
 
 
 def test_world_model_scores_are_consistent(setup):
@@ -126,8 +162,13 @@ def test_world_model_scores_are_consistent(setup):
     assert m["point"] == "mean of samples"
     np.testing.assert_allclose(m["nmse"]["mean"], m["samples"]["nmse_of_mean"]["mean"], rtol=1e-6)
     assert len(m["nmse"]["mean"]) == H and len(m["dimensions"]["nmse_mean"]) == H
-    dims = np.array(m["dimensions"]["nmse_mean"])  # (H, O): the overall curve is its mean over dimensions
-    np.testing.assert_allclose(dims.mean(1), m["nmse"]["mean"], rtol=1e-6)
+    dims = np.array(m["dimensions"]["nmse_mean"])  # (H, O): the dimensions' curve is their mean
+    np.testing.assert_allclose(dims.mean(1), m["nmse_dims"]["mean"], rtol=1e-6)
+    by_reading = np.array([r["nmse"]["mean"] for r in m["readings"].values()])  # (6, H)
+    np.testing.assert_allclose(by_reading.mean(0), m["nmse"]["mean"], rtol=1e-6)
+    for name, r in m["readings"].items():
+        cov = m["samples"]["readings"][name]
+        assert all(0 <= a <= b <= 1 for a, b in zip(cov["coverage_50"], cov["coverage_90"])), name
     np.testing.assert_allclose(np.array(m["channels"]["/cstr/sensors"]["nmse"]["mean"]), dims[:, :5].mean(1),
                                rtol=1e-6)
     for name in ("rssm", "gru", "arx(2,2)"):

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -74,13 +76,17 @@ def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_p
                          text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     floor = json.loads((report / "floor.json").read_text())
-    known = floor["models"]["physics, known disturbances"]["nmse"]["mean"]
+    known = floor["models"]["physics, known disturbances"]["nmse_dims"]["mean"]  # per dimension, as the noise
     assert {"persistence", "physics, held disturbances"} <= set(floor["models"])
     std = load_model(tmp_path / "m" / "checkpoint.pt")[0].obs_std.numpy()
     sigma = np.array([scfg.sigma(n) for n in sensors.SCALARS] + [scfg.spectrum_sigma_AU] * 64)
     noise = float(np.mean(sigma ** 2 / std ** 2))
     assert 0.7 * noise < known[0] < 1.6 * noise, (known[0], noise)
-    assert known[0] < floor["models"]["persistence"]["nmse"]["mean"][0]
+    assert known[0] < floor["models"]["persistence"]["nmse_dims"]["mean"][0]
+    physics = floor["models"]["physics, known disturbances"]  # scored per reading too, as the report's models
+    assert set(physics["readings"]) == set(floor["data"]["readings"]) and len(physics["readings"]) == 6
+    assert physics["nmse"]["mean"][0] == pytest.approx(
+        np.mean([r["nmse"]["mean"][0] for r in physics["readings"].values()]))
     assert (report / "floor.png").stat().st_size > 10_000 and "physics, known disturbances" in res.stdout
     bad = subprocess.run([sys.executable, str(EXAMPLES / "prediction_floor.py"), str(data / "run-00000.mcap")],
                          capture_output=True, text=True, timeout=300)

@@ -139,6 +139,55 @@ def table(report: dict) -> str:
             row += (f"{_fmt(s['nmse_of_mean']['mean'][H - 1]):>10}{_fmt(s['overall']['coverage_50'], 2):>7}"
                     f"{_fmt(s['overall']['coverage_90'], 2):>7}{_fmt(s['overall']['crps']):>8}")
         lines.append(row)
+    lines.append("")
+    lines.extend(readings_table(report, shown))
+    arx = next((n for n, m in report["models"].items() if m["kind"] == "arx"), None)
+    for name, m in report["models"].items():
+        if m["kind"] == "world_model" and arx is not None:
+            lines.append(verdict(report, name, arx))
     if not data["training_split_matches_checkpoint"]:
         lines.append("note: the data's training split differs from the checkpoint's (see the warning above)")
     return "\n".join(lines)
+
+
+def _reading_names(report: dict) -> dict[str, str]:
+    from worldmodel.evaluation.readings import short_name
+
+    names = list(report["data"]["readings"])
+    return {n: short_name(n, names) for n in names}
+
+
+def readings_table(report: dict, shown: list[int]) -> list[str]:
+    """Per reading, a row per model: the normalised MSE at the horizons ``shown``."""
+    names, models = _reading_names(report), report["models"]
+    first = max(16, *(len(n) + 2 for n in names.values()))
+    second = max(14, *(len(n) + 2 for n in models))
+    lines = ["per reading (a spectrum: its leading principal components), normalised MSE of the point prediction:",
+             f"{'reading':<{first}}{'model':<{second}}" + "".join(f"{'h' + str(h):>9}" for h in shown)]
+    rows = [(short, {n: m["readings"][full]["nmse"]["mean"] for n, m in models.items()})
+            for full, short in names.items()]
+    rows.append(("mean of readings", {n: m["nmse"]["mean"] for n, m in models.items()}))
+    for short, curves in rows:
+        for i, (name, curve) in enumerate(curves.items()):
+            lines.append(f"{short if i == 0 else '':<{first}}{name:<{second}}"
+                         + "".join(f"{_fmt(curve[h - 1]):>9}" for h in shown))
+    return lines
+
+
+def verdict(report: dict, model: str, baseline: str) -> str:
+    """One line: reading by reading, at which horizons ``model`` predicts better than ``baseline``."""
+    H = report["config"]["horizon"]
+    parts = []
+    for full, short in _reading_names(report).items():
+        ours = report["models"][model]["readings"][full]["nmse"]["mean"]
+        theirs = report["models"][baseline]["readings"][full]["nmse"]["mean"]
+        better = [a is not None and b is not None and a <= b for a, b in zip(ours, theirs)]
+        if all(better):
+            parts.append(f"{short} yes")
+        elif not any(better):
+            parts.append(f"{short} no")
+        elif better[-1] and all(better[better.index(True):]):
+            parts.append(f"{short} from h{better.index(True) + 1}")
+        else:
+            parts.append(f"{short} at {sum(better)}/{H} horizons")
+    return f"{model} beats {baseline} at every horizon 1..{H}: " + ", ".join(parts)

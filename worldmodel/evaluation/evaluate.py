@@ -15,8 +15,14 @@ the samples scored (coverage, CRPS, sharpness) add Gaussian noise of each dimens
 context (``one_step_noise``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
 one-step residual noise; persistence has no distribution.
 
-``metrics.json`` (schema ``worldmodel-evaluation`` version 2: coverage, CRPS and sharpness of world models
-include the observation noise, which version 1 left out; H lists are indexed by horizon h - 1, "spread"
+Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
+(:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
+training split), and the headline ``nmse`` is the mean over readings, each weighted alike.
+
+``metrics.json`` (schema ``worldmodel-evaluation`` version 3: ``nmse`` is the mean over readings, the mean over
+dimensions that version 2 called ``nmse`` is ``nmse_dims``, and ``readings`` are new; version 2: coverage, CRPS
+and sharpness of world models include the observation noise, which version 1 left out; H lists are indexed by
+horizon h - 1, "spread"
 objects hold ``mean``, ``std`` (across runs, ddof 1), ``q05``, ``q25``, ``median``, ``q75``, ``q95``, each a list
 over horizons 1..H)::
 
@@ -24,26 +30,31 @@ over horizons 1..H)::
     config:   context, horizon, samples, seed, windows_per_run, lab_threshold, min_runs, observation_noise,
               arx {p, q, ridge, auto}, device
     data:     paths, files, plant, obs_topics, action_topics, dimensions (label per observation dimension),
-              channels {topic: [first, end) dimension range}, train_runs, heldout_runs (names),
+              channels {topic: [first, end) dimension range}, readings {name "topic.field": {columns [first,
+              end), components (1 for a scalar), explained}}, train_runs, heldout_runs (names),
               runs_evaluated, windows [{run, start}], training_split_matches_checkpoint
     checkpoints: [{name, path, step, model {kind, stochastic, deter, stoch, classes}, train_steps}]
     versions: worldmodel, plants, torch, numpy, matplotlib, python
     models:   {name: {
         kind:         "world_model" | "persistence" | "arx"
         world models: point ("mean of samples" | "mode rollout"), nmse_mode (spread of the mode rollout's)
-        nmse:         spread of the point prediction's normalised MSE (mean over dimensions), plus
-                      per_run (R x H)
+        nmse:         spread of the point prediction's normalised MSE, the mean over readings (each alike),
+                      plus per_run (R x H)
+        nmse_dims:    the same, the mean over observation dimensions
         lab_horizon:  first h where nmse.mean exceeds lab_threshold, null if none within H
+        readings:     {name: {nmse: spread, lab_horizon, nmse_columns: list over H, the mean over the field's
+                      columns (a vector field's per-wavelength figure)}}
         channels:     {topic: {nmse: spread, lab_horizon}}
         dimensions:   {nmse_mean: H x O, the mean across runs per observation dimension}
-        samples:      null, or (K >= 2) {nmse_of_mean: spread (error of the K samples' mean),
+        samples:      null, or (K >= 2) {nmse_of_mean: spread (error of the K samples' mean, over readings),
                       coverage_50, coverage_90: spread of the share of truths inside the central 50 % / 90 %
                       sample interval, crps: spread of the CRPS in normalised units (fair estimator),
                       sharpness: spread of the samples' standard deviation (normalised),
                       latent_sharpness: the same of a world model's samples before the observation noise
                       (0: a deterministic model), observation_noise: null or the noise added, O (normalised),
                       overall {coverage_50, coverage_90, crps}: means over horizons and runs,
-                      channels {topic: {crps: list over H, coverage_90: list over H}}}
+                      channels {topic: {crps: list over H, coverage_90: list over H}},
+                      readings {name: {coverage_50, coverage_90: lists over H, the mean across runs}}}
         arx only:     p, q, ridge, rows, spectral_radius, lag_scores (lag -> score, with auto lags)}}
 
 Non-finite numbers (a diverging baseline) are written as null.
@@ -66,12 +77,12 @@ from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are 
 from worldmodel.training import checkpoint
 from worldmodel.training.data import Dataset, load
 
-from . import metrics
+from . import metrics, readings
 from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
 from .scoring import json_numbers, json_spread, score
 
-SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 2
+SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 3
 _MAX_SAMPLE_BYTES = 2 << 30
 """Largest sample array (K x N x H x O float32) the evaluator holds per model."""
 
@@ -217,7 +228,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     """Evaluate the checkpoints (name or None, path; the first defines the split) on ``data_paths``.
 
     Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
-    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}}).
+    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}, "readings" [Reading]}).
     """
     from plants.recording import find
 
@@ -260,11 +271,12 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     std = main.model.obs_std.cpu().numpy().astype(np.float64)
     columns = Columns.of(main.state["data"]["columns"])
     labels, channels = columns.labels(), {t: [s.start, s.stop] for t, s in columns.groups.items()}
+    fitted = readings.fit(columns, [ep.obs for ep in data.train], main.model.obs_mean.cpu().numpy(), std)
     bar = progress_bar(total=2 + len(names), desc="evaluate", unit="model", quiet=not progress)
     points, samples, entries = {}, {}, {}
     points["persistence"] = persistence(obs, context, cfg.horizon)
     entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,
-                                                             channels, cfg.lab_threshold)}
+                                                             channels, cfg.lab_threshold, fitted)}
     bar.update(1)
     arx, lag_scores = _fit_arx(data, cfg, context)
     arx_name = f"arx({arx.p},{arx.q})"
@@ -273,7 +285,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         samples[arx_name] = arx.predict(obs, act, context, cfg.horizon, cfg.samples,
                                         np.random.default_rng([cfg.seed, 1]))
     entries[arx_name] = {"kind": "arx", **score(points[arx_name], samples.get(arx_name), truth, std, runs, channels,
-                                                cfg.lab_threshold),
+                                                cfg.lab_threshold, fitted),
                          "p": arx.p, "q": arx.q, "ridge": arx.ridge, "rows": arx.rows,
                          "spectral_radius": json_numbers(arx.spectral_radius()),
                          "lag_scores": {str(k): json_numbers(v) for k, v in lag_scores.items()} if lag_scores else None}
@@ -285,7 +297,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
             samples[ck.name] = smp
         mode_by_run = metrics.per_run(metrics.squared_error(mode, truth, std), runs).mean(-1)
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
-                                                           cfg.lab_threshold, latent, noise),
+                                                           cfg.lab_threshold, fitted, latent, noise),
                             "point": "mean of samples" if smp is not None else "mode rollout",
                             "nmse_mode": json_spread(mode_by_run)}
         bar.update(1)
@@ -299,7 +311,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
                    "device": cfg.device},
         "data": {"paths": [str(p) for p in data_paths], "files": len(find(data_paths)),
                  "plant": _plant(data), "obs_topics": list(data.obs_topics), "action_topics": list(data.action_topics),
-                 "dimensions": labels, "channels": channels, "train_runs": len(data.train),
+                 "dimensions": labels, "channels": channels,
+                 "readings": {r.name: r.describe() for r in fitted}, "train_runs": len(data.train),
                  "heldout_runs": [ep.name for ep in data.val], "runs_evaluated": n_runs,
                  "windows": [{"run": data.val[i].name, "start": s} for i, s in wins],
                  "training_split_matches_checkpoint": same_split},
@@ -308,7 +321,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         "models": entries,
     }
     arrays = {"context_obs": obs[:, :context], "truth": truth, "runs": runs, "points": points, "samples": samples,
-              "main": main.name, "arx": arx_name}
+              "main": main.name, "arx": arx_name, "readings": fitted}
     return report, arrays
 
 

@@ -88,7 +88,20 @@ def horizon_nmse(model: WorldModel, episodes: list[Episode], context: int, horiz
     """Mean normalised MSE over windows and dimensions at each horizon h (1 = first imagined step) of the point
     prediction: the mode rollout (samples 1) or the mean of ``samples`` samples, each filtering the context with
     its own posterior samples (the predictive mean, as ``worldmodel evaluate`` scores it)."""
+    return horizon_readings(model, episodes, context, horizons, obs_std, [], device, samples)["dims"]
+
+
+def horizon_readings(model: WorldModel, episodes: list[Episode], context: int, horizons, obs_std: np.ndarray,
+                     readings: list, device: str = "cpu", samples: int = 1) -> dict[str, dict[int, float]]:
+    """``horizon_nmse`` per reading (:mod:`worldmodel.evaluation.readings`): {"dims": the mean over dimensions,
+    "readings": the mean over readings, each alike, and one entry per reading name} -> {h: value}."""
+    from .readings import squared_error
+
     pred, truth = predict(model, episodes, context, max(horizons), samples=samples, device=device,
                           mode=samples == 1, per_sample_posterior=samples > 1)
-    err = normalised_mse(pred, truth, obs_std)
-    return {int(h): float(err[:, h - 1].mean()) for h in horizons}
+    out = {"dims": normalised_mse(pred, truth, obs_std).mean((0, 2))}
+    if readings:
+        by_reading = squared_error(pred.mean(0), truth, readings, np.asarray(obs_std, np.float64)).mean(0)  # (H, R)
+        out["readings"] = by_reading.mean(-1)
+        out.update({r.name: by_reading[:, j] for j, r in enumerate(readings)})
+    return {k: {int(h): float(v[h - 1]) for h in horizons} for k, v in out.items()}

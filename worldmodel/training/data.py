@@ -9,6 +9,7 @@ never by time; normalisation statistics come from the training split only.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,14 @@ class Dataset:
     act_mean: np.ndarray
     act_std: np.ndarray
     warnings: list[str]
+
+    @functools.cached_property
+    def readings(self) -> list:
+        """The physical readings (:mod:`worldmodel.evaluation.readings`), vector fields' bases fitted on the
+        training runs."""
+        from worldmodel.evaluation.readings import fit
+
+        return fit(self.columns, [ep.obs for ep in self.train], self.obs_mean, self.obs_std)
 
     def describe(self) -> dict:
         """What a checkpoint must match: channels, fields and sizes."""

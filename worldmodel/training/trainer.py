@@ -23,7 +23,8 @@ from plants.provenance import versions
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
 from worldmodel.device import require_device
 from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
-from worldmodel.evaluation.openloop import horizon_nmse
+from worldmodel.evaluation.openloop import horizon_readings
+from worldmodel.evaluation.readings import short_name
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
@@ -216,11 +217,17 @@ def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dic
         longest = max(len(ep) for ep in data.val)
         context = min(cfg.train.context, max(1, longest - max(cfg.train.horizons)))
         horizons = [h for h in cfg.train.horizons if context + h <= longest]
-        nmse = horizon_nmse(model, data.val, context, horizons, data.obs_std, device,
-                            samples=cfg.train.validation_samples) if horizons else {}
+        scores = horizon_readings(model, data.val, context, horizons, data.obs_std, data.readings,
+                                  device, samples=cfg.train.validation_samples) if horizons else {}
     model.train()
-    return {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
-            "val_kl": metrics["kl"], "context": context, **{f"nmse_h{h}": v for h, v in nmse.items()}}
+    out = {"step": step, "validation": True, "val_loss": metrics["loss"], "val_recon": _recon(metrics),
+           "val_kl": metrics["kl"], "context": context}
+    if scores:
+        out.update({f"nmse_h{h}": v for h, v in scores.pop("readings").items()})
+        out.update({f"nmse_dims_h{h}": v for h, v in scores.pop("dims").items()})
+        out["readings"] = {name: {str(h): v for h, v in by_h.items()} for name, by_h in scores.items()}
+    return out
+
 
 
 def _recon(metrics: dict) -> float:
@@ -229,9 +236,14 @@ def _recon(metrics: dict) -> float:
 
 def _format_validation(r: dict) -> str:
     nmse = "  ".join(f"h{k[6:]} {v:.3f}" for k, v in r.items() if k.startswith("nmse_h"))
-    return (f"step {r['step']}: val loss {r['val_loss']:.3f} (recon {r['val_recon']:.3f}, kl {r['val_kl']:.2f}); "
-            f"open-loop normalised MSE after {r['context']} context steps: {nmse}; "
-            f"data wait {100 * r.get('data_wait_fraction', 0):.1f} % of step time")
+    text = (f"step {r['step']}: val loss {r['val_loss']:.3f} (recon {r['val_recon']:.3f}, kl {r['val_kl']:.2f}); "
+            f"open-loop normalised MSE after {r['context']} context steps, mean of readings: {nmse}")
+    if r.get("readings"):
+        names = list(r["readings"])
+        per = "  ".join(f"{short_name(n, names)} " + "/".join(f"{v:.3f}" for v in by_h.values())
+                        for n, by_h in r["readings"].items())
+        text += f"; per reading at h{'/'.join(next(iter(r['readings'].values())))}: {per}"
+    return text + f"; data wait {100 * r.get('data_wait_fraction', 0):.1f} % of step time"
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
