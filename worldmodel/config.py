@@ -46,9 +46,14 @@ class ModelConfig:
     """Decoders (and the reward and continue heads) also see the previous action a_{t-1}, the one h_t was formed
     from (a departure from DreamerV3, whose heads see (h, z) only): a reading that shows the applied input, such
     as a coolant inlet temperature, is then decoded from the input itself instead of from what the latent kept."""
+    decoder_symlog: bool = True
+    """Decoders predict symlog of the normalised observation (DreamerV3). False: the normalised observation
+    itself, so that an excursion far from the training mean (a runaway at 7 standard deviations) is weighed at its
+    size rather than compressed by the logarithm (with normalised inputs, symlog's robustness to unknown scales is
+    not needed)."""
     decoder_basis: int = 0
-    """0: every observation group is decoded column by column (DreamerV3). k > 0: a group wider than k columns is
-    decoded as k coefficients on the leading principal components of its normalised columns on the training split
+    """0: every observation group is decoded column by column (DreamerV3). k > 0: a group of at least 32 columns
+    (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal components of its normalised columns on the training split
     (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
     noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
     kl_dyn: float = 0.5

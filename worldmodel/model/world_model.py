@@ -3,7 +3,8 @@ continue heads.
 
 Observations and actions enter in physical units and are normalised with the training split's statistics (stored
 as buffers, so they travel with the checkpoint); the encoder sees symlog of the normalised observation, and each
-decoder predicts symlog of its normalised channel group. ``observe`` and ``imagine`` return predictions in
+decoder predicts symlog of its normalised channel group (``decoder_symlog``; or the normalised group itself, or
+coefficients on a principal basis, ``decoder_basis``). ``observe`` and ``imagine`` return predictions in
 physical units again. Shapes: B batch, T time, H horizon, K samples, O observation size, A action size.
 """
 
@@ -91,6 +92,10 @@ class _LatentLinear(torch.autograd.Function):
         return dh, dz, None, dw, None
 
 
+BASIS_MIN_COLUMNS = 32
+"""With ``decoder_basis``, groups of at least this many columns (a spectrum) are decoded on a basis; narrower
+ones (a channel of a few distinct sensors) column by column."""
+
 _CHUNK = 4096
 """Rows per chunk when decoding without gradients: the intermediates stay small and in cache."""
 
@@ -170,7 +175,8 @@ class WorldModel(nn.Module):
             self.dynamics = TransformerDynamics(cfg, cfg.embed, A)
         feat = cfg.deter + cfg.z_size + (A if cfg.decoder_action else 0)
         out = 2 if cfg.obs_loss == "gaussian_nll" else 1
-        self.bases = tuple(name for name, size in spec.obs_groups if 0 < cfg.decoder_basis < size)
+        self.bases = tuple(name for name, size in spec.obs_groups
+                           if cfg.decoder_basis and size >= max(BASIS_MIN_COLUMNS, cfg.decoder_basis + 1))
         """Groups decoded as coefficients on a principal basis (``fit_bases``)."""
         for name, size in spec.obs_groups:
             if name in self.bases:
@@ -234,7 +240,7 @@ class WorldModel(nn.Module):
             if name in self.bases:
                 out[name] = (y - getattr(self, f"center_{name}")) @ getattr(self, f"basis_{name}")
             else:
-                out[name] = symlog(y)
+                out[name] = symlog(y) if self.cfg.decoder_symlog else y
             start += size
         return out
 
@@ -292,7 +298,7 @@ class WorldModel(nn.Module):
                 y = raw[name][..., :k] @ getattr(self, f"basis_{name}").t() + getattr(self, f"center_{name}")
                 means.append(y)
             else:
-                means.append(symexp(raw[name][..., :size]))
+                means.append(symexp(raw[name][..., :size]) if self.cfg.decoder_symlog else raw[name][..., :size])
         return torch.cat(means, -1) * self.obs_std + self.obs_mean
 
     def observe(self, obs: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state=None,
