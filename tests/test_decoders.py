@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.model.loss import recon_loss
+from worldmodel.model.loss import recon_loss, world_model_loss
 from worldmodel.model.rssm import RSSM
 from worldmodel.model.world_model import DataSpec, WorldModel
 
@@ -133,3 +133,25 @@ def test_options_train_and_survive_the_checkpoint(tmp_path):
     torch.testing.assert_close(model.basis_cstr_spectrum, ref.basis_cstr_spectrum)
     with pytest.raises(ValueError):
         ModelConfig(decoder_basis=-1)
+
+
+def test_prior_reconstruction_trains_the_prior_through_its_samples():
+    """prior_recon adds the observations decoded from prior samples to the loss; its gradient reaches the prior
+    head, which the posterior's reconstruction never does (the prior is trained by the KL alone there)."""
+    obs, act, first = _batch()
+    batch = {"obs": obs, "action": act, "is_first": first}
+    grads, losses = {}, {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        m = WorldModel(dataclasses.replace(SMALL, prior_recon=weight, free_nats=1e3), SPEC)  # KL clipped: no grad
+        torch.manual_seed(7)
+        loss, metrics = world_model_loss(m, batch)
+        loss.backward()
+        grads[weight] = m.dynamics.prior_net[0][0].weight.grad
+        losses[weight] = metrics
+    assert grads[0.0] is None or float(grads[0.0].abs().sum()) == 0.0
+    assert float(grads[1.0].abs().sum()) > 0
+    assert set(losses[1.0]) - set(losses[0.0]) == {"recon_prior/s", "recon_prior/spec"}
+    assert losses[1.0]["recon/s"] == pytest.approx(losses[0.0]["recon/s"])
+    extra = losses[1.0]["recon_prior/s"] + losses[1.0]["recon_prior/spec"]
+    assert losses[1.0]["loss"] == pytest.approx(losses[0.0]["loss"] + extra, rel=1e-5)

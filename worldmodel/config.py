@@ -56,6 +56,11 @@ class ModelConfig:
     (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal components of its normalised columns on the training split
     (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
     noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
+    prior_recon: float = 0.0
+    """Weight of a second reconstruction term: o_t decoded from a prior sample z_t ~ p(z_t | h_t) instead of the
+    posterior's (PlaNet's overshooting at distance 1; 0: DreamerV3, whose decoders only ever see posterior
+    samples). It trains the prior and the decoders so that what imagination decodes is the observation, not the
+    part of it no prior can foresee that a posterior sample carries (the readings' noise)."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1
@@ -78,6 +83,8 @@ class ModelConfig:
             raise ValueError(f"recon_weighting must be one of {RECON_WEIGHTINGS}, got {self.recon_weighting!r}")
         if self.decoder_basis < 0:
             raise ValueError("decoder_basis must be >= 0")
+        if not self.prior_recon >= 0:
+            raise ValueError("prior_recon must be >= 0")
         for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import sys
 from pathlib import Path
@@ -19,6 +20,8 @@ _FLAGS = {
     "hidden": ("model", "hidden"), "stoch": ("model", "stoch"), "classes": ("model", "classes"),
     "obs_loss": ("model", "obs_loss"), "kl_dyn": ("model", "kl_dyn"), "kl_rep": ("model", "kl_rep"),
     "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
+    "decoder_action": ("model", "decoder_action"), "decoder_basis": ("model", "decoder_basis"),
+    "decoder_symlog": ("model", "decoder_symlog"), "prior_recon": ("model", "prior_recon"),
     "obs": ("data", "obs"), "action": ("data", "action"), "validation_fraction": ("data", "validation_fraction"),
     "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
     "warmup": ("train", "warmup"), "lr_schedule": ("train", "lr_schedule"), "seed": ("train", "seed"),
@@ -61,6 +64,16 @@ def add_train(sub) -> None:
     p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
                    help="how the channels share the reconstruction loss: dims (default, every dimension alike) "
                         "or groups (every channel alike: a spectrum does not drown the scalar readings)")
+    p.add_argument("--decoder-action", action=argparse.BooleanOptionalAction, default=None,
+                   help="decoders also read the previous action a_{t-1} (default off)")
+    p.add_argument("--decoder-basis", type=nonneg_int, default=None, metavar="K",
+                   help="decode channels of 32 or more columns (a spectrum) as K principal components of the "
+                        "training split; 0: column by column (default 0)")
+    p.add_argument("--decoder-symlog", action=argparse.BooleanOptionalAction, default=None,
+                   help="decoders predict symlog of the normalised observation (default on; --no-decoder-symlog: "
+                        "the normalised observation itself)")
+    p.add_argument("--prior-recon", type=float, default=None, metavar="W",
+                   help="weight of the reconstruction from prior samples (overshooting at distance 1; default 0)")
     p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
     p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
     p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")

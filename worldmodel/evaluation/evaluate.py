@@ -228,7 +228,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     """Evaluate the checkpoints (name or None, path; the first defines the split) on ``data_paths``.
 
     Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
-    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}, "readings" [Reading]}).
+    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}, "latent" {world model: its samples
+    before the observation noise (K, N, H, O)}, "readings" [Reading]}).
     """
     from plants.recording import find
 
@@ -273,7 +274,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     labels, channels = columns.labels(), {t: [s.start, s.stop] for t, s in columns.groups.items()}
     fitted = readings.fit(columns, [ep.obs for ep in data.train], main.model.obs_mean.cpu().numpy(), std)
     bar = progress_bar(total=2 + len(names), desc="evaluate", unit="model", quiet=not progress)
-    points, samples, entries = {}, {}, {}
+    points, samples, latents, entries = {}, {}, {}, {}
     points["persistence"] = persistence(obs, context, cfg.horizon)
     entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,
                                                              channels, cfg.lab_threshold, fitted)}
@@ -295,6 +296,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         points[ck.name] = point
         if smp is not None:
             samples[ck.name] = smp
+            latents[ck.name] = smp if latent is None else latent
         mode_by_run = metrics.per_run(metrics.squared_error(mode, truth, std), runs).mean(-1)
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
                                                            cfg.lab_threshold, fitted, latent, noise),
@@ -321,7 +323,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         "models": entries,
     }
     arrays = {"context_obs": obs[:, :context], "truth": truth, "runs": runs, "points": points, "samples": samples,
-              "main": main.name, "arx": arx_name, "readings": fitted}
+              "main": main.name, "arx": arx_name, "readings": fitted, "latent": latents}
     return report, arrays
 
 

@@ -1,7 +1,7 @@
 """The world-model loss: reconstruction + KL balancing with free bits (DreamerV3).
 
     L = sum_groups recon  +  kl_dyn * max(free, KL(sg(q) || p))  +  kl_rep * max(free, KL(q || sg(p)))
-        + reward + continue
+        + reward + continue  [+ prior_recon * sum_groups recon of o_t decoded from z_t ~ p(z_t | h_t)]
 
 The dynamics term trains the prior towards the (fixed) posterior; the representation term keeps the posterior
 close to the (fixed) prior. Each KL is summed over the latent variables before the free-bits clip, then averaged
@@ -53,9 +53,12 @@ def world_model_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> tuple
     kl_dyn, kl_rep = out["kl_terms"] if "kl_terms" in out else latent.kl_terms(post, prior, cfg)
     free = cfg.free_nats if cfg.stochastic != "none" else 0.0
     terms = {f"recon/{k}": v for k, v in recon_loss(model, out["raw"], batch["obs"]).items()}
+    if cfg.prior_recon > 0:  # the same observations decoded from prior samples (overshooting at distance 1)
+        prior_terms = recon_loss(model, model.decode_prior(out), batch["obs"])
+        terms.update({f"recon_prior/{k}": cfg.prior_recon * v for k, v in prior_terms.items()})
     terms["kl_dyn"] = torch.clamp(kl_dyn, min=free).mean()
     terms["kl_rep"] = torch.clamp(kl_rep, min=free).mean()
-    loss = sum(v for k, v in terms.items() if k.startswith("recon/")) \
+    loss = sum(v for k, v in terms.items() if k.startswith("recon")) \
         + cfg.kl_dyn * terms["kl_dyn"] + cfg.kl_rep * terms["kl_rep"]
     if "reward" in batch and model.reward_head is not None:
         terms["reward"] = ((out["reward_raw"] - symlog(batch["reward"])) ** 2).mean()

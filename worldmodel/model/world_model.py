@@ -334,6 +334,14 @@ class WorldModel(nn.Module):
             out["cont_logit"] = _on_latent(self.cont_head, hd, z, index, self.matmul_dtype).squeeze(-1)
         return out
 
+    def decode_prior(self, out: dict) -> dict[str, torch.Tensor]:
+        """Decoder outputs of a prior sample z_t ~ p(z_t | h_t) at every step of ``observe``'s output (the raw
+        outputs, as ``out["raw"]``), with gradients through the sample (straight-through) into the prior."""
+        h = out["post"]["h"]
+        z = self.dynamics.sample(out["prior"])
+        index = self._latent_index({"z": z})
+        return self._decode_latent(h, z, index, out["a_prev"])
+
     @torch.no_grad()
     def imagine(self, start: dict[str, torch.Tensor], action: torch.Tensor, samples: int = 1,
                 mode: bool = False) -> dict:
