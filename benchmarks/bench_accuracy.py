@@ -1,0 +1,317 @@
+#!/usr/bin/env python
+"""Accuracy of the world model per physical reading, over training seeds, against persistence, ARX and (the
+reactor) its physics floor: the targets of the README's accuracy table, measured in one place.
+
+    python benchmarks/bench_accuracy.py [--suites reactor,reactor-b,cartpole,walker] [--seeds 3]
+                                        [--budget demo|default] [--train-steps N] [--out DIR] [--results [FILE]]
+
+Suites (each simulated once into OUT/SUITE/data, then trained per seed and split):
+
+- ``reactor``: the demo's campaign (48 runs x 600 steps, mixed coolant policies, random faults, seed 0);
+- ``reactor-b``: one it is not tuned on: other seeds and another policy mix (16 runs each of PRBS steps, PI
+  control and sine sweeps, random faults, seeds 101-103);
+- ``cartpole``, ``walker``: dm_control cartpole-swingup and walker-walk (40 episodes x 500 steps, OU actions),
+  each on two held-out splits (split seeds 0 and 1).
+
+Every model is scored by ``worldmodel evaluate`` (16 samples, horizon 50; context 16 for the reactor, 5 for
+dm_control). The targets, on the mean over seeds (each seed is reported too):
+
+- beats: for every reading, the model's normalised MSE <= the better of persistence's and ARX's at every horizon
+  1..50 (the reactor) or 5..50 (dm_control); a reading the best baseline cannot predict (its normalised MSE >= 0.5
+  at horizon 1: noise around a slow drift, like the coolant flow) passes within 5 %;
+- floor (reactor): at horizons 20 and 50 the mean over readings closes >= 80 % of the gap from ARX to the physics
+  forecast with known disturbances (examples/prediction_floor.py);
+- plausibility: the imagined median's mean absolute step-to-step change, per reading, <= 1.5 x that of the
+  noise-free truth over the same windows (the reactor's ``/cstr/state`` fields of the same name; dm_control's
+  observations, which carry no noise);
+- calibration: the 90 % interval covers 85-95 % of each reading at horizons 1, 10 and 50.
+
+Runs that finished are kept: a second call only scores (``--again`` retrains). ``--budget demo`` trains the demo's
+small model (``worldmodel demo``'s configuration); ``default`` the defaults of ``worldmodel train``. Writes
+OUT/accuracy-VARIANT.json and, with ``--results``, the tables into docs/results.md (section accuracy; an ablation
+with ``--set`` into a section of its own).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))  # prediction_floor's physics forecasts
+
+HORIZON, SAMPLES, NOISE_LEVEL, SLACK = 50, 16, 0.5, 1.05
+SUITES = {
+    "reactor": {"plant": "cstr", "campaigns": [("mixed", 48, 0)], "steps": 600, "context": 16, "splits": (0,),
+                "first": 1},
+    "reactor-b": {"plant": "cstr", "campaigns": [("prbs", 16, 101), ("pi", 16, 102), ("sine", 16, 103)],
+                  "steps": 600, "context": 16, "splits": (0,), "first": 1},
+    "cartpole": {"plant": "dmc:cartpole-swingup", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
+                 "splits": (0, 1), "first": 5},
+    "walker": {"plant": "dmc:walker-walk", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
+               "splits": (0, 1), "first": 5},
+}
+
+
+def simulate(suite: dict, out: Path, quiet: bool) -> list[Path]:
+    from worldmodel.cli import main
+
+    folders = []
+    for policy, runs, seed in suite["campaigns"]:
+        folder = out / f"{policy}-{seed}"
+        if len(list(folder.glob("*.mcap"))) != runs:
+            extra = ["--fault", "random"] if suite["plant"] == "cstr" else []
+            code = main(["simulate", suite["plant"], "--runs", str(runs), "--steps", str(suite["steps"]), "--seed",
+                         str(seed), "--policy", policy, "--out", str(folder), "--workers", "2", "--overwrite",
+                         *extra, *(["--quiet"] if quiet else [])])
+            if code:
+                raise SystemExit(f"bench_accuracy: simulating {folder} failed")
+        folders.append(folder)
+    return folders
+
+
+def run_config(budget: str, seed: int, split: int, context: int, steps: int | None, overrides: dict):
+    """The budget's configuration for one seed and split; ``overrides`` {"model.FIELD": value, ...} on top."""
+    from worldmodel.cli.demo import demo_config
+    from worldmodel.config import RunConfig
+
+    cfg = demo_config(steps or 2000, seed) if budget == "demo" else RunConfig()
+    steps = steps or cfg.train.steps
+    train = dataclasses.replace(cfg.train, seed=seed, context=context, steps=steps, validate_every=steps,
+                                checkpoint_every=steps)
+    cfg = dataclasses.replace(cfg, train=train, data=dataclasses.replace(cfg.data, validation_fraction=0.15,
+                                                                         split_seed=split))
+    for section in ("model", "train"):
+        fields = {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith(section + ".")}
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **fields)})
+    return cfg
+
+
+def parse_set(items: list[str]) -> dict:
+    """['model.decoder_action=true', 'train.lr=1e-3'] -> {"model.decoder_action": True, "train.lr": 0.001}."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key.split(".", 1)[0] not in ("model", "train") or "." not in key:
+            raise ValueError(f"--set expects model.FIELD=VALUE or train.FIELD=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text  # a bare word: a string setting such as recon_weighting=groups
+    return out
+
+
+def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> float:
+    """Train (unless a finished run is there); returns the training wall time, s (0 if it was there)."""
+    from worldmodel.training import checkpoint
+    from worldmodel.training.data import load
+    from worldmodel.training.trainer import train
+
+    ck = out / "checkpoint.pt"
+    if ck.exists() and not again:
+        state = checkpoint.load(ck)
+        if int(state["step"]) == cfg.train.steps and checkpoint.run_config(state, ck) == cfg:
+            return 0.0
+    if out.exists():
+        import shutil
+
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    train(load(data, cfg.data, cfg.train.seq), out, cfg, progress=not quiet, log=lambda s: None)
+    return time.perf_counter() - t0
+
+
+def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
+    """(N, H, O) the recorded noise-free truth of every column over the report's windows where the plant records
+    one (the reactor's /cstr/state field of the same name; NaN elsewhere), None for a noise-free plant."""
+    from plants.recording import read
+
+    if report["data"]["plant"] != "cstr":
+        return None
+    out, cache = [], {}
+    for w in report["data"]["windows"]:
+        rec = cache.setdefault(w["run"], read(w["run"]))
+        state = rec.channel("/cstr/state").data
+        s = w["start"] + context
+        cols = []
+        for c in columns:
+            field = state.get(c.field) if c.topic == "/cstr/sensors" else None
+            v = np.full((HORIZON, c.size), np.nan) if field is None else np.asarray(field, np.float64)[s:s + HORIZON]
+            cols.append(v.reshape(HORIZON, -1))
+        out.append(np.concatenate(cols, 1))
+    return np.stack(out)
+
+
+def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
+    """One model's figures: per reading NMSE curves of it and the baselines, coverage, plausibility, floor."""
+    from plants.recording import Columns
+    from worldmodel.evaluation import readings
+    from worldmodel.evaluation.evaluate import EvalConfig, evaluate
+    from worldmodel.training import checkpoint
+
+    cfg = EvalConfig(context=suite["context"], horizon=HORIZON, samples=SAMPLES, seed=seed)
+    report, arrays = evaluate([("model", ck)], data, cfg, progress=False, warn=lambda s: None)
+    models, fitted = report["models"], arrays["readings"]
+    names = [r.name for r in fitted]
+    arx = arrays["arx"]
+    out = {"readings": names, "nmse": {m: {n: models[m]["readings"][n]["nmse"]["mean"] for n in names}
+                                       for m in ("persistence", arx, "model")},
+           "mean": {m: models[m]["nmse"]["mean"] for m in ("persistence", arx, "model")},
+           "coverage_90": {n: models["model"]["samples"]["readings"][n]["coverage_90"] for n in names}}
+    std = np.asarray(checkpoint.load(ck)["normalisation"]["obs_std"], np.float64)
+    median = np.median(arrays["latent"]["model"], 0)
+    columns = Columns.of(checkpoint.load(ck)["data"]["columns"])
+    truth = noise_free(report, columns, suite["context"])
+    truth = arrays["truth"] if truth is None else truth
+    ours = readings.step_change(median, fitted, std).mean(0)
+    with np.errstate(invalid="ignore"):
+        theirs = readings.step_change(truth, fitted, std).mean(0)
+    out["step_change"] = {n: [float(a), None if not np.isfinite(b) else float(b)] for n, a, b in zip(names, ours,
+                                                                                                      theirs)}
+    if report["data"]["plant"] == "cstr":
+        from prediction_floor import physics_forecasts
+
+        preds, ftruth, _ = physics_forecasts(report, columns)
+        err = readings.squared_error(preds["known"], ftruth, fitted, std)  # (N, H, R)
+        runs = arrays["runs"]
+        from worldmodel.evaluation.metrics import per_run
+
+        out["floor"] = per_run(err, runs).mean((0, 2)).tolist()
+    return out
+
+
+def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
+    """Pass/fail lines of every target on the mean over seeds, and whether all pass."""
+    names, arx = seeds[0]["readings"], [m for m in seeds[0]["nmse"] if m.startswith("arx")][0]
+    mean = lambda key, m, n: np.mean([s[key][m][n] for s in seeds], 0)  # noqa: E731
+    first, lines, ok = suite["first"], [], True
+    for n in names:
+        model = mean("nmse", "model", n)
+        best = np.minimum(mean("nmse", "persistence", n), mean("nmse", arx, n))
+        slack = SLACK if best[0] >= NOISE_LEVEL else 1.0
+        bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack * best[h - 1]]
+        short = n.rsplit(".", 1)[-1]
+        lines.append(f"beats best baseline, {short}: " + ("PASS" if not bad else
+                     f"FAIL at {len(bad)} of {HORIZON - first + 1} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} "
+                     f"vs {best[bad[0] - 1]:.4g})"))
+        ok &= not bad
+        cov = np.mean([s["coverage_90"][n] for s in seeds], 0)
+        at = [cov[h - 1] for h in (1, 10, 50)]
+        good = all(0.85 <= c <= 0.95 for c in at)
+        lines.append(f"calibration 90 %, {short}: {'PASS' if good else 'FAIL'} (h1/10/50: "
+                     + "/".join(f"{c:.2f}" for c in at) + ")")
+        ok &= good
+        ratio = [s["step_change"][n][0] / s["step_change"][n][1] for s in seeds if s["step_change"][n][1]]
+        if ratio:
+            good = float(np.mean(ratio)) <= 1.5
+            lines.append(f"plausibility, {short}: {'PASS' if good else 'FAIL'} (imagined median's step change "
+                         f"{np.mean(ratio):.2f} x the noise-free truth's)")
+            ok &= good
+    if "floor" in seeds[0]:
+        floor = np.mean([s["floor"] for s in seeds], 0)
+        model, linear = np.mean([s["mean"]["model"] for s in seeds], 0), np.mean([s["mean"][arx] for s in seeds], 0)
+        for h in (20, 50):
+            closed = (linear[h - 1] - model[h - 1]) / (linear[h - 1] - floor[h - 1])
+            good = closed >= 0.8
+            lines.append(f"floor gap closed at h{h}: {'PASS' if good else 'FAIL'} ({100 * closed:.0f} %: ARX "
+                         f"{linear[h - 1]:.4f}, model {model[h - 1]:.4f}, physics {floor[h - 1]:.4f})")
+            ok &= good
+    return lines, ok
+
+
+def table(seeds: list[dict], shown=(1, 5, 20, 50)) -> str:
+    names, arx = seeds[0]["readings"], [m for m in seeds[0]["nmse"] if m.startswith("arx")][0]
+    head = f"{'reading':<26}{'model':<14}" + "".join(f"{'h' + str(h):>18}" for h in shown)
+    lines = [head]
+    for n in names + ["mean of readings"]:
+        for i, m in enumerate(("persistence", arx, "model")):
+            curves = np.array([s["mean"][m] if n == "mean of readings" else s["nmse"][m][n] for s in seeds])
+            cells = []
+            for h in shown:
+                v = curves[:, h - 1]
+                cells.append(f"{v.mean():.4f} ± {v.std(ddof=1):.4f}" if m == "model" and len(v) > 1 else
+                             f"{v.mean():.4f}")
+            label = n.rsplit(".", 1)[-1] if n != "mean of readings" else n
+            lines.append(f"{label if i == 0 else '':<26}{m:<14}" + "".join(f"{c:>18}" for c in cells))
+        per_seed = [s["mean"]["model"] if n == "mean of readings" else s["nmse"]["model"][n] for s in seeds]
+        lines.append(f"{'':<26}{'  per seed':<14}" + "".join(
+            f"{'/'.join(f'{c[h - 1]:.3f}' for c in per_seed):>18}" for h in shown))
+    return "\n".join(lines)
+
+
+def main() -> int:
+    from worldmodel.results import add_flag, code, cpu_model, write_section
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--suites", default="reactor,reactor-b,cartpole,walker", help="comma-separated suites")
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1")
+    ap.add_argument("--budget", choices=("demo", "default"), default="demo",
+                    help="the demo's small model, or worldmodel train's defaults")
+    ap.add_argument("--train-steps", type=int, default=None, help="optimiser steps (default: the budget's)")
+    ap.add_argument("--out", type=Path, default=ROOT / "recordings" / "bench-accuracy")
+    ap.add_argument("--set", nargs="+", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="configuration on top of the budget's, e.g. model.prior_recon=1 (an ablation; its runs go "
+                         "to their own folders)")
+    ap.add_argument("--again", action="store_true", help="retrain runs that finished")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_flag(ap)
+    args = ap.parse_args()
+    try:
+        overrides = parse_set(args.set)
+        run_config(args.budget, 0, 0, 16, args.train_steps, overrides)  # unknown fields, invalid values
+    except (TypeError, ValueError) as exc:
+        print(f"bench_accuracy: {exc}", file=sys.stderr)
+        return 2
+    variant = args.budget + "".join(f"_{k.split('.', 1)[1]}-{v}" for k, v in sorted(overrides.items()))
+    unknown = [s for s in args.suites.split(",") if s not in SUITES]
+    if unknown or args.seeds < 1:
+        print(f"bench_accuracy: unknown suite {unknown[0]!r}; choose from {', '.join(SUITES)}" if unknown else
+              "bench_accuracy: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    started, results, sections, all_ok = time.perf_counter(), {}, [], True
+    for name in args.suites.split(","):
+        suite = SUITES[name]
+        data = simulate(suite, args.out / name / "data", args.quiet)
+        for split in suite["splits"]:
+            seeds, wall = [], []
+            for seed in range(args.seeds):
+                cfg = run_config(args.budget, seed, split, suite["context"], args.train_steps, overrides)
+                run = args.out / name / f"split-{split}" / f"{variant}-seed-{seed}"
+                wall.append(train_one(data, run, cfg, args.again, args.quiet))
+                seeds.append(score_one(run / "checkpoint.pt", data, suite, seed))
+            lines, ok = targets(suite, seeds)
+            all_ok &= ok
+            key = f"{name} split {split}"
+            results[key] = {"seeds": seeds, "targets": lines, "pass": ok, "train_wall_s": wall}
+            text = f"{key}: normalised MSE, mean ± std over {args.seeds} seeds\n{table(seeds)}\n" + "\n".join(lines)
+            print(text, flush=True)
+            sections.append(f"### {key}\n\n" + code(text))
+    wall = time.perf_counter() - started
+    summary = (f"{'all targets met' if all_ok else 'targets not met'}; {wall / 60:.1f} min on {cpu_model()} "
+               f"({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''})")
+    print(summary)
+    args.out.mkdir(parents=True, exist_ok=True)
+    from plants.files import write_json
+
+    write_json(args.out / f"accuracy-{variant}.json", {"budget": args.budget, "overrides": overrides,
+                                                       "train_steps": args.train_steps,
+                                            "seeds": args.seeds, "wall_s": wall, "results": results})
+    if args.results:
+        body = (f"The model per reading against persistence and ARX ({args.budget} budget, {args.seeds} training "
+                f"seeds, `worldmodel evaluate --samples {SAMPLES}`, horizon {HORIZON}); {summary}.\n\n"
+                + "\n\n".join(sections))
+        section = "accuracy" if not overrides else f"accuracy-{variant.lower().replace('_', '-')}"[:60]
+        section = "".join(c if c.isalnum() or c == "-" else "-" for c in section)
+        print(f"wrote section {section} of {write_section(section, body, args.results)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
