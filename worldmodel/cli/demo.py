@@ -66,7 +66,7 @@ def cmd_demo(args) -> int:
         shutil.rmtree(args.model_out)
     result = train(data, args.model_out, cfg, progress=not args.quiet)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
-    print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE {nmse} "
+    print(f"validation on {len(data.val)} held-out runs: open-loop normalised MSE, mean of the readings, {nmse} "
           f"(1.0 = no better than the training mean)")
     ckpt, report = args.model_out / "checkpoint.pt", args.model_out / "evaluation"
     print(f"[4/6] evaluating against persistence and ARX on the held-out runs into {report}")

@@ -127,5 +127,5 @@ def cmd_train(args) -> int:
           f"{resolve_precision(cfg.train.precision, cfg.train.device, cfg.model)}")
     result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
-    print(f"done: {ckpt}; validation open-loop normalised MSE {nmse}")
+    print(f"done: {ckpt}; validation open-loop normalised MSE, mean of the readings, {nmse}")
     return 0
