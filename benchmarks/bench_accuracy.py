@@ -307,8 +307,8 @@ def main() -> int:
         body = (f"The model per reading against persistence and ARX ({args.budget} budget, {args.seeds} training "
                 f"seeds, `worldmodel evaluate --samples {SAMPLES}`, horizon {HORIZON}); {summary}.\n\n"
                 + "\n\n".join(sections))
-        section = "accuracy" if not overrides else f"accuracy-{variant.lower().replace('_', '-')}"[:60]
-        section = "".join(c if c.isalnum() or c == "-" else "-" for c in section)
+        section = "-".join(["accuracy", *(f"{k.split('.', 1)[1]}-{v}" for k, v in sorted(overrides.items()))])
+        section = "".join(c if c.isalnum() or c == "-" else "-" for c in section.lower().replace("_", "-"))
         print(f"wrote section {section} of {write_section(section, body, args.results)}")
     return 0
 

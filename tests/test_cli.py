@@ -202,7 +202,12 @@ def test_demo_runs_small(tmp_path):
     assert res.returncode == 0, res.stderr
     assert len(list((tmp_path / "demo").glob("run-*.mcap"))) == 10
     assert "10 recordings" in res.stdout and f"rerun {rrd}" in res.stdout
-    assert "open-loop normalised MSE h1" in res.stdout and (tmp_path / "model" / "checkpoint.pt").exists()
+    assert "open-loop normalised MSE, mean of the readings, h1" in res.stdout
+    assert (tmp_path / "model" / "checkpoint.pt").exists()
+    # the evaluation's per-reading table, and the line saying reading by reading whether the model beats ARX
+    for reading in ("T_K", "Tj_K", "P_kPa", "coolant_inlet_K", "absorbance", "mean of readings"):
+        assert f"\n{reading} " in res.stdout, reading
+    assert "model beats arx(2,2) at every horizon 1..50: T_K " in res.stdout
     report = json.loads((tmp_path / "model" / "evaluation" / "metrics.json").read_text())
     assert sorted(m["kind"] for m in report["models"].values()) == ["arx", "persistence", "world_model"]
     assert "[6/6] monitoring" in res.stdout

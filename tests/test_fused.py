@@ -123,7 +123,8 @@ def test_latent_linear_matches_the_dense_first_layer(rows):
     net = m.decoders["a"]
     g = torch.Generator().manual_seed(5)
     index = torch.randint(5, (rows, 3, 4), generator=g) + torch.arange(0, 20, 5)
-    h0, z0 = torch.randn(rows, 3, 16, generator=g), one_hot(index, 20, torch.zeros(0))
+    width = net[0][0].weight.shape[1] - 20  # h, and with decoder_action the previous action: [h, a] then z
+    h0, z0 = torch.randn(rows, 3, width, generator=g), one_hot(index, 20, torch.zeros(0))
     dy = torch.randn(rows, 3, 3, generator=g)
     results = []
     for idx in (index, None):

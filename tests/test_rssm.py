@@ -97,7 +97,8 @@ def test_kl_balancing_sends_each_term_to_its_own_side():
 
 
 def test_free_bits_clip_the_summed_kl():
-    m = _model(free_nats=1e6)  # far above any KL: the clipped terms carry no gradient at all
+    m = _model(free_nats=1e6, prior_recon=0.0)  # far above any KL: the clipped terms carry no gradient at all
+    # (prior_recon off: its reconstruction from prior samples trains the prior too, tests/test_decoders.py)
     loss, metrics = world_model_loss(m, _batch())
     assert metrics["kl_dyn"] == pytest.approx(1e6)
     m.zero_grad()

@@ -38,11 +38,12 @@ class ModelConfig:
     decoder_units: int = 256
     obs_loss: str = "symlog_mse"
     """Reconstruction loss: 'symlog_mse' or 'gaussian_nll' (learned per-dimension scale)."""
-    recon_weighting: str = "dims"
-    """How the observation groups (channels) share the reconstruction loss: 'dims' (DreamerV3: every dimension
-    alike, so a 128-wavelength spectrum outweighs 5 scalar readings 25 to 1) or 'groups' (every group alike in
-    total: a group's sum over its dimensions times O / (G size), O dimensions in G groups)."""
-    decoder_action: bool = False
+    recon_weighting: str = "groups"
+    """How the observation groups (channels) share the reconstruction loss: 'groups' (every group alike in total:
+    a group's sum over its dimensions times O / (G size), O dimensions in G groups; a departure from DreamerV3) or
+    'dims' (DreamerV3: every dimension alike, so a 128-wavelength spectrum outweighs 5 scalar readings 25 to 1,
+    and the jacket temperature and coolant inlet are barely learned: benchmarks/bench_accuracy.py, docs/results.md)."""
+    decoder_action: bool = True
     """Decoders (and the reward and continue heads) also see the previous action a_{t-1}, the one h_t was formed
     from (a departure from DreamerV3, whose heads see (h, z) only): a reading that shows the applied input, such
     as a coolant inlet temperature, is then decoded from the input itself instead of from what the latent kept."""
@@ -56,11 +57,13 @@ class ModelConfig:
     (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal components of its normalised columns on the training split
     (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
     noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
-    prior_recon: float = 0.0
+    prior_recon: float = 1.0
     """Weight of a second reconstruction term: o_t decoded from a prior sample z_t ~ p(z_t | h_t) instead of the
     posterior's (PlaNet's overshooting at distance 1; 0: DreamerV3, whose decoders only ever see posterior
     samples). It trains the prior and the decoders so that what imagination decodes is the observation, not the
-    part of it no prior can foresee that a posterior sample carries (the readings' noise)."""
+    part of it no prior can foresee that a posterior sample carries (the readings' noise). With it the reactor's
+    5 to 50-step forecasts vary less across training seeds and the coolant flow's noise is no longer encoded
+    (docs/results.md)."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1

@@ -62,10 +62,10 @@ def add_train(sub) -> None:
     p.add_argument("--obs-loss", choices=OBS_LOSSES, default=None,
                    help="reconstruction loss (default symlog_mse)")
     p.add_argument("--recon-weighting", choices=RECON_WEIGHTINGS, default=None,
-                   help="how the channels share the reconstruction loss: dims (default, every dimension alike) "
-                        "or groups (every channel alike: a spectrum does not drown the scalar readings)")
+                   help="how the channels share the reconstruction loss: groups (default, every channel alike: a "
+                        "spectrum does not drown the scalar readings) or dims (every dimension alike, DreamerV3)")
     p.add_argument("--decoder-action", action=argparse.BooleanOptionalAction, default=None,
-                   help="decoders also read the previous action a_{t-1} (default off)")
+                   help="decoders also read the previous action a_{t-1} (default on)")
     p.add_argument("--decoder-basis", type=nonneg_int, default=None, metavar="K",
                    help="decode channels of 32 or more columns (a spectrum) as K principal components of the "
                         "training split; 0: column by column (default 0)")
@@ -73,7 +73,8 @@ def add_train(sub) -> None:
                    help="decoders predict symlog of the normalised observation (default on; --no-decoder-symlog: "
                         "the normalised observation itself)")
     p.add_argument("--prior-recon", type=float, default=None, metavar="W",
-                   help="weight of the reconstruction from prior samples (overshooting at distance 1; default 0)")
+                   help="weight of the reconstruction from prior samples (overshooting at distance 1; default 1; 0: "
+                        "DreamerV3)")
     p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
     p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
     p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")
