@@ -11,8 +11,8 @@ World models give a predictive distribution from K samples: every sample filters
 posterior samples and imagines with prior samples (``--seed`` fixes the draws). Their point prediction is the
 predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
 step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
-the samples scored (coverage, CRPS, sharpness) add Gaussian noise of each dimension's one-step error on the
-context (``one_step_noise``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
+the samples scored (coverage, CRPS, sharpness) add Gaussian noise of the one-step errors on the context, with
+their covariance across dimensions (``one_step_errors``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
 one-step residual noise; persistence has no distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
@@ -111,7 +111,7 @@ class EvalConfig:
     chunk: int = 1024
     """Sequences per forward pass of a world model."""
     observation_noise: bool = True
-    """Add each dimension's one-step error to a world model's samples as Gaussian noise (``one_step_noise``): its
+    """Add the one-step errors to a world model's samples as Gaussian noise (``one_step_errors``): its
     samples then predict readings, instrument noise included, as coverage and CRPS need; the point prediction
     (their mean before the noise) is unchanged."""
 
@@ -187,16 +187,16 @@ def _same_normalisation(model, obs_mean: np.ndarray, obs_std: np.ndarray) -> boo
     return True
 
 
-def one_step_noise(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: EvalConfig) -> np.ndarray:
-    """(O,) physical units: the RMS error of the model's one-step (mode) prediction of each of the last
-    ``NOISE_STEPS`` context steps of every window, from the context steps before it. What a world model's samples
-    leave out: the instruments' noise (a decoder predicts the noise-free part) and the one-step model error. Only
-    context steps are used, never a step that is scored."""
+def one_step_errors(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: EvalConfig) -> np.ndarray:
+    """(M, O) physical units: the errors of the model's one-step (mode) prediction of each of the last
+    ``NOISE_STEPS`` context steps of every window (M = windows x steps), from the context steps before it. What a
+    world model's samples leave out: the instruments' noise (a decoder predicts the noise-free part) and the
+    one-step model error. Only context steps are used, never a step that is scored."""
     errors = []
     for c in range(max(1, context - NOISE_STEPS), context):
         pred = rollout(model, obs, act, c, 1, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0, :, 0]
         errors.append(pred.astype(np.float64) - obs[:, c])
-    return np.sqrt(np.mean(np.square(np.concatenate(errors)), 0))
+    return np.concatenate(errors)
 
 
 def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
@@ -206,7 +206,8 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
     minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
     step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
-    carry Gaussian noise of ``one_step_noise`` (drawn from (seed, 2)); the latent samples are the model's own.
+    carry Gaussian noise with the second moment of ``one_step_errors`` across dimensions (drawn from (seed, 2));
+    the latent samples are the model's own.
     """
     H = cfg.horizon
     mode = rollout(model, obs, act, context, H, samples=1, mode=True, device=cfg.device, chunk=cfg.chunk)[0]
@@ -218,9 +219,14 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
                          per_sample_posterior=True, chunk=cfg.chunk)
     if not cfg.observation_noise or context < 2:
         return latent.mean(0), latent, mode, None, None
-    noise = one_step_noise(model, obs, act, context, cfg)
+    errors = one_step_errors(model, obs, act, context, cfg)  # (M, O)
+    # Gaussian with the errors' second moment E^T E / M across dimensions: a spectrum's error, correlated over
+    # wavelengths, keeps its shape (independent noise per column would be far too narrow on its components)
+    w, v = np.linalg.eigh(errors.T @ errors / len(errors))
+    factor = (v * np.sqrt(np.clip(w, 0, None))).astype(np.float32)  # factor @ factor.T = E^T E / M
+    noise = np.sqrt(np.mean(np.square(errors), 0))
     eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
-    return latent.mean(0), latent + eps * noise.astype(np.float32), mode, latent, noise
+    return latent.mean(0), latent + eps @ factor.T, mode, latent, noise
 
 
 def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: EvalConfig, progress: bool = True,
