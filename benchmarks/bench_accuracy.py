@@ -294,8 +294,12 @@ def main() -> int:
             print(text, flush=True)
             sections.append(f"### {key}\n\n" + code(text))
     wall = time.perf_counter() - started
+    trained = [w for r in results.values() for w in r["train_wall_s"] if w > 0]
+    reused = sum(len(r["train_wall_s"]) for r in results.values()) - len(trained)
     summary = (f"{'all targets met' if all_ok else 'targets not met'}; {wall / 60:.1f} min on {cpu_model()} "
-               f"({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''})")
+               f"({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''}): {len(trained)} "
+               f"models trained" + (f", median {np.median(trained):.0f} s each" if trained else "")
+               + (f", {reused} found trained and only scored" if reused else ""))
     print(summary)
     args.out.mkdir(parents=True, exist_ok=True)
     from plants.files import write_json
