@@ -182,7 +182,9 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
         runs = arrays["runs"]
         from worldmodel.evaluation.metrics import per_run
 
-        out["floor"] = per_run(err, runs).mean((0, 2)).tolist()
+        by_reading = per_run(err, runs).mean(0)  # (H, R)
+        out["floor"] = by_reading.mean(-1).tolist()
+        out["floor_readings"] = {n: by_reading[:, j].tolist() for j, n in enumerate(names)}
     return out
 
 
@@ -230,6 +232,11 @@ def table(seeds: list[dict], shown=(1, 5, 20, 50)) -> str:
     head = f"{'reading':<26}{'model':<14}" + "".join(f"{'h' + str(h):>18}" for h in shown)
     lines = [head]
     for n in names + ["mean of readings"]:
+        label = n.rsplit(".", 1)[-1] if n != "mean of readings" else n
+        if "floor" in seeds[0]:  # the reactor's physics forecast with known disturbances: no seed, one curve
+            floor = seeds[0]["floor"] if n == "mean of readings" else seeds[0]["floor_readings"][n]
+            lines.append(f"{label:<26}{'physics floor':<14}" + "".join(f"{floor[h - 1]:>18.4f}" for h in shown))
+            label = ""
         for i, m in enumerate(("persistence", arx, "model")):
             curves = np.array([s["mean"][m] if n == "mean of readings" else s["nmse"][m][n] for s in seeds])
             cells = []
@@ -237,7 +244,6 @@ def table(seeds: list[dict], shown=(1, 5, 20, 50)) -> str:
                 v = curves[:, h - 1]
                 cells.append(f"{v.mean():.4f} ± {v.std(ddof=1):.4f}" if m == "model" and len(v) > 1 else
                              f"{v.mean():.4f}")
-            label = n.rsplit(".", 1)[-1] if n != "mean of readings" else n
             lines.append(f"{label if i == 0 else '':<26}{m:<14}" + "".join(f"{c:>18}" for c in cells))
         per_seed = [s["mean"]["model"] if n == "mean of readings" else s["nmse"]["model"][n] for s in seeds]
         lines.append(f"{'':<26}{'  per seed':<14}" + "".join(
