@@ -107,8 +107,15 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
-def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> float:
-    """Train (unless a finished run is there); returns the training wall time, s (0 if it was there)."""
+TIMING = "bench_train.json"
+"""Beside a run's checkpoint: how long its training took, so that a later call that only scores reports it."""
+
+
+def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> tuple[float | None, bool]:
+    """Train (unless a finished run is there); returns (the training wall time, s (None: not known), whether it
+    trained now)."""
+    from plants.files import write_json
+    from worldmodel.results import cpu_model
     from worldmodel.training import checkpoint
     from worldmodel.training.data import load
     from worldmodel.training.trainer import train
@@ -117,14 +124,17 @@ def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> flo
     if ck.exists() and not again:
         state = checkpoint.load(ck)
         if int(state["step"]) == cfg.train.steps and checkpoint.run_config(state, ck) == cfg:
-            return 0.0
+            timing = out / TIMING
+            return (json.loads(timing.read_text())["wall_s"] if timing.exists() else None), False
     if out.exists():
         import shutil
 
         shutil.rmtree(out)
     t0 = time.perf_counter()
     train(load(data, cfg.data, cfg.train.seq), out, cfg, progress=not quiet, log=lambda s: None)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    write_json(out / TIMING, {"wall_s": wall, "cpu": cpu_model()})
+    return wall, True
 
 
 def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
@@ -286,26 +296,31 @@ def main() -> int:
         suite = SUITES[name]
         data = simulate(suite, args.out / name / "data", args.quiet)
         for split in suite["splits"]:
-            seeds, wall = [], []
+            seeds, wall, fresh = [], [], []
             for seed in range(args.seeds):
                 cfg = run_config(args.budget, seed, split, suite["context"], args.train_steps, overrides)
                 run = args.out / name / f"split-{split}" / f"{variant}-seed-{seed}"
-                wall.append(train_one(data, run, cfg, args.again, args.quiet))
+                w, now = train_one(data, run, cfg, args.again, args.quiet)
+                wall.append(w)
+                fresh.append(now)
                 seeds.append(score_one(run / "checkpoint.pt", data, suite, seed))
             lines, ok = targets(suite, seeds)
             all_ok &= ok
             key = f"{name} split {split}"
-            results[key] = {"seeds": seeds, "targets": lines, "pass": ok, "train_wall_s": wall}
+            results[key] = {"seeds": seeds, "targets": lines, "pass": ok, "train_wall_s": wall,
+                            "trained_now": fresh}
             text = f"{key}: normalised MSE, mean ± std over {args.seeds} seeds\n{table(seeds)}\n" + "\n".join(lines)
             print(text, flush=True)
-            sections.append(f"### {key}\n\n" + code(text))
+            sections.append(f"#### {key}\n\n" + code(text))
     wall = time.perf_counter() - started
-    trained = [w for r in results.values() for w in r["train_wall_s"] if w > 0]
-    reused = sum(len(r["train_wall_s"]) for r in results.values()) - len(trained)
-    summary = (f"{'all targets met' if all_ok else 'targets not met'}; {wall / 60:.1f} min on {cpu_model()} "
-               f"({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''}): {len(trained)} "
-               f"models trained" + (f", median {np.median(trained):.0f} s each" if trained else "")
-               + (f", {reused} found trained and only scored" if reused else ""))
+    walls = [w for r in results.values() for w in r["train_wall_s"] if w is not None]
+    now = sum(f for r in results.values() for f in r["trained_now"])
+    total = sum(len(r["train_wall_s"]) for r in results.values())
+    summary = (f"{'all targets met' if all_ok else 'targets not met'}; this call {wall / 60:.1f} min on "
+               f"{cpu_model()} ({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''}), "
+               f"{now} of {total} models trained in it, the others found trained and scored again; training "
+               + (f"took {np.median(walls):.0f} s per model (median of {len(walls)}), {sum(walls) / 60:.1f} min "
+                  f"in all" if walls else "time not recorded"))
     print(summary)
     args.out.mkdir(parents=True, exist_ok=True)
     from plants.files import write_json
