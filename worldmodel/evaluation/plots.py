@@ -33,15 +33,24 @@ def _curve(values) -> np.ndarray:
 
 
 def nmse_vs_horizon(report: dict, path: Path) -> None:
-    """Normalised MSE (log scale) against horizon 1..H for every entry of ``report["models"]``."""
-    channels = list(report["data"]["channels"])
-    panels = [("all dimensions", None)] + ([(t, t) for t in channels] if len(channels) > 1 else [])
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.0), squeeze=False)
+    """Normalised MSE (log scale) against horizon 1..H for every entry of ``report["models"]``: the mean over
+    readings, then one panel per reading (at most 4 panels a row)."""
+    from .readings import short_name
+
+    readings = list(report["data"]["readings"])
+    panels = [("mean of readings", None)] + ([(short_name(r, readings), r) for r in readings]
+                                             if len(readings) > 1 else [])
+    cols = min(4, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, grid = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False, constrained_layout=True)
+    axes = grid.reshape(1, -1)
+    for ax in axes[0][len(panels):]:
+        ax.set_visible(False)
     H = report["config"]["horizon"]
     h = np.arange(1, H + 1)
-    for ax, (title, topic) in zip(axes[0], panels):
+    for ax, (title, reading) in zip(axes[0], panels):
         for name, entry in report["models"].items():
-            spread = entry["nmse"] if topic is None else entry["channels"][topic]["nmse"]
+            spread = entry["nmse"] if reading is None else entry["readings"][reading]["nmse"]
             mean = _curve(spread["mean"])
             style = {"persistence": ":", "arx": "--"}.get(entry["kind"], "-")
             (line,) = ax.plot(h, mean, style, lw=1.6, label=name)
