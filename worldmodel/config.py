@@ -57,13 +57,13 @@ class ModelConfig:
     (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal components of its normalised columns on the training split
     (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
     noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
-    prior_recon: float = 1.0
+    prior_recon: float = 3.0
     """Weight of a second reconstruction term: o_t decoded from a prior sample z_t ~ p(z_t | h_t) instead of the
     posterior's (PlaNet's overshooting at distance 1; 0: DreamerV3, whose decoders only ever see posterior
     samples). It trains the prior and the decoders so that what imagination decodes is the observation, not the
-    part of it no prior can foresee that a posterior sample carries (the readings' noise). With it the reactor's
-    5 to 50-step forecasts vary less across training seeds and the coolant flow's noise is no longer encoded
-    (docs/results.md)."""
+    part of it no prior can foresee that a posterior sample carries (the readings' noise). On the reactor (3
+    seeds, docs/results.md) weight 1 made the 5 to 50-step forecasts vary less across seeds and stopped the
+    coolant flow's noise being encoded; weight 3 lowered every reading's error at every horizon against 1."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1

@@ -73,7 +73,7 @@ def add_train(sub) -> None:
                    help="decoders predict symlog of the normalised observation (default on; --no-decoder-symlog: "
                         "the normalised observation itself)")
     p.add_argument("--prior-recon", type=float, default=None, metavar="W",
-                   help="weight of the reconstruction from prior samples (overshooting at distance 1; default 1; 0: "
+                   help="weight of the reconstruction from prior samples (overshooting at distance 1; default 3; 0: "
                         "DreamerV3)")
     p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
     p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
