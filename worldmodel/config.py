@@ -42,7 +42,8 @@ class ModelConfig:
     """How the observation groups (channels) share the reconstruction loss: 'groups' (every group alike in total:
     a group's sum over its dimensions times O / (G size), O dimensions in G groups; a departure from DreamerV3) or
     'dims' (DreamerV3: every dimension alike, so a 128-wavelength spectrum outweighs 5 scalar readings 25 to 1,
-    and the jacket temperature and coolant inlet are barely learned: benchmarks/bench_accuracy.py, docs/results.md)."""
+    and the jacket temperature and coolant inlet are barely learned: benchmarks/bench_accuracy.py,
+    docs/results.md)."""
     decoder_action: bool = True
     """Decoders (and the reward and continue heads) also see the previous action a_{t-1}, the one h_t was formed
     from (a departure from DreamerV3, whose heads see (h, z) only): a reading that shows the applied input, such
@@ -54,16 +55,18 @@ class ModelConfig:
     not needed)."""
     decoder_basis: int = 0
     """0: every observation group is decoded column by column (DreamerV3). k > 0: a group of at least 32 columns
-    (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal components of its normalised columns on the training split
-    (``WorldModel.fit_bases``), and its loss is measured in that subspace: a spectrum's per-wavelength white
-    noise, which no latent can predict, is then not a target the posterior is pushed to encode."""
+    (and more than k; ``world_model.BASIS_MIN_COLUMNS``) is decoded as k coefficients on the leading principal
+    components of its normalised columns on the training split (``WorldModel.fit_bases``), and its loss is
+    measured in that subspace: a spectrum's per-wavelength white noise, which no latent can predict, is then not
+    a target the posterior is pushed to encode."""
     prior_recon: float = 3.0
     """Weight of a second reconstruction term: o_t decoded from a prior sample z_t ~ p(z_t | h_t) instead of the
     posterior's (PlaNet's overshooting at distance 1; 0: DreamerV3, whose decoders only ever see posterior
     samples). It trains the prior and the decoders so that what imagination decodes is the observation, not the
     part of it no prior can foresee that a posterior sample carries (the readings' noise). On the reactor (3
     seeds, docs/results.md) weight 1 made the 5 to 50-step forecasts vary less across seeds and stopped the
-    coolant flow's noise being encoded; weight 3 lowered every reading's error at every horizon against 1."""
+    coolant flow's noise being encoded; weight 3, against 1, lowered the error of every reading at horizons 1, 5,
+    20 and 50 but the coolant flow's at 50 (0.770 against 0.768: that reading is noise)."""
     kl_dyn: float = 0.5
     """Weight of the dynamics term KL(sg(posterior) || prior), which trains the prior."""
     kl_rep: float = 0.1

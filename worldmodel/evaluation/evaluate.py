@@ -12,8 +12,8 @@ posterior samples and imagines with prior samples (``--seed`` fixes the draws). 
 predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
 step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
 the samples scored (coverage, CRPS, sharpness) add Gaussian noise of the one-step errors on the context, with
-their covariance across dimensions (``one_step_errors``; ``observation_noise`` off: the latent samples alone). ARX samples add its Gaussian
-one-step residual noise; persistence has no distribution.
+their covariance across dimensions (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
+ARX samples add its Gaussian one-step residual noise; persistence has no distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
 (:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
@@ -234,8 +234,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     """Evaluate the checkpoints (name or None, path; the first defines the split) on ``data_paths``.
 
     Returns (report: the metrics.json dict, arrays: what the plots need {"context_obs" (N, C, O), "truth"
-    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}, "latent" {world model: its samples
-    before the observation noise (K, N, H, O)}, "readings" [Reading]}).
+    (N, H, O), "runs" (N,), "points" {name: (N, H, O)}, "samples" {name: (K, N, H, O)}, "latent" {world model:
+    its samples before the observation noise (K, N, H, O)}, "readings" [Reading]}).
     """
     from plants.recording import find
 

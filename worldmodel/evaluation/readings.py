@@ -5,7 +5,7 @@ one spectrum. A scalar field's score is the normalised MSE of its column. A vect
 spectrum, a joint-position vector) is one reading too, scored in the space of its leading principal components:
 
     x~ = (x - mean) / std                     per column, the training split's statistics
-    c  = (x~ - m) @ V_k                       V_k (n, k): the leading eigenvectors of cov(x~) on the training split
+    c  = x~ @ V_k                             V_k (n, k): the leading eigenvectors of cov(x~) on the training split
     nmse = sum_j (c_pred,j - c_true,j)^2 / sum_j lambda_j      lambda_j: their eigenvalues
 
 k is the fewest components that explain ``EXPLAINED`` of the field's normalised variance (at most
@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plants.recording import Columns
+from worldmodel.model.world_model import principal_axes
 
 EXPLAINED = 0.99
 """Share of a vector field's normalised variance its leading components must explain."""
@@ -39,8 +40,6 @@ class Reading:
     columns: slice
     basis: np.ndarray | None = None
     """(n, k) leading eigenvectors of the field's normalised covariance; None for a scalar."""
-    center: np.ndarray | None = None
-    """(n,) mean of the normalised field on the training split (0 up to rounding)."""
     variance: np.ndarray | None = None
     """(k,) their eigenvalues: the variance of each component on the training split."""
     explained: float = 1.0
@@ -55,7 +54,7 @@ class Reading:
         out = {"columns": [self.columns.start, self.columns.stop], "components": self.components,
                "explained": float(self.explained)}
         if self.basis is not None:
-            out.update(basis=self.basis.tolist(), center=self.center.tolist(), variance=self.variance.tolist())
+            out.update(basis=self.basis.tolist(), variance=self.variance.tolist())
         return out
 
 
@@ -67,8 +66,8 @@ def from_described(described: dict[str, dict]) -> list[Reading]:
         if "basis" not in d:
             out.append(Reading(name, s))
         else:
-            out.append(Reading(name, s, np.asarray(d["basis"], np.float64), np.asarray(d["center"], np.float64),
-                               np.asarray(d["variance"], np.float64), float(d["explained"])))
+            out.append(Reading(name, s, np.asarray(d["basis"], np.float64), np.asarray(d["variance"], np.float64),
+                               float(d["explained"])))
     return out
 
 
@@ -83,26 +82,18 @@ def fit(columns: Columns, train_obs: list[np.ndarray], obs_mean: np.ndarray, obs
             out.append(Reading(name, s))
             continue
         x = np.concatenate([np.asarray(o[:, s], np.float64) for o in train_obs])
-        x = (x - obs_mean[s]) / obs_std[s]
-        center = x.mean(0)
-        w, v = np.linalg.eigh(np.cov((x - center).T) if len(x) > 1 else np.eye(col.size))
-        w, v = np.clip(w[::-1], 0, None), v[:, ::-1]
+        _, w, v = principal_axes((x - obs_mean[s]) / obs_std[s])
         total = w.sum()
         share = np.cumsum(w) / total if total > 0 else np.ones_like(w)
         k = int(min(max_components, col.size, np.searchsorted(share, explained - 1e-12) + 1))
-        out.append(Reading(name, s, v[:, :k].copy(), center, np.maximum(w[:k], 1e-12), float(share[k - 1])))
+        out.append(Reading(name, s, v[:, :k].copy(), np.maximum(w[:k], 1e-12), float(share[k - 1])))
     return out
 
 
-def project(x: np.ndarray, reading: Reading, obs_mean: np.ndarray, obs_std: np.ndarray) -> np.ndarray:
-    """A reading's coordinates, x (..., O) physical -> (..., k): the normalised column of a scalar, the principal
-    component scores of a vector field, each divided by its training standard deviation."""
-    c = _coords(np.asarray(x, np.float64) - obs_mean, reading, obs_std)
-    return c if reading.basis is None else c - (reading.center @ reading.basis) / np.sqrt(reading.variance)
-
-
 def _coords(x: np.ndarray, reading: Reading, obs_std: np.ndarray) -> np.ndarray:
-    """``project`` up to a constant offset (which differences, intervals and step changes do not see)."""
+    """A reading's coordinates up to a constant offset (which differences, intervals and step changes do not
+    see): x (..., O) physical -> (..., k), the normalised column of a scalar, a vector field's principal component
+    scores, each divided by its training standard deviation."""
     s = reading.columns
     xn = np.asarray(x, np.float64)[..., s] / obs_std[s]
     return xn if reading.basis is None else (xn @ reading.basis) / np.sqrt(reading.variance)

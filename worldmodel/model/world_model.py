@@ -92,6 +92,21 @@ class _LatentLinear(torch.autograd.Function):
         return dh, dz, None, dw, None
 
 
+def principal_axes(x):
+    """Principal axes of rows x (N, n) numpy: (mean (n,), variances (n,) descending and >= 0, eigenvectors (n, n)
+    as columns in the same order, each signed so that its largest entry is positive: the same data, the same
+    axes). The covariance is the sample one (ddof 1); a single row gives zero variances and the unit axes."""
+    import numpy as np
+
+    x = np.asarray(x, np.float64)
+    center = x.mean(0)
+    if len(x) < 2:
+        return center, np.zeros(x.shape[1]), np.eye(x.shape[1])
+    w, v = np.linalg.eigh(np.cov((x - center).T).reshape(x.shape[1], x.shape[1]))
+    w, v = np.clip(w[::-1], 0, None), v[:, ::-1]
+    return center, w, v * np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
+
+
 BASIS_MIN_COLUMNS = 32
 """With ``decoder_basis``, groups of at least this many columns (a spectrum) are decoded on a basis; narrower
 ones (a channel of a few distinct sensors) column by column."""
@@ -213,8 +228,7 @@ class WorldModel(nn.Module):
     def fit_bases(self, train_obs: list) -> None:
         """The principal basis of every group in ``bases``: the leading ``decoder_basis`` eigenvectors of the
         covariance of its normalised columns over the training runs ``train_obs`` ([(T, O)] physical; call
-        ``set_normalisation`` first), and their mean. Deterministic: each eigenvector's sign makes its largest
-        entry positive."""
+        ``set_normalisation`` first), and their mean (``principal_axes``: deterministic signs)."""
         import numpy as np
 
         start = 0
@@ -223,10 +237,8 @@ class WorldModel(nn.Module):
                 cols = slice(start, start + size)
                 mean, std = self.obs_mean[cols].double().cpu().numpy(), self.obs_std[cols].double().cpu().numpy()
                 x = np.concatenate([(np.asarray(o, np.float64)[:, cols] - mean) / std for o in train_obs])
-                center = x.mean(0)
-                _, v = np.linalg.eigh(np.cov((x - center).T))
-                v = v[:, ::-1][:, :self.cfg.decoder_basis]
-                v = v * np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
+                center, _, v = principal_axes(x)
+                v = v[:, :self.cfg.decoder_basis]
                 getattr(self, f"basis_{name}").copy_(torch.as_tensor(v.copy(), dtype=torch.float32))
                 getattr(self, f"center_{name}").copy_(torch.as_tensor(center, dtype=torch.float32))
             start += size
@@ -318,10 +330,10 @@ class WorldModel(nn.Module):
         h, z = post["h"], post["z"]
         index = self._latent_index(post)
         post_probs = post.pop("post_probs", None)  # the posterior's (softmax, unimix) where the dynamics made them
-        raw = self._decode_latent(h, z, index, a_prev)
+        hd = h if a_prev is None else torch.cat([h, a_prev.to(h.dtype)], -1)  # what every head reads besides z
+        raw = self._decode_latent(hd, z, index)
         out = {"post": post, "prior": prior, "raw": raw, "pred": self.to_physical(raw), "state": last,
                "a_prev": a_prev}
-        hd = h if a_prev is None else torch.cat([h, a_prev.to(h.dtype)], -1)  # what the heads read besides z
         if self.cfg.stochastic == "categorical":
             out["kl_terms"] = latent.kl_terms(post["post"], prior, self.cfg, post_probs)
             out["kl"] = latent.kl_of_terms(*out["kl_terms"])
