@@ -3,7 +3,9 @@
 ``read(path)`` loads one file; ``read_many(paths)`` loads files and folders (searched recursively for ``*.mcap``)
 and keeps the decoded arrays in a cache keyed by every file's path, size and modification time, so a second load
 of the same data is a single file read. Problems raise :class:`RecordingError` with a one-line message that names
-the file and says what to do; a truncated file is read up to its last complete chunk and flagged.
+the file and says what to do; every chunk's CRC is checked (:mod:`.integrity`), and a damaged span raises, or is
+left out and reported where the caller asks for that; a truncated file is read up to its last complete chunk and
+flagged.
 """
 
 from __future__ import annotations
@@ -19,16 +21,15 @@ from pathlib import Path
 import numpy as np
 from mcap.records import Channel as McapChannel
 from mcap.records import Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
 from plants.files import replacing
 
-from . import codec
+from . import codec, integrity
 from .columns import sample_period_s
 from .schema import ChannelSpec, message_class_from_schema
 from .writer import FORMAT_VERSION, METADATA_NAME
 
-MAGIC = b"\x89MCAP0\r\n"
+MAGIC = integrity.MAGIC
 CACHE_VERSION = 1
 """Bump when the decoded layout changes, so that old cache entries are not used."""
 
@@ -89,6 +90,8 @@ class Recording:
     schemas: dict[str, str] = field(default_factory=dict)
     truncated: bool = False
     warnings: list[str] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)
+    """The damaged spans left out (``read(..., damaged="skip")``), one line each."""
 
     def channel(self, topic: str) -> Channel:
         if topic not in self.channels:
@@ -141,51 +144,66 @@ def check_magic(path: str | os.PathLike, head: bytes | None = None) -> None:
         raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
 
-def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite: bool = True) -> Recording:
+DAMAGED = ("error", "skip")
+"""What :func:`read` does with a damaged span: raise, or leave it out, read the rest and report it."""
+
+
+def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite: bool = True,
+         damaged: str = "error") -> Recording:
     """Read one recording. topics: the numeric channels to require and decode (default: all of them).
 
+    Every chunk's CRC is checked, and the summary section's (and the data section's, where its writer stored
+    one). damaged: what a damaged span (a chunk that fails its CRC or does not decompress or parse, a damaged
+    record length, a summary that fails its CRC) does: ``"error"`` raises RecordingError naming the first one,
+    ``"skip"`` leaves it out, reads everything else and lists it in ``Recording.damaged`` and ``warnings``.
     Raises RecordingError for a missing or non-MCAP file, an unknown format version, missing channels, or
-    (with check_finite) NaN/inf values in a numeric channel.
+    (with check_finite) NaN/inf values in a numeric channel. A truncated file (no footer) is read up to its last
+    complete record and flagged ``truncated``.
     """
+    if damaged not in DAMAGED:
+        raise ValueError(f"damaged must be one of {', '.join(DAMAGED)}, not {damaged!r}")
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
     size = path.stat().st_size
     with open(path, "rb") as f:
-        head = f.read(len(MAGIC))
-        f.seek(max(0, size - len(MAGIC)))
-        tail = f.read(len(MAGIC))
-    check_magic(path, head)
-    truncated = size < 2 * len(MAGIC) or tail != MAGIC
+        check_magic(path, f.read(len(MAGIC)))
+        try:
+            walked = integrity.walk(f, size)
+        except integrity.UnsupportedCompression as exc:
+            raise RecordingError(f"{path}: its chunks use {exc} compression, which this installation cannot "
+                                 f"decompress") from None
+    truncated = walked.truncated
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, McapChannel] = {}
     messages: dict[int, list[Message]] = {}
     metadata_raw: dict[str, str] | None = None
-    error = None
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, Message):
-                    messages.setdefault(record.channel_id, []).append(record)
-                elif isinstance(record, McapChannel):
-                    channels[record.id] = record
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Metadata) and record.name == METADATA_NAME:
-                    metadata_raw = dict(record.metadata)
-        except Exception as exc:  # noqa: BLE001 - any damage ends the read: keep what came before
-            error = exc
-            truncated = True
+    for record in walked.summary_records + walked.records:  # the summary's copies first, for damaged chunks
+        if isinstance(record, Message):
+            messages.setdefault(record.channel_id, []).append(record)
+        elif isinstance(record, McapChannel):
+            channels[record.id] = record
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+            metadata_raw = dict(record.metadata)
+    topic_of = {c.id: c.topic for c in channels.values()}
+    spans = [d.describe(topic_of) for d in walked.damage]
+    if spans and (damaged == "error" or metadata_raw is None):
+        more = f" (and {len(spans) - 1} more damaged span(s))" if len(spans) > 1 else ""
+        raise RecordingError(f"{path}: damaged {spans[0]}{more}; re-record the run or leave the file out")
     if metadata_raw is None:
-        if error is not None:
-            raise RecordingError(f"{path}: damaged MCAP file with nothing readable ({type(error).__name__})")
+        if truncated:
+            raise RecordingError(f"{path}: damaged MCAP file with nothing readable (it ends before its "
+                                 f"'{METADATA_NAME}' metadata record)")
         raise RecordingError(f"{path}: MCAP file without a '{METADATA_NAME}' metadata record: not a worldmodel "
                              f"recording (see docs/recording-format.md)")
     metadata = decode_metadata(metadata_raw)
     check_version(path, metadata)
 
-    rec = Recording(str(path), metadata, {}, truncated=truncated)
+    rec = Recording(str(path), metadata, {}, truncated=truncated, damaged=spans)
+    rec.warnings.extend(f"{path}: damaged {d}; left out" for d in spans)
     by_topic = {c.topic: c for c in channels.values()}
     for c in channels.values():
         rec.message_counts[c.topic] = len(messages.get(c.id, []))
