@@ -126,11 +126,13 @@ def test_not_mcap_and_damage(tmp_path, reactor_file):
     with pytest.raises(RecordingError, match="not an MCAP file"):
         Follower(bad).poll()
     data = bytearray(reactor_file.read_bytes())
-    # a record length of 2^40 right after the magic: damage, reported, and the stream ends there
+    # a record length of 2^40 right after the magic: damage, raised, or reported and the stream ends there
     data[9:17] = (1 << 40).to_bytes(8, "little")
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(data))
-    up = Follower(damaged).poll()
+    with pytest.raises(RecordingError, match="damaged record at byte 8"):
+        Follower(damaged).poll()
+    up = Follower(damaged, damaged="skip").poll()
     assert up.finished and len(up.problems) == 1 and "damaged record at byte 8" in up.problems[0]
 
 

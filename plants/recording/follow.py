@@ -3,9 +3,11 @@
 A :class:`Follower` keeps a file offset. Each :meth:`Follower.poll` reads the bytes that arrived since the last
 one, parses every complete MCAP record (top-level records and the records inside complete chunks), and returns
 the new samples per channel as columns. A record that is not complete yet (a file that ends mid-record, because
-the writer is still at work or stopped) stays pending until its remaining bytes arrive. The footer ends the
-stream. A writer that works under a temporary name (``run-NNNNN.mcap.tmp-PID``, see :mod:`.writer`) is followed
-through that file when the final name does not exist yet; the rename at its end does not disturb the reading.
+the writer is still at work or stopped) stays pending until its remaining bytes arrive. Every chunk's CRC is
+checked: a damaged chunk raises RecordingError, or, with ``damaged="skip"``, is left out and reported in the
+update's ``problems`` while the chunks after it are read. The footer ends the stream. A writer that works under
+a temporary name (``run-NNNNN.mcap.tmp-PID``, see :mod:`.writer`) is followed through that file when the final
+name does not exist yet; the rename at its end does not disturb the reading.
 The monitor aligns the channels' samples into time steps (``worldmodel.monitoring.align``).
 """
 
@@ -20,11 +22,10 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
-from mcap.records import Chunk, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Message, Metadata, Schema
 
-from . import codec
-from .reader import MAGIC, RecordingError, check_magic, check_version, decode_metadata
+from . import codec, integrity
+from .reader import DAMAGED, MAGIC, RecordingError, check_magic, check_version, decode_metadata
 from .schema import ChannelSpec, message_class_from_schema
 from .writer import METADATA_NAME
 
@@ -46,7 +47,8 @@ class Update:
     events: list[dict] = field(default_factory=list)
     """Messages of event channels: {"topic", "t_s", and the event's fields (kind, name, magnitude, ...)}."""
     problems: list[str] = field(default_factory=list)
-    """Damage found in this update (one line each); the stream ends there."""
+    """Damage found in this update (one line each), with ``damaged="skip"``: a damaged chunk is left out and the
+    stream goes on; damage to the record framing (or payloads that do not decode) ends it."""
     finished: bool = False
     """The footer was read (or damage ended the stream): nothing more will come."""
     new_bytes: int = 0
@@ -57,10 +59,19 @@ class Update:
 
 
 class Follower:
-    """Incremental reader of one recording that may still be growing. Not thread-safe; one reader per file."""
+    """Incremental reader of one recording that may still be growing. Not thread-safe; one reader per file.
 
-    def __init__(self, path: str | os.PathLike):
+    damaged: ``"error"``: damage raises RecordingError from :meth:`poll`; ``"skip"``: it is reported in the
+    update's ``problems`` (a damaged chunk is left out and the stream goes on, other damage ends it)."""
+
+    def __init__(self, path: str | os.PathLike, damaged: str = "error"):
+        if damaged not in DAMAGED:
+            raise ValueError(f"damaged must be one of {', '.join(DAMAGED)}, not {damaged!r}")
         self.path = Path(path)
+        self.damaged = damaged
+        self._chunks = 0
+        self._orphans: dict[int, list[Message]] | None = None
+        self._foreign: set[int] = set()
         self.file: Path | None = None
         """The file actually read: ``path``, or the writer's temporary file while ``path`` does not exist."""
         self._fd: int | None = None
@@ -132,9 +143,12 @@ class Follower:
             if end > len(buf):
                 break  # the rest of this record has not arrived yet
             try:
-                self._record(opcode, buf[pos + 9:end], length, pending, up)
+                self._record(opcode, buf[pos + 9:end], length, pending, up, self._offset - len(buf) + pos)
             except RecordingError:
                 raise
+            except integrity.UnsupportedCompression as exc:
+                raise RecordingError(f"{self.file}: its chunks use {exc} compression, which this installation "
+                                     f"cannot decompress") from None
             except Exception as exc:  # noqa: BLE001 - damaged bytes of any kind end the stream, data so far kept
                 self._damage(up, f"{self.file}: damaged record at byte {self._offset - len(buf) + pos} "
                                  f"({type(exc).__name__}); stopped reading there")
@@ -145,14 +159,29 @@ class Follower:
         up.finished = self.finished
         return up
 
-    def _damage(self, up: Update, line: str) -> None:
+    def _damage(self, up: Update, line: str, ends: bool = True) -> None:
+        """Damage: raised (``damaged="error"``) or reported; ``ends``: nothing after it can be read."""
+        if self.damaged == "error":
+            raise RecordingError(line)
         up.problems.append(line)
-        self.finished = True
+        self.finished = self.finished or ends
 
-    def _record(self, opcode: int, content: bytes, length: int, pending: dict, up: Update) -> None:
+    def _record(self, opcode: int, content: bytes, length: int, pending: dict, up: Update, offset: int) -> None:
         stream = ReadDataStream(BytesIO(content))
         if opcode == Opcode.CHUNK:
-            for r in breakup_chunk(Chunk.read(stream)):
+            index, self._chunks = self._chunks, self._chunks + 1
+            try:
+                records = integrity.chunk_records(content)
+            except integrity.Bad as exc:
+                where = integrity.Damage(f"chunk {index}", str(exc), offset, offset + 9 + length,
+                                         *integrity.chunk_times(content)).describe()
+                if self.damaged == "error":
+                    raise RecordingError(f"{self.file}: damaged {where}; re-record the run or leave the file out")
+                self._damage(up, f"{self.file}: damaged {where}; left out", ends=False)
+                if self._orphans is None:  # from now on, messages of channels not declared yet wait for the
+                    self._orphans = {}  # summary's copies of the channel records (lost with the damaged chunk)
+                return
+            for r in records:
                 self._inner(r, pending, up)
         elif opcode == Opcode.MESSAGE:
             self._inner(Message.read(stream, length), pending, up)
@@ -175,18 +204,23 @@ class Follower:
             if record.channel_id in self._specs or record.channel_id in self._event_classes:
                 pending.setdefault(record.channel_id, []).append(record)
                 self.messages += 1
+            elif self._orphans is not None and record.channel_id not in self._foreign:
+                self._orphans.setdefault(record.channel_id, []).append(record)
         elif isinstance(record, Schema):
             self._schemas[record.id] = record
         elif isinstance(record, McapChannel):
             schema = self._schemas.get(record.schema_id)
             spec = ChannelSpec.from_metadata(record.topic, schema.name if schema else "", dict(record.metadata))
             if spec is None or schema is None:
+                self._foreign.add(record.id)
                 return  # a channel of another tool (e.g. the Foxglove log): not followed
             if spec.role == "event" or not spec.numeric:
                 self._event_classes[record.id] = (spec, message_class_from_schema(spec.message, schema.data))
             else:
                 self._specs[record.id] = spec
             self.channels[spec.topic] = up.channels[spec.topic] = spec
+            for m in (self._orphans or {}).pop(record.id, []):  # declared in a damaged chunk, again in the summary
+                self._inner(m, pending, up)
 
     def _decode(self, pending: dict[int, list[Message]], up: Update) -> None:
         for cid, msgs in pending.items():

@@ -90,9 +90,9 @@ class RunMonitor:
     channels into steps, fill gaps and note them as events, score, and append the scores to a CSV file."""
 
     def __init__(self, path, model, cal, describe: dict, device: str = "cpu", stall_steps: int = 20,
-                 stall_seconds: float = 5.0, csv_path: Path | None = None):
+                 stall_seconds: float = 5.0, csv_path: Path | None = None, damaged: str = "error"):
         self.path, self.name = Path(path), Path(path).name.removesuffix(".mcap")
-        self.follower = Follower(path)
+        self.follower = Follower(path, damaged)  # "skip": a damaged chunk becomes an event and the run goes on
         self.model, self.cal = model, cal
         self.columns = Columns.of(describe["columns"])
         self.obs_topics, self.action_topics = list(describe["obs_topics"]), list(describe["action_topics"])
@@ -309,7 +309,8 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
     summaries: list[dict] = []
     for path in paths:
         run = RunMonitor(path, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
-                         csv_path=scores_dir / f"{Path(path).name.removesuffix('.mcap')}.scores.csv")
+                         csv_path=scores_dir / f"{Path(path).name.removesuffix('.mcap')}.scores.csv",
+                         damaged="skip" if cfg.follow else "error")
         summaries.append(run.summary())
 
         def changed(run=run) -> None:
