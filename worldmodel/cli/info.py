@@ -21,7 +21,8 @@ def _describe(rec) -> dict:
         "path": rec.path, "format_version": meta.get("format_version"), "plant": meta.get("plant"),
         "run_index": meta.get("run_index"), "seed": meta.get("seed"), "steps": meta.get("steps"),
         "sample_period_s": meta.get("sample_period_s"), "duration_s": rec.duration_s, "policy": meta.get("policy"),
-        "faults": meta.get("faults", []), "truncated": rec.truncated, "warnings": rec.warnings,
+        "faults": meta.get("faults", []), "truncated": rec.truncated, "damaged": rec.damaged,
+        "warnings": rec.warnings,
         "channels": [{"topic": t, "schema": rec.schemas.get(t, ""), "messages": n,
                       "role": rec.channels[t].role if t in rec.channels else None,
                       "fields": ({f.name: {"unit": f.unit, "shape": list(f.shape)} for f in rec.channels[t].spec.fields}
@@ -44,7 +45,8 @@ def _print_run(d: dict) -> None:
           f"format {d['format_version']}")
     period = d["sample_period_s"] or 0
     print(f"  {d['steps']} steps every {period:g} s, duration {_duration(d['duration_s'])}"
-          + ("  (TRUNCATED)" if d["truncated"] else ""))
+          + ("  (TRUNCATED)" if d["truncated"] else "")
+          + (f"  (DAMAGED: {len(d['damaged'])} span(s) left out)" if d["damaged"] else ""))
     print("  channels:")
     for c in d["channels"]:
         fields = ", ".join(f"{n}{'[' + 'x'.join(map(str, f['shape'])) + ']' if f['shape'] else ''}"
@@ -73,7 +75,7 @@ def cmd_info(args) -> int:
     runs, errors = [], []
     for f in files:
         try:
-            runs.append(_describe(read(f, check_finite=True)))
+            runs.append(_describe(read(f, check_finite=True, damaged="skip")))  # damaged spans: warnings
         except RecordingError as exc:
             if len(files) == 1:
                 raise
@@ -123,6 +125,6 @@ def _print_folder(path, runs, errors, show_all) -> None:
         else:
             what = f"return {r['return']:.4g}" if r["return"] is not None else ""
         print(f"    {Path(r['path']).name}  {r['steps']} steps  {r['policy']:<8} {what}"
-              + (" TRUNCATED" if r["truncated"] else ""))
+              + (" TRUNCATED" if r["truncated"] else "") + (" DAMAGED" if r["damaged"] else ""))
     if len(runs) > len(shown):
         print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
