@@ -138,13 +138,31 @@ def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
     act_all = np.concatenate([ep.action for ep in train])
     spec = DataSpec(groups, act_all.shape[1], has_reward=reward_topics != (),
                     has_continue=bool(reward_topics) and train[0].cont is not None)
-    return Dataset(spec, obs_topics, action_topics, columns, train, val,
-                   obs_all.mean(0), _std(obs_all), act_all.mean(0), _std(act_all), warnings)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, in one line
+        stats = obs_all.mean(0), _std(obs_all), act_all.mean(0), _std(act_all)
+    _check_finite(stats, columns.labels(), Columns.of_recording(first, action_topics).labels(), train)
+    return Dataset(spec, obs_topics, action_topics, columns, train, val, *stats, warnings)
 
 
 def _std(x: np.ndarray) -> np.ndarray:
     s = x.std(0)
     return np.where(s > 1e-6 * (np.abs(x).mean(0) + 1e-12), s, 1.0).astype(np.float32)
+
+
+def _check_finite(stats, obs_labels: list[str], action_labels: list[str], train: list[Episode]) -> None:
+    """Raise DataError, naming the column and the run with its largest value, where a normalisation statistic
+    (obs_mean, obs_std, act_mean, act_std) is not finite: values too large for float32 arithmetic."""
+    for name, values, labels, key in zip(("obs_mean", "obs_std", "act_mean", "act_std"), stats,
+                                         (obs_labels, obs_labels, action_labels, action_labels),
+                                         ("obs", "obs", "action", "action")):
+        bad = np.flatnonzero(~np.isfinite(values))
+        if len(bad):
+            col = int(bad[0])
+            run = max(train, key=lambda ep: float(np.abs(getattr(ep, key)[:, col].astype(np.float64)).max()))
+            peak = float(np.abs(getattr(run, key)[:, col].astype(np.float64)).max())
+            more = f" (and {len(bad) - 1} more columns)" if len(bad) > 1 else ""
+            raise DataError(f"{name} of {labels[col]} is not finite{more}: its values reach {peak:.3g} (in "
+                            f"{run.name}), too large to train on; check or leave out that run")
 
 
 class SequenceSampler:
