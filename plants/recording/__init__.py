@@ -9,6 +9,7 @@ This package is the only code that knows the MCAP byte layout. Writers use :clas
 - ``columns``: the column and sample-clock value objects (Column, Columns)
 - ``writer``: one run to one MCAP file, atomically
 - ``reader``: read, read_many, the decoded-column cache
+- ``integrity``: checked reading of MCAP bytes (chunk, summary and data CRCs), damaged spans located
 - ``follow``: reading a file still being written
 """
 
