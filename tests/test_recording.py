@@ -242,3 +242,52 @@ def test_empty_folder_and_missing_path(tmp_path):
         read_many(tmp_path)
     with pytest.raises(RecordingError, match="no such file"):
         read_many(tmp_path / "absent")
+
+
+def test_the_cache_keeps_channels_that_omit_zero_fields(tmp_path):
+    """proto3 writers leave out fields equal to 0.0: such channels are cached like any other (the spec's message
+    class, built at run time, is never pickled), read back from the cache, and trained on."""
+    obs = ChannelSpec("/x", "ext.Obs", "observation", (FieldSpec("a", "K"), FieldSpec("v", shape=(3,), dtype="float32")))
+    act = ChannelSpec("/u", "ext.Valve", "action", (FieldSpec("q", "L/s"),))
+    data = tmp_path / "data"
+    data.mkdir()
+    for r in range(3):
+        u = (np.random.default_rng(r).random(40) < 0.5).astype(float)  # the valve shut (0.0) half of the time
+        with open(data / f"run-{r:05d}.mcap", "wb") as f:
+            w = Writer(f)
+            w.start()
+            w.add_metadata("worldmodel", {"format_version": f'"{FORMAT_VERSION}"'})
+            for spec, msgs in ((obs, [obs.message_class(a=0.0 if k % 3 else k, v=[k, 0, 1]) for k in range(40)]),
+                               (act, [act.message_class(q=q) for q in u])):
+                cid = w.register_channel(spec.topic, "protobuf",
+                                         w.register_schema(spec.message, "protobuf", spec.schema_data), spec.metadata())
+                for k, m in enumerate(msgs):
+                    w.add_message(cid, k * 10**9, m.SerializeToString(), k * 10**9)
+            w.finish()
+    first = read_many(data)
+    cache_root = Path(os.environ["WORLDMODEL_CACHE"])
+    assert [p.name for p in cache_root.iterdir() if ".tmp-" in p.name] == []
+    assert len(list(cache_root.iterdir())) == 1
+    second = read_many(data)
+    assert isinstance(second[2].channel("/u").data["q"], np.memmap)  # from the cache
+    np.testing.assert_array_equal(second[2].channel("/u").data["q"], first[2].channel("/u").data["q"])
+    np.testing.assert_array_equal(second[1].channel("/x").data["a"], [k if k % 3 == 0 else 0 for k in range(40)])
+    assert second[0].channel("/x").spec.message_class(a=1.0).a == 1.0  # rebuilt when first used
+    from worldmodel.cli import main
+    assert main(["train", str(data), "--out", str(tmp_path / "m"), "--obs", "/x", "--action", "/u", "--steps", "2",
+                 "--seq", "16", "--batch", "2", "--warmup", "1", "--deter", "8", "--hidden", "8", "--stoch", "2",
+                 "--classes", "2", "--context", "8", "--validate-every", "2", "--quiet"]) == 0
+    assert len(list(cache_root.iterdir())) == 1  # train read the same cache entry
+
+
+def test_a_cache_that_cannot_be_written_costs_speed_only(small_campaign, tmp_path, monkeypatch):
+    """Anything going wrong while the cache is written (here: the disk fills up) leaves no temporary folder."""
+    _, out, _ = small_campaign
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "save", full)
+    runs = read_many(out / "run-00000.mcap")
+    assert runs[0].metadata["run_index"] == 0
+    assert list(Path(os.environ["WORLDMODEL_CACHE"]).iterdir()) == []

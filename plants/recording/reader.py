@@ -296,14 +296,13 @@ def _save_cache(entry: Path, runs: list[Recording]) -> None:
             layout[topic] = (ch.spec, refs)
         skeletons.append((Recording(rec.path, rec.metadata, {}, rec.events, rec.message_counts, rec.schemas,
                                     rec.truncated, rec.warnings), layout))
+    names = {gkey: f"c{i}.npy" for i, gkey in enumerate(groups)}
+    index = pickle.dumps((names, skeletons), protocol=pickle.HIGHEST_PROTOCOL)  # fails before anything is written
     with replacing(entry) as tmp:
         tmp.mkdir(parents=True)
-        names = {}
-        for i, (gkey, parts) in enumerate(groups.items()):
-            names[gkey] = f"c{i}.npy"
+        for gkey, parts in groups.items():
             np.save(tmp / names[gkey], np.concatenate(parts) if parts else np.zeros(0))
-        with open(tmp / "index.pkl", "wb") as f:
-            pickle.dump((names, skeletons), f, protocol=pickle.HIGHEST_PROTOCOL)
+        (tmp / "index.pkl").write_bytes(index)
 
 
 def _load_cache(entry: Path) -> list[Recording]:
@@ -341,6 +340,6 @@ def read_many(paths, topics: list[str] | None = None, check_finite: bool = True,
         try:
             entry.parent.mkdir(parents=True, exist_ok=True)
             _save_cache(entry, runs)
-        except OSError:
-            pass  # a read-only or full cache folder costs speed, not correctness
+        except Exception:  # noqa: BLE001 - a cache that cannot be written (read-only, full) costs speed only
+            pass  # _save_cache leaves no temporary folder behind (plants.files.replacing)
     return runs

@@ -8,6 +8,7 @@ fields with a shape map to packed ``repeated`` fields. String fields map to ``st
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
@@ -68,6 +69,11 @@ class ChannelSpec:
             raise ValueError(f"channel {self.topic}: role must be one of {ROLES}")
         if "." not in self.message:
             raise ValueError(f"channel {self.topic}: message name needs a package, e.g. 'cstr.Sensors'")
+
+    def __getstate__(self) -> dict:
+        """Pickled (the decode cache) without the cached message class, a class built at run time that pickle
+        cannot store; it is rebuilt from the fields when first used."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @property
     def numeric(self) -> bool:
