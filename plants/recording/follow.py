@@ -179,7 +179,12 @@ class Follower:
             self._schemas[record.id] = record
         elif isinstance(record, McapChannel):
             schema = self._schemas.get(record.schema_id)
-            spec = ChannelSpec.from_metadata(record.topic, schema.name if schema else "", dict(record.metadata))
+            try:
+                spec = ChannelSpec.from_metadata(record.topic, schema.name if schema else "", dict(record.metadata),
+                                                 schema.data if schema else None)
+            except ValueError as exc:  # a field list this reader cannot decode: one line, like read()
+                self._damage(up, f"{self.file}: {exc}")
+                return
             if spec is None or schema is None:
                 return  # a channel of another tool (e.g. the Foxglove log): not followed
             if spec.role == "event" or not spec.numeric:

@@ -29,8 +29,9 @@ from .schema import ChannelSpec, message_class_from_schema
 from .writer import FORMAT_VERSION, METADATA_NAME
 
 MAGIC = b"\x89MCAP0\r\n"
-CACHE_VERSION = 1
-"""Bump when the decoded layout changes, so that old cache entries are not used."""
+CACHE_VERSION = 2
+"""Bump when the decoded layout changes, so that old cache entries are not used (2: channel specs carry their
+file's schema)."""
 
 
 class RecordingError(Exception):
@@ -92,7 +93,9 @@ class Recording:
 
     def channel(self, topic: str) -> Channel:
         if topic not in self.channels:
-            raise RecordingError(f"{self.path}: no channel {topic}; it has {', '.join(sorted(self.channels))}")
+            other = " (it is not numeric, or carries no worldmodel field list)" if topic in self.message_counts else ""
+            raise RecordingError(f"{self.path}: no channel {topic}{other}; it has "
+                                 f"{', '.join(sorted(self.channels)) or 'no numeric channels'}")
         return self.channels[topic]
 
     @property
@@ -139,6 +142,23 @@ def check_magic(path: str | os.PathLike, head: bytes | None = None) -> None:
             head = f.read(len(MAGIC))
     if head[:len(MAGIC)] != MAGIC:
         raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+
+
+def channel_spec(path, channel: McapChannel, schema: Schema | None) -> ChannelSpec | None:
+    """The layout of a channel as its metadata and schema record give it (field numbers and types from the
+    schema); None for a channel without a ``fields`` list (another tool's, such as the Foxglove log). Raises
+    RecordingError, one line naming the file and the channel, where the channel is not one this reader decodes."""
+    meta = dict(channel.metadata)
+    if "fields" in meta and (schema is None or schema.encoding != "protobuf" or channel.message_encoding != "protobuf"):
+        what = (f"message encoding {channel.message_encoding!r}" if channel.message_encoding != "protobuf" else
+                "no schema" if schema is None else f"schema encoding {schema.encoding!r}")
+        raise RecordingError(f"{path}: channel {channel.topic} has {what}; channels with a field list are protobuf "
+                             f"with a FileDescriptorSet schema (docs/recording-format.md)")
+    try:
+        return ChannelSpec.from_metadata(channel.topic, schema.name if schema else "", meta,
+                                         schema.data if schema else None)
+    except ValueError as exc:
+        raise RecordingError(f"{path}: {exc} (docs/recording-format.md)") from None
 
 
 def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite: bool = True) -> Recording:
@@ -198,8 +218,7 @@ def read(path: str | os.PathLike, topics: list[str] | None = None, check_finite:
 
     for topic in wanted:
         c = by_topic[topic]
-        spec = ChannelSpec.from_metadata(topic, schemas[c.schema_id].name if c.schema_id in schemas else "",
-                                         dict(c.metadata))
+        spec = channel_spec(path, c, schemas.get(c.schema_id))
         if spec is None:
             if topics is not None:
                 raise RecordingError(f"{path}: channel {topic} carries no worldmodel field list")
