@@ -128,6 +128,21 @@ def test_an_unknown_role_is_one_line_naming_the_channel(tmp_path):
         read(tmp_path / "run-00000.mcap")
 
 
+def test_info_without_optional_metadata(tmp_path):
+    """Only format_version: no 'plant None', no crash on a folder; steps and period from the channels."""
+    _tank_runs(tmp_path / "tank", 2, lambda role, doc, name: {"role": role, "doc": doc, "fields": fields_meta(name)})
+    res = worldmodel("info", tmp_path / "tank" / "run-00000.mcap")
+    assert res.returncode == 0, res.stderr
+    assert "plant unknown  format 2.1" in res.stdout and "60 steps every 1 s" in res.stdout
+    assert "None" not in res.stdout
+    res = worldmodel("info", tmp_path / "tank")
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    assert "plant unknown, format 2.1" in res.stdout and "run-00001.mcap  60 steps" in res.stdout
+    assert "None" not in res.stdout and "policies" not in res.stdout
+    data = json.loads(worldmodel("info", tmp_path / "tank" / "run-00000.mcap", "--json").stdout)
+    assert data["plant"] is None and data["samples"] == 60 and data["sample_period_s"] == 1.0
+
+
 def test_a_channel_not_decoded_is_named_when_asked_for(tmp_path):
     _tank_runs(tmp_path, 1, lambda role, doc, name: {"role": role, "doc": doc} if role == "observation"
                else {"role": role, "doc": doc, "fields": fields_meta(name)})

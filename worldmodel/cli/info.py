@@ -16,11 +16,20 @@ def add_info(sub) -> None:
 
 
 def _describe(rec) -> dict:
+    """One run's description. Metadata keys the file leaves out are None (only ``format_version`` is required);
+    ``samples`` and the sample period come from the channels where the metadata has no ``steps`` or
+    ``sample_period_s``."""
     meta = rec.metadata
+    observed = [c for c in rec.channels.values() if c.role == "observation"] or list(rec.channels.values())
+    samples = len(observed[0]) if observed else 0
+    period = meta.get("sample_period_s")
+    if period is None and any(len(c) > 1 for c in rec.channels.values()):
+        period = rec.sample_period_s
     return {
         "path": rec.path, "format_version": meta.get("format_version"), "plant": meta.get("plant"),
         "run_index": meta.get("run_index"), "seed": meta.get("seed"), "steps": meta.get("steps"),
-        "sample_period_s": meta.get("sample_period_s"), "duration_s": rec.duration_s, "policy": meta.get("policy"),
+        "samples": meta.get("steps", samples), "sample_period_s": period, "duration_s": rec.duration_s,
+        "policy": meta.get("policy"),
         "faults": meta.get("faults", []), "truncated": rec.truncated, "warnings": rec.warnings,
         "channels": [{"topic": t, "schema": rec.schemas.get(t, ""), "messages": n,
                       "role": rec.channels[t].role if t in rec.channels else None,
@@ -32,6 +41,11 @@ def _describe(rec) -> dict:
     }
 
 
+def _plant(d: dict) -> str:
+    """The run's ``plant``, "unknown" where the metadata does not name one."""
+    return "unknown" if d["plant"] is None else str(d["plant"])
+
+
 def _duration(seconds: float) -> str:
     if seconds >= 3600:
         return f"{seconds / 3600:.2f} h"
@@ -40,10 +54,11 @@ def _duration(seconds: float) -> str:
 
 def _print_run(d: dict) -> None:
     print(f"{d['path']}")
-    print(f"  plant {d['plant']}  run {d['run_index']}  seed {d['seed']}  policy {d['policy']}  "
-          f"format {d['format_version']}")
-    period = d["sample_period_s"] or 0
-    print(f"  {d['steps']} steps every {period:g} s, duration {_duration(d['duration_s'])}"
+    known = "".join(f"  {k} {d[key]}" for k, key in (("run", "run_index"), ("seed", "seed"), ("policy", "policy"))
+                    if d[key] is not None)
+    print(f"  plant {_plant(d)}{known}  format {d['format_version']}")
+    period = f" every {d['sample_period_s']:g} s" if d["sample_period_s"] is not None else ""
+    print(f"  {d['samples']} steps{period}, duration {_duration(d['duration_s'])}"
           + ("  (TRUNCATED)" if d["truncated"] else ""))
     print("  channels:")
     for c in d["channels"]:
@@ -101,11 +116,12 @@ def _print_folder(path, runs, errors, show_all) -> None:
         return
     first = runs[0]
     total = sum(c["messages"] for r in runs for c in r["channels"])
-    print(f"  plant {first['plant']}, format {first['format_version']}, {total} messages, "
+    print(f"  plant {_plant(first)}, format {first['format_version']}, {total} messages, "
           f"{_duration(sum(r['duration_s'] for r in runs))} simulated")
     print("  channels: " + ", ".join(f"{c['topic']} ({c['schema']})" for c in first["channels"]))
-    policies = Counter(r["policy"] for r in runs)
-    print("  policies: " + ", ".join(f"{k} {v}" for k, v in sorted(policies.items())))
+    policies = Counter(str(r["policy"]) for r in runs if r["policy"] is not None)
+    if policies:
+        print("  policies: " + ", ".join(f"{k} {v}" for k, v in sorted(policies.items())))
     if first["plant"] == "cstr":
         fault_kinds = Counter(f["kind"] for r in runs for f in r["faults"])
         print("  faults: " + (", ".join(f"{k} {v}" for k, v in sorted(fault_kinds.items())) or "none")
@@ -122,7 +138,7 @@ def _print_folder(path, runs, errors, show_all) -> None:
             what = f"faults {faults:<16} {runaway}"
         else:
             what = f"return {r['return']:.4g}" if r["return"] is not None else ""
-        print(f"    {Path(r['path']).name}  {r['steps']} steps  {r['policy']:<8} {what}"
+        print(f"    {Path(r['path']).name}  {r['samples']} steps  {str(r['policy'] or '-'):<8} {what}"
               + (" TRUNCATED" if r["truncated"] else ""))
     if len(runs) > len(shown):
         print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
