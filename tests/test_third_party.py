@@ -2,6 +2,9 @@
 messages from a schema of their own (numbered as they like, zeros left out), metadata as they wrote it."""
 
 import json
+import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +15,7 @@ from mcap.writer import Writer
 from conftest import worldmodel
 from plants.recording import RecordingError, read, read_many
 
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 F = descriptor_pb2.FieldDescriptorProto
 TYPES = {"double": F.TYPE_DOUBLE, "float": F.TYPE_FLOAT, "string": F.TYPE_STRING}
 
@@ -49,6 +53,27 @@ def fields_meta(*names, **shapes) -> str:
 
 
 MINIMAL = {"format_version": json.dumps("2.1")}
+
+
+def test_the_third_party_example_records_trains_and_evaluates(tmp_path):
+    out = tmp_path / "tank"
+    res = subprocess.run([sys.executable, str(EXAMPLES / "third_party_writer.py"), "--out", str(out), "--runs", "4",
+                          "--samples", "100", "--train-steps", "4"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    source = (EXAMPLES / "third_party_writer.py").read_text()
+    assert "import plants" not in source and "from plants" not in source and "from worldmodel" not in source
+    assert "plant tank, format 2.1" in res.stdout and "4 recordings" in res.stdout
+    rec = read(out / "recordings" / "run-00002.mcap")
+    assert rec.channel("/tank/level").spec.numbers == (2, 3)  # the example's own numbering
+    valve = rec.channel("/tank/valve").data["inflow_L_per_s"]
+    assert len(valve) == 100 and (valve == 0).any() and (valve > 0).any()  # zeros left out by proto3, read as 0
+    level = rec.channel("/tank/level").data["level_m"]
+    assert np.abs(level - rec.channel("/tank/state").data["level_m"]).max() < 0.05  # readings, not garbage
+    assert (out / "model" / "checkpoint.pt").is_file()
+    report = json.loads((out / "report" / "metrics.json").read_text())
+    assert report["data"]["plant"] == "tank"
+    assert report["data"]["dimensions"] == ["/tank/level.level_m", "/tank/level.outflow_L_per_s"]
+    assert all(math.isfinite(v) for v in report["models"]["model"]["nmse"]["mean"])
 
 
 @pytest.mark.parametrize("syntax", ["proto3", "proto2"])

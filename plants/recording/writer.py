@@ -20,7 +20,7 @@ from plants.files import replacing
 from . import codec
 from .schema import ChannelSpec
 
-FORMAT_VERSION = "2.0"
+FORMAT_VERSION = "2.1"
 """Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
 METADATA_NAME = "worldmodel"
 """Name of the MCAP metadata record that holds the run's description."""
