@@ -85,7 +85,7 @@ class ChannelSpec:
 
     def __getstate__(self) -> dict:
         """Pickled (the decode cache) without the cached message class, a class built at run time that pickle
-        cannot store; it is rebuilt from the schema when first used."""
+        cannot store; it is rebuilt (from the schema, or the fields) when first used."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @property
@@ -126,9 +126,9 @@ class ChannelSpec:
         if role not in ROLES:
             given = f"role {meta['role']!r}" if "role" in meta else "no role"
             raise ValueError(f"channel {topic}: {given}; the role is one of {', '.join(ROLES)}, as plain text")
-        listed, cls_ = _field_list(topic, meta["fields"]), None
+        listed, message_class = _field_list(topic, meta["fields"]), None
         if schema:
-            listed, cls_ = _schema_types(topic, message, schema, listed)
+            listed, message_class = _schema_types(topic, message, schema, listed)
         try:
             fields = tuple(FieldSpec(f["name"], f["unit"], f["shape"], f["dtype"] or "float64", f["doc"])
                            for f in listed)
@@ -136,8 +136,8 @@ class ChannelSpec:
             raise ValueError(f"channel {topic}: {exc}") from None
         extra = tuple((k, v) for k, v in meta.items() if k not in ("role", "fields", "doc"))
         spec = cls(topic, message, role, fields, _text(meta.get("doc", "")), extra, schema or b"")
-        if cls_ is not None:
-            spec.__dict__["message_class"] = cls_  # the cached_property, built once
+        if message_class is not None:
+            spec.__dict__["message_class"] = message_class  # the cached_property, built once
         return spec
 
     def extra_value(self, key: str, default=None):
@@ -186,8 +186,7 @@ def _text(value: str) -> str:
 
 def _field_list(topic: str, text: str) -> list[dict]:
     """The ``fields`` metadata as dicts name, unit, shape (a tuple), dtype (None where not given), doc."""
-    form = ("a JSON list of objects {name, unit, shape, dtype, doc}, only name required "
-            "(see docs/recording-format.md)")
+    form = "a JSON list of objects {name, unit, shape, dtype, doc}, only name required"
     try:
         items = json.loads(text)
         if isinstance(items, str):  # JSON text encoded once more
