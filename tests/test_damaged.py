@@ -224,6 +224,19 @@ def test_monitor_refuses_a_damaged_file_and_follow_reports_it(runs, tmp_path):
     assert followed["steps"] > 0
 
 
+def test_our_writer_stores_a_data_section_crc_that_covers_the_metadata_record(runs, tmp_path):
+    """The metadata record lies outside every chunk: only the data-section CRC covers it."""
+    src = sorted(runs.glob("*.mcap"))[0]
+    data = bytearray(src.read_bytes())
+    i = data.find(b"format_version")
+    assert 0 < i < _chunk_indexes(src)[0].chunk_start_offset  # before the first chunk
+    data[i + 20] ^= 0x01
+    bad = tmp_path / "run-00000.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="damaged data section.*CRC mismatch"):
+        read(bad)
+
+
 def test_a_data_section_crc_is_checked_where_the_writer_stored_one(tmp_path):
     """The plain mcap writer with data CRCs on: they cover the records outside chunks, such as the metadata."""
     spec = ChannelSpec("/x/obs", "x.Obs", "observation", (FieldSpec("T_K", "K"),))

@@ -69,7 +69,8 @@ class RecordingWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with ExitStack() as files:  # on exit: close the file, then rename it into place (clean exit) or remove it
             self._file = files.enter_context(open(files.enter_context(replacing(self.path)), "wb"))
-            self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+            self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD,
+                                  enable_data_crcs=True)  # also covers the metadata record outside chunks
             self._writer.start(profile="", library=self.library)
             self._writer.add_metadata(METADATA_NAME, self.metadata)
             self._files = files.pop_all()
