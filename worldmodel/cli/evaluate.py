@@ -9,6 +9,7 @@ import argparse
 import os
 from pathlib import Path
 
+from worldmodel import outputs
 from worldmodel.device import require_device
 
 from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int
@@ -103,11 +104,14 @@ def cmd_evaluate(args) -> int:
     report, arrays = evaluate(checkpoints, args.data, cfg, progress=not args.quiet, cache=not args.no_cache)
     args.out.mkdir(parents=True, exist_ok=True)
     written = [args.out / "nmse_vs_horizon.png"]
-    plots.nmse_vs_horizon(report, written[0])
+    with outputs.writing(written[0]):
+        plots.nmse_vs_horizon(report, written[0])
     if args.plot_runs:
         written.append(args.out / "traces.png")
-        plots.traces(report, arrays, written[-1], runs=args.plot_runs)
-    write_report(metrics_path, report)  # last: a metrics.json means the report is complete
+        with outputs.writing(written[-1]):
+            plots.traces(report, arrays, written[-1], runs=args.plot_runs)
+    with outputs.writing(metrics_path):
+        write_report(metrics_path, report)  # last: a metrics.json means the report is complete
     print(table(report))
     print(f"wrote {', '.join(str(p) for p in [metrics_path, *written])}")
     return 0

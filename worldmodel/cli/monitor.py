@@ -13,7 +13,7 @@ from pathlib import Path
 
 from plants.files import write_json
 from plants.provenance import versions
-from worldmodel import progress
+from worldmodel import outputs, progress
 
 from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonneg_int, positive_float, positive_int,
                    usage_error)
@@ -111,6 +111,7 @@ def cmd_monitor(args) -> int:
 
     from worldmodel.monitoring import calibration as C
     from worldmodel.monitoring.stream import ReadConfig, monitor_runs
+    from worldmodel.outputs import NoSpaceError
     from worldmodel.rerun.alarms import write_monitor
     from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
@@ -137,18 +138,22 @@ def cmd_monitor(args) -> int:
 
     def save(summaries) -> None:
         report["runs"] = list(summaries)
-        write_json(args.out / "alarms.json", report)
+        with outputs.writing(args.out / "alarms.json"):
+            write_json(args.out / "alarms.json", report)
 
-    done = []
+    done, full = [], False
     bar = progress.bar(total=len(files), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
         for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)
             _print_run(run)
             bar.update(1)
+    except NoSpaceError:
+        full = True  # nothing more fits: the recording of the runs done is not tried
+        raise
     finally:
         bar.close()
-        if done:
+        if done and not full:
             rrd = args.rrd or args.out / "monitor.rrd"
             props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
                      "config": report["config"], "versions": report["versions"]}

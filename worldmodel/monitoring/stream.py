@@ -6,8 +6,8 @@ state, threshold) and keeps the history for the alarms. :class:`RunMonitor` read
 aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps as events (a channel that stops
 or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
 scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
-line per step to a CSV file. :func:`monitor_runs` takes a list of recordings through it one after the other (or
-follows one growing file, :func:`follow`).
+line per step to a CSV file (whole lines only, also on a full disk: ``outputs.append``). :func:`monitor_runs` takes
+a list of recordings through it one after the other (or follows one growing file, :func:`follow`).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from plants.recording.reader import matrix
 
 from worldmodel.errors import DataError
 from worldmodel.model.world_model import WorldModel
+from worldmodel.outputs import NoSpaceError, append, writing
 from .align import Aligner
 from .filter import SurpriseFilter, fields_of
 from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
@@ -85,6 +86,14 @@ class OnlineMonitor:
                       None if self.shift is None else self.series("shift_z"))
 
 
+CSV_HEADER = "step,t_min,kl,score,smoothed,threshold,flag\n"
+
+
+def scores_path(scores_dir, recording) -> Path:
+    """The scores CSV of the recording ``recording`` in ``scores_dir``: ``<run>.scores.csv``."""
+    return Path(scores_dir) / f"{Path(recording).name.removesuffix('.mcap')}.scores.csv"
+
+
 class RunMonitor:
     """One run through the monitor: read what arrived (:class:`plants.recording.follow.Follower`), align the
     channels into steps, fill gaps and note them as events, score, and append the scores to a CSV file."""
@@ -107,10 +116,13 @@ class RunMonitor:
         self._last_action = model.act_mean.double().cpu().numpy()
         self.done = False
         self.csv_path = csv_path
-        self._csv = None
         if csv_path is not None:
-            self._csv = open(csv_path, "w", buffering=1)
-            self._csv.write("step,t_min,kl,score,smoothed,threshold,flag\n")
+            with writing(csv_path):
+                try:
+                    Path(csv_path).write_text(CSV_HEADER)
+                except OSError:
+                    Path(csv_path).unlink(missing_ok=True)
+                    raise
 
     # --- reading ---------------------------------------------------------------------------------------------
     def poll(self):
@@ -214,11 +226,11 @@ class RunMonitor:
             self._last_action = action[i]
         t_min = st.t_ns / 60e9
         out = self.monitor.extend(obs, action, t_min, present)
-        if self._csv is not None:
+        if self.csv_path is not None:
             thr = self.cal.threshold
-            self._csv.write("".join(f"{t0 + i},{t_min[i]:.10g},{out['kl'][i]:.10g},{out['score'][i]:.10g},"
-                                    f"{out['smoothed'][i]:.10g},{thr:.10g},{int(out['flag'][i])}\n" for i in range(n)))
-            self._csv.flush()
+            append(self.csv_path, "".join(f"{t0 + i},{t_min[i]:.10g},{out['kl'][i]:.10g},{out['score'][i]:.10g},"
+                                          f"{out['smoothed'][i]:.10g},{thr:.10g},{int(out['flag'][i])}\n"
+                                          for i in range(n)))
         return n
 
     def _finite_events(self, obs, present, action, t0: int, t_ns) -> None:
@@ -257,9 +269,6 @@ class RunMonitor:
 
     def close(self) -> None:
         self.follower.close()
-        if self._csv is not None:
-            self._csv.close()
-            self._csv = None
 
 
 # --- several runs, or one that is still being written ------------------------------------------------------------
@@ -304,12 +313,12 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
     scores into ``scores_dir/<run>.scores.csv``; yields each run (a :class:`RunMonitor`, closed) when it is done.
 
     save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
-    every change and when a run ends, also when it ends with an error.
+    every change and when a run ends, also when it ends with an error (but a full disk: nothing more is written).
     """
     summaries: list[dict] = []
     for path in paths:
         run = RunMonitor(path, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
-                         csv_path=scores_dir / f"{Path(path).name.removesuffix('.mcap')}.scores.csv")
+                         csv_path=scores_path(scores_dir, path))
         summaries.append(run.summary())
 
         def changed(run=run) -> None:
@@ -317,12 +326,18 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
             if save is not None:
                 save(summaries)
 
+        full = False
         try:
             if cfg.follow:
                 follow(run, cfg, changed)
             else:
                 run.read_finished()
+        except NoSpaceError:
+            full = True
+            raise
         finally:
-            changed()
+            if not full:
+                changed()
             run.close()
         yield run
+

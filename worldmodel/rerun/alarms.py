@@ -14,9 +14,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from plants.files import replacing
-
-from .writer import blueprint, entity, recording, timelines
+from .writer import blueprint, entity, recording, saving, timelines
 
 
 def write_monitor(path, runs, properties: dict, add: bool) -> None:
@@ -64,16 +62,11 @@ def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str 
     if run not in [r["name"] for r in layout["runs"]]:  # a run the file does not draw yet: a tab of its own
         layout["runs"].append({"name": run, "series": [], "images": [], "world": False, "horizon": 1, "dt_s": 1.0})
     rec = rr.RecordingStream(entry.application_id, recording_id=entry.recording_id, send_properties=False)
-    with replacing(path) as tmp:
-        try:
-            rec.save(tmp, default_blueprint=blueprint(layout))
-            rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
-                                                                     "/__properties/worldmodel"]))
-            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
-            _log_alarms(rec, run, alarms, threshold_series, score_series)
-            rec.flush()
-        finally:
-            rec.disconnect()
+    with saving(rec, path, default_blueprint=blueprint(layout)):
+        rec.send_chunks(reader.stream(store=entry).drop(content=[f"{entity(run, 'alarms')}/**",
+                                                                 "/__properties/worldmodel"]))
+        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **props))
+        _log_alarms(rec, run, alarms, threshold_series, score_series)
 
 
 def _properties(stream) -> dict:

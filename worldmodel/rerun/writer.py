@@ -3,9 +3,10 @@ code that imports rerun.
 
 Entity layout, timelines and the default blueprint: docs/rerun-layout.md. Everything is sent columnar
 (``send_columns``: one call per entity and kind, never one per step), on two timelines: ``step`` (sequence, the
-sample index) and ``sim_time`` (duration, the recording's simulated time). Files are written under a temporary name
-in the target folder and renamed when complete. The layout (which runs, signals, images, 3D views) is stored as
-JSON in the recording property ``worldmodel``, so ``alarms.log_alarms`` can rebuild the blueprint of a saved file.
+sample index) and ``sim_time`` (duration, the recording's simulated time). A recording is kept in memory, then
+written under a temporary name in the target folder and renamed when complete (:func:`saving`: a full disk is one
+error, not a hang). The layout (which runs, signals, images, 3D views) is stored as JSON in the recording property
+``worldmodel``, so ``alarms.log_alarms`` can rebuild the blueprint of a saved file.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import rerun.blueprint as rrb
 from plants.files import replacing
 from plants.recording import Columns
 from plants.recording.columns import group_name
+from worldmodel.outputs import writing
 
 APP_ID = "worldmodel"
 MAX_SERIES_VIEWS = 16
@@ -66,33 +68,45 @@ def timelines(steps: np.ndarray, t_ns: np.ndarray) -> list:
 
 
 @contextmanager
+def saving(rec: rr.RecordingStream, path, default_blueprint=None):
+    """Record ``rec`` into memory while the block runs, then write it to ``path`` atomically (when the block ends
+    without an exception). Rerun's file sink is not used: on a full disk it blocks for good in its flush (and
+    Ctrl-C with it), and past a file-size limit it leaves a cut file under the final name; a write from Python
+    raises instead (``NoSpaceError`` naming ``path``). default_blueprint: sent as the recording's default."""
+    path = Path(path)
+    stream = rec.binary_stream()
+    try:
+        if default_blueprint is not None:
+            rec.send_blueprint(default_blueprint, make_active=False, make_default=True)
+        yield
+        rec.flush()
+        data = stream.read()
+    finally:
+        rec.disconnect()
+    with writing(path), replacing(path) as tmp:
+        tmp.write_bytes(data or b"")
+
+
+@contextmanager
 def recording(path, properties: dict, recording_id: str | None = None):
-    """(RecordingStream, layout) saving to ``path``, atomically on a clean exit. Log runs with :func:`log_run` /
-    :func:`log_whatif` and append what they return to ``layout["runs"]``; on exit the layout's default blueprint
-    is sent, and the layout with ``properties`` (flat JSON-able values) is stored as the property ``worldmodel``.
-    The recording id is derived from ``properties`` unless given, so the same inputs give the same id."""
+    """(RecordingStream, layout) saving to ``path``, atomically on a clean exit (:func:`saving`). Log runs with
+    :func:`log_run` / :func:`log_whatif` and append what they return to ``layout["runs"]``; on exit the layout's
+    default blueprint is sent, and the layout with ``properties`` (flat JSON-able values) is stored as the property
+    ``worldmodel``. The recording id is derived from ``properties`` unless given, so the same inputs give the same
+    id."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rid = recording_id or str(uuid.uuid5(uuid.NAMESPACE_URL, json.dumps(properties, sort_keys=True, default=str)))
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     layout: dict = {"runs": []}
-    done = False
-    with replacing(path) as tmp:
-        try:
-            rec.save(tmp)
-            yield rec, layout
-            rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
-                k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
-                for k, v in properties.items()}))
-            rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
-                                    + ", ".join(r["name"] for r in layout["runs"]))
-            rec.send_blueprint(blueprint(layout))
-            rec.flush()
-            rec.disconnect()
-            done = True
-        finally:
-            if not done:
-                rec.disconnect()
+    with saving(rec, path):
+        yield rec, layout
+        rec.send_property("worldmodel", rr.AnyValues(layout=json.dumps(layout), **{
+            k: v if isinstance(v, (int, float, str, bool)) else json.dumps(v, default=str)
+            for k, v in properties.items()}))
+        rec.send_recording_name(f"worldmodel {properties.get('command', '')}: "
+                                + ", ".join(r["name"] for r in layout["runs"]))
+        rec.send_blueprint(blueprint(layout))
 
 
 def write_rollouts(path, results, properties: dict, cfg) -> None:

@@ -6,6 +6,7 @@ A checkpoint is a ``torch.save`` dict loaded with ``weights_only=True`` (no code
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import torch
 from plants.files import replacing
 from worldmodel.config import RunConfig, run_config_from_dict
 from worldmodel.errors import CheckpointError  # noqa: F401 - raised here, importable from here
+from worldmodel.outputs import writing
 
 FORMAT = "worldmodel-checkpoint"
 VERSION = 1
@@ -27,11 +29,15 @@ def resolve(path: str | os.PathLike) -> Path:
 
 
 def save(path: str | os.PathLike, payload: dict) -> None:
-    """Write ``payload`` (plus the format marker) to ``path`` via a temporary file and a rename."""
+    """Write ``payload`` (plus the format marker) to ``path`` via a temporary file and a rename; a full disk is
+    ``outputs.NoSpaceError``. It is serialised in memory and written from Python: torch.save into a file reports
+    a failed write as "unexpected pos", not as what went wrong."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with replacing(path) as tmp:
-        torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, "version": VERSION, **payload}, buffer)
+    with writing(path), replacing(path) as tmp:
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def load(path: str | os.PathLike, map_location: str = "cpu") -> dict:

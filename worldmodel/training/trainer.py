@@ -4,7 +4,8 @@ Under ``torchrun --nproc_per_node=K`` the same loop runs with DistributedDataPar
 every rank draws its own sequences, gradients are averaged, rank 0 writes metrics and checkpoints.
 
 Outputs in the run folder: ``checkpoint.pt`` (latest; atomically replaced), ``metrics.jsonl`` (one JSON object per
-logged step or validation), ``config.json`` (the full configuration, for reading without torch).
+logged step or validation, appended line by line), ``config.json`` (the full configuration, for reading without
+torch). A full disk is ``outputs.NoSpaceError`` naming the file; the earlier checkpoint stays.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from worldmodel.evaluation.openloop import horizon_readings
 from worldmodel.evaluation.readings import short_name
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.outputs import append, writing
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 
 from . import checkpoint
@@ -35,6 +37,7 @@ from .data import Dataset, SequenceSampler
 
 VERSIONS = ("worldmodel", "torch", "numpy", "python")
 """Packages whose versions a run folder's config.json and checkpoints record."""
+METRICS = "metrics.jsonl"
 
 
 def _distributed(device: str) -> tuple[int, int, str]:
@@ -116,8 +119,9 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": versions(*VERSIONS),
-                                          "matmul_precision": model.precision})
+        with writing(out / "config.json"):
+            write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(),
+                                              "versions": versions(*VERSIONS), "matmul_precision": model.precision})
 
     def save() -> None:
         samplers = [sampler.state_dict()]
@@ -158,13 +162,13 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             bar.set_postfix(loss=f"{metrics['loss']:.3f}", recon=f"{_recon(metrics):.3f}",
                             kl=f"{metrics['kl']:.2f}", refresh=False)
             if rank == 0 and (step % 10 == 0 or step == 1):
-                _append(out / "metrics.jsonl", {"step": step, **metrics, "grad_norm": grad_norm,
-                                                "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+                _append(out / METRICS, {"step": step, **metrics, "grad_norm": grad_norm,
+                                        "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
             if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
                 result = validate(model, data, cfg, step)
                 result["data_wait_fraction"] = wait / busy
                 if rank == 0:
-                    _append(out / "metrics.jsonl", result)
+                    _append(out / METRICS, result)
                     log(_format_validation(result))
             minutes = (time.monotonic() - last_ckpt) / 60
             if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or \
@@ -259,8 +263,7 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
 
 
 def _append(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    append(path, json.dumps(record) + "\n")
 
 
 def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
