@@ -189,6 +189,55 @@ def test_ctrl_c_writes_a_checkpoint(reactor_runs, tmp_path):
     assert saved["step"] > 0 and "Traceback" not in err
 
 
+def _same(a, b, where="checkpoint") -> None:
+    """a == b, tensors by torch.equal (bit for bit), through dicts and lists."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
+        same = torch.equal(a, b)
+        assert same, f"{where} differs by up to {(a.double() - b.double()).abs().max().item():.3g}"
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            _same(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, (where, a, b)
+
+
+def test_ctrl_c_in_a_step_then_resume_ends_where_an_uninterrupted_run_would(reactor_runs, tmp_path):
+    """SIGINT right after a step's batch is drawn (sent by the trainer to itself, WORLDMODEL_TEST_SIGINT_AT_STEP,
+    handled by its real signal handler): the checkpoint is that of the whole step, and --resume ends bit for bit
+    where an uninterrupted run does: weights, optimiser, schedule, sampler and RNG state."""
+    exe = Path(sys.executable).parent / "worldmodel"
+    cmd = [str(exe) if exe.exists() else sys.executable, *([] if exe.exists() else ["-m", "worldmodel.cli"]),
+           "train", str(reactor_runs), "--steps", "24", "--batch", "2", "--seq", "16", "--deter", "16", "--hidden",
+           "16", "--stoch", "4", "--classes", "4", "--context", "4", "--warmup", "4", "--lr-schedule", "cosine",
+           "--quiet"]
+
+    def run(out, *more, env=None):
+        return subprocess.run(cmd + ["--out", str(out), *more], capture_output=True, text=True, timeout=300,
+                              env={**os.environ, **(env or {})}, preexec_fn=default_sigint)
+
+    assert run(tmp_path / "whole").returncode == 0
+    cut = run(tmp_path / "split", env={T.SIGINT_AT_STEP: "9"})
+    assert cut.returncode == 130 and "Traceback" not in cut.stderr, cut.stderr
+    saved = checkpoint.load(tmp_path / "split" / "checkpoint.pt")
+    assert saved["step"] == 9 and saved["scheduler"]["last_epoch"] == 9
+    logged = [json.loads(x)["step"] for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == [1], logged
+    res = run(tmp_path / "split", "--resume")
+    assert res.returncode == 0, res.stderr
+    whole, split = checkpoint.load(tmp_path / "whole" / "checkpoint.pt"), checkpoint.load(tmp_path / "split" /
+                                                                                        "checkpoint.pt")
+    for key in ("step", "model", "optimizer", "scheduler", "sampler", "torch_rng"):
+        _same(whole[key], split[key], key)
+    metrics = [json.loads(x) for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in metrics if not r.get("validation")] == [1, 10, 20]
+
+
 def test_bench_json_has_the_standard_figures():
     res = worldmodel("bench", "--json", "--repeats", "1")
     assert res.returncode == 0, res.stderr

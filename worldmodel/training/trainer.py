@@ -6,6 +6,10 @@ every rank draws its own sequences, gradients are averaged, rank 0 writes metric
 Outputs in the run folder: ``checkpoint.pt`` (latest; atomically replaced), ``metrics.jsonl`` (one JSON object per
 logged step or validation, appended line by line), ``config.json`` (the full configuration, for reading without
 torch). A full disk is ``outputs.NoSpaceError`` naming the file; the earlier checkpoint stays.
+
+Ctrl-C (SIGINT) writes a checkpoint of the last whole step: one that arrives within a step (from drawing its batch
+to counting it) is held until the step ends (:class:`_Interrupts`), so the model, optimiser, schedule, sampler and
+RNG state saved agree with the step saved, and ``--resume`` ends where an uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +44,9 @@ from .data import Dataset, SequenceSampler
 VERSIONS = ("worldmodel", "torch", "numpy", "python")
 """Packages whose versions a run folder's config.json and checkpoints record."""
 METRICS = "metrics.jsonl"
+SIGINT_AT_STEP = "WORLDMODEL_TEST_SIGINT_AT_STEP"
+"""For tests of Ctrl-C: with this set to k, the trainer sends itself SIGINT right after drawing the batch of step
+k (1-based), the moment an interrupt is most likely to leave a step half done."""
 
 
 def _distributed(device: str) -> tuple[int, int, str]:
@@ -141,10 +150,15 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                        initial=step, delay=0)
     last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
     result: dict = {}
+    sigint_at = int(os.environ.get(SIGINT_AT_STEP, "0"))
+    interrupts = _Interrupts().install()
     try:
         while step < cfg.train.steps:
+            interrupts.step_begins()
             t0 = time.perf_counter()
             batch = {k: torch.as_tensor(v, device=device) for k, v in sampler.sample().items()}
+            if step + 1 == sigint_at:
+                os.kill(os.getpid(), signal.SIGINT)
             t1 = time.perf_counter()
             model.train()
             loss, metrics = net(batch)
@@ -164,6 +178,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             if rank == 0 and (step % 10 == 0 or step == 1):
                 _append(out / METRICS, {"step": step, **metrics, "grad_norm": grad_norm,
                                         "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+            interrupts.step_ends()  # a Ctrl-C held during the step is raised here
             if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
                 result = validate(model, data, cfg, step)
                 result["data_wait_fraction"] = wait / busy
@@ -179,9 +194,12 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                 save()
                 break
     except KeyboardInterrupt:
-        save()
         bar.close()
+        if not interrupts.torn:  # else the state is half a step: the last checkpoint stays
+            save()
         raise
+    finally:
+        interrupts.restore()
     bar.close()
     if world > 1:
         result["replica_max_abs_diff"] = _replica_spread(model)
@@ -196,6 +214,45 @@ def _replica_spread(model: WorldModel) -> float:
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
     dist.all_gather(gathered, flat)
     return max(float((g - gathered[0]).abs().max()) for g in gathered)
+
+
+class _Interrupts:
+    """SIGINT (Ctrl-C) during training, from ``install`` to ``restore``. Between ``step_begins`` and ``step_ends``
+    the first one is held and raised as KeyboardInterrupt at ``step_ends``, so that what is saved on interrupt is
+    a whole step; a second one there is raised at once (``torn``: the state is half a step, not to be saved).
+    Elsewhere (validation, checkpoints) it is raised at once, as Python does. Only in the main thread, and only
+    where SIGINT has Python's default handler (an ignored SIGINT stays ignored)."""
+
+    def __init__(self):
+        self.in_step = self.pending = self.torn = False
+        self._old = None
+
+    def install(self) -> "_Interrupts":
+        if threading.current_thread() is threading.main_thread() and \
+                signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.in_step and not self.pending:
+            self.pending = True
+            return
+        self.torn = self.in_step
+        raise KeyboardInterrupt
+
+    def step_begins(self) -> None:
+        self.in_step = True
+
+    def step_ends(self) -> None:
+        self.in_step = False
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
 
 
 class _Loss(torch.nn.Module):
