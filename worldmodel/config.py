@@ -1,7 +1,14 @@
-"""Typed configuration of the world model, its data and its training; saved whole into every checkpoint."""
+"""Typed configuration of the world model, its data and its training; saved whole into every checkpoint.
+
+Every field is checked when a config is made (here, in one place, for the command line and the library alike):
+a choice outside its list, a count below its least value, a number outside its range, NaN or an infinity is a
+ValueError that names the field.
+"""
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
@@ -10,6 +17,31 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 RECON_WEIGHTINGS = ("dims", "groups")
 OBS_LOSSES = ("symlog_mse", "gaussian_nll")
 LR_SCHEDULES = ("constant", "cosine")
+
+
+def _count(obj, least: int, *names: str) -> None:
+    """Each field ``names`` of ``obj`` is an integer >= ``least``."""
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+
+
+def _number(obj, name: str, low: float = 0.0, high: float = math.inf, *, low_open: bool = False,
+            high_open: bool = False) -> None:
+    """The field ``name`` of ``obj`` is a finite number within low..high (the ends open or closed)."""
+    v = getattr(obj, name)
+    ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and \
+        (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
+    if not ok:
+        span = (f"> {low:g}" if low_open else f">= {low:g}") if high == math.inf else \
+            f"within {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise ValueError(f"{name} must be a finite number {span}, got {v!r}")
+
+
+def _choice(obj, name: str, choices: tuple[str, ...]) -> None:
+    if getattr(obj, name) not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {getattr(obj, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -79,23 +111,15 @@ class ModelConfig:
     """Longest history the transformer attends to, steps."""
 
     def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
-        if self.stochastic not in STOCHASTIC_KINDS:
-            raise ValueError(f"stochastic must be one of {STOCHASTIC_KINDS}, got {self.stochastic!r}")
-        if self.obs_loss not in OBS_LOSSES:
-            raise ValueError(f"obs_loss must be one of {OBS_LOSSES}, got {self.obs_loss!r}")
-        if self.recon_weighting not in RECON_WEIGHTINGS:
-            raise ValueError(f"recon_weighting must be one of {RECON_WEIGHTINGS}, got {self.recon_weighting!r}")
-        if self.decoder_basis < 0:
-            raise ValueError("decoder_basis must be >= 0")
-        if not self.prior_recon >= 0:
-            raise ValueError("prior_recon must be >= 0")
-        for name in ("deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
-        if not 0 <= self.unimix < 1:
-            raise ValueError("unimix must be within [0, 1)")
+        for name, choices in (("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS), ("obs_loss", OBS_LOSSES),
+                              ("recon_weighting", RECON_WEIGHTINGS)):
+            _choice(self, name, choices)
+        _count(self, 1, "deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units",
+               "transformer_layers", "transformer_heads", "transformer_context")
+        _count(self, 0, "encoder_layers", "decoder_layers", "decoder_basis")
+        for name in ("prior_recon", "kl_dyn", "kl_rep", "free_nats"):
+            _number(self, name)
+        _number(self, "unimix", 0, 1, high_open=True)
         if self.kind == "transformer" and self.deter % self.transformer_heads:
             raise ValueError("the transformer's width (deter) must be divisible by transformer_heads")
 
@@ -116,9 +140,17 @@ class DataConfig:
     action: tuple[str, ...] = ()
     """Action channels; empty: the recordings' action_channels metadata."""
     validation_fraction: float = 0.1
-    """Share of runs held out for validation (at least one run). Split by run, never by time."""
+    """Share of runs held out for validation, within (0, 1) (rounded; at least one run). Split by run, never by
+    time."""
     split_seed: int = 0
     """Seed of the run permutation that decides the split."""
+
+    def __post_init__(self) -> None:
+        for name in ("obs", "action"):
+            if not all(isinstance(t, str) for t in getattr(self, name)):
+                raise ValueError(f"{name} must be channel names (topics), got {getattr(self, name)!r}")
+        _number(self, "validation_fraction", 0, 1, low_open=True, high_open=True)
+        _count(self, 0, "split_seed")
 
 
 @dataclass(frozen=True)
@@ -159,12 +191,21 @@ class TrainConfig:
     ``model.resolve_precision``)."""
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if not 0 <= self.lr_final_fraction <= 1:
-            raise ValueError("lr_final_fraction must be within [0, 1]")
+        _choice(self, "precision", PRECISIONS)
+        _choice(self, "lr_schedule", LR_SCHEDULES)
+        _count(self, 1, "steps", "batch", "seq", "validate_every", "context", "validation_samples",
+               "checkpoint_every")
+        _count(self, 0, "warmup", "seed")
+        _number(self, "lr", low_open=True)
+        _number(self, "grad_clip", low_open=True)
+        _number(self, "checkpoint_minutes", low_open=True)
+        _number(self, "weight_decay")
+        _number(self, "lr_final_fraction", 0, 1)
+        if not self.horizons or isinstance(self.horizons, str) or \
+                not all(isinstance(h, numbers.Integral) and not isinstance(h, bool) and h >= 1 for h in self.horizons):
+            raise ValueError(f"horizons must be integers >= 1, at least one, got {self.horizons!r}")
+        if not isinstance(self.device, str):
+            raise ValueError(f"device must be a name such as 'cpu' or 'cuda', got {self.device!r}")
 
 
 @dataclass(frozen=True)

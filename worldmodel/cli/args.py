@@ -26,7 +26,8 @@ def usage_error(command: str, message: str) -> UsageError:
 
 
 def checked(convert, ok, expected: str):
-    """An argparse type: convert the text, then check the value; errors name what was expected."""
+    """An argparse type: convert the text, then check the value; errors name what was expected. Write ``ok`` as
+    comparisons that NaN fails (``0 <= v``, not ``not v < 0``) and with an upper end that infinity fails."""
     def parse(text: str):
         try:
             value = convert(text)
@@ -42,6 +43,7 @@ positive_int = checked(int, lambda v: v >= 1, "a positive integer")
 nonneg_int = checked(int, lambda v: v >= 0, "an integer >= 0")
 positive_float = checked(float, lambda v: 0 < v < float("inf"), "a positive number")
 fraction = checked(float, lambda v: 0 <= v <= 1, "a number within 0-1")
+open_fraction = checked(float, lambda v: 0 < v < 1, "a number between 0 and 1, both excluded")
 nonneg_float = checked(float, lambda v: 0 <= v < float("inf"), "a number >= 0")
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from worldmodel import outputs
 from worldmodel.device import require_device
 
-from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int
+from .args import DEVICE_HELP, UsageError, device, nonneg_float, nonneg_int, positive_float, positive_int
 
 
 def _lags(text: str) -> tuple[int | None, int | None]:
@@ -70,7 +70,7 @@ def add_evaluate(sub) -> None:
                         "(give it after DATA)")
     p.add_argument("--arx-lags", type=_lags, default=(2, 2), metavar="P[,Q]|auto",
                    help="ARX output and input lags, or auto: p = q chosen on the training runs (default 2,2)")
-    p.add_argument("--ridge", type=float, default=1e-4,
+    p.add_argument("--ridge", type=nonneg_float, default=1e-4,
                    help="ARX ridge penalty per training row on standardised regressors (default 1e-4)")
     p.add_argument("--min-runs", type=positive_int, default=2,
                    help="fewest held-out runs long enough for context + horizon (default 2)")
@@ -90,8 +90,6 @@ def cmd_evaluate(args) -> int:
     from worldmodel.evaluation import plots
     from worldmodel.evaluation.evaluate import EvalConfig, evaluate, write_report
 
-    if not (args.ridge >= 0 and args.ridge < float("inf")):
-        raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
     require_device(args.device, lambda message: UsageError(f"worldmodel evaluate: error: {message}"))
     metrics_path = args.out / "metrics.json"
     if metrics_path.exists() and not args.overwrite:

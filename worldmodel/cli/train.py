@@ -12,7 +12,8 @@ from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
                                DataConfig, ModelConfig, RunConfig, TrainConfig)
 
-from .args import DEVICE_HELP, device, nonneg_int, positive_float, positive_int, usage_error
+from .args import (DEVICE_HELP, device, nonneg_float, nonneg_int, open_fraction, positive_float, positive_int,
+                   usage_error)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
@@ -72,13 +73,14 @@ def add_train(sub) -> None:
     p.add_argument("--decoder-symlog", action=argparse.BooleanOptionalAction, default=None,
                    help="decoders predict symlog of the normalised observation (default on; --no-decoder-symlog: "
                         "the normalised observation itself)")
-    p.add_argument("--prior-recon", type=float, default=None, metavar="W",
+    p.add_argument("--prior-recon", type=nonneg_float, default=None, metavar="W",
                    help="weight of the reconstruction from prior samples (overshooting at distance 1; default 3; 0: "
                         "DreamerV3)")
-    p.add_argument("--kl-dyn", type=float, default=None, help="dynamics KL weight (default 0.5)")
-    p.add_argument("--kl-rep", type=float, default=None, help="representation KL weight (default 0.1)")
-    p.add_argument("--free-nats", type=float, default=None, help="free bits per step (default 1.0)")
-    p.add_argument("--validation-fraction", type=float, default=None, help="runs held out (default 0.1)")
+    p.add_argument("--kl-dyn", type=nonneg_float, default=None, help="dynamics KL weight (default 0.5)")
+    p.add_argument("--kl-rep", type=nonneg_float, default=None, help="representation KL weight (default 0.1)")
+    p.add_argument("--free-nats", type=nonneg_float, default=None, help="free bits per step (default 1.0)")
+    p.add_argument("--validation-fraction", type=open_fraction, default=None,
+                   help="share of the runs held out for validation, within (0, 1); at least one run (default 0.1)")
     p.add_argument("--context", type=positive_int, default=None, help="validation context steps (default 16)")
     p.add_argument("--validate-every", type=positive_int, default=None, help="steps between validations (250)")
     p.add_argument("--checkpoint-every", type=positive_int, default=None, help="steps between checkpoints (500)")
