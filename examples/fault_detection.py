@@ -196,8 +196,8 @@ def main() -> None:
     run_cfg = model_config(args)
     data = load([out / "normal"], run_cfg.data, run_cfg.train.seq)
     if args.checkpoint is None and not (args.reuse and ckpt.is_file()):
-        if ckpt.exists():
-            ckpt.unlink()
+        for earlier in (ckpt, ckpt.parent / "metrics.jsonl"):  # train anew: the earlier run's log goes with it
+            earlier.unlink(missing_ok=True)
         print(f"training {run_cfg.model.deter}-wide RSSM ({run_cfg.model.stoch}x{run_cfg.model.classes}) for "
               f"{run_cfg.train.steps} steps on {len(data.train)} normal runs")
         train(data, ckpt.parent, run_cfg)

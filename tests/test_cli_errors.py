@@ -1,7 +1,9 @@
 """Exit codes and messages as the README gives them: a usage error is one line and exit 2 before any work, bad data
 or an output in the way is one line and exit 1, and nothing that was there before is touched."""
 
+import json
 import math
+import os
 import time
 
 import pytest
@@ -34,6 +36,10 @@ def _one_line(res, code: int, text: str) -> str:
     assert len(lines) == 1 and text in lines[0], res.stderr
     assert "Traceback" not in res.stderr
     return lines[0]
+
+
+def _tree(folder) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.parametrize("flag, value, expected", [
@@ -80,3 +86,51 @@ def test_impossible_training_flags_are_usage_errors_before_any_work(setup, tmp_p
 def test_the_library_refuses_the_same_configurations(make, field):
     with pytest.raises(ValueError, match=f"^{field} must be"):
         make()
+
+
+def test_monitor_refuses_to_replace_an_earlier_monitoring_unless_overwrite(setup, tmp_path):
+    out, run = tmp_path / "mon", setup / "data" / "run-00002.mcap"
+    assert worldmodel("monitor", setup / "model", run, "--out", out, "--quiet").returncode == 0
+    before = _tree(out)
+    assert sorted(before) == ["alarms.json", "monitor.rrd", "run-00002.scores.csv"]
+    res = worldmodel("monitor", setup / "model", run, "--out", out, "--quiet")
+    _one_line(res, 1, f"{out / 'alarms.json'} exists (and 2 more): pass --overwrite")
+    assert _tree(out) == before
+    (out / "alarms.json").write_text("{}")
+    res = worldmodel("monitor", setup / "model", run, "--out", out, "--overwrite", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert [r["name"] for r in json.loads((out / "alarms.json").read_text())["runs"]] == ["run-00002"]
+
+
+def test_train_refuses_a_folder_with_the_metrics_of_a_run_that_never_checkpointed(setup, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.jsonl").write_text('{"step": 1, "loss": 3.0}\n')
+    res = worldmodel("train", setup / "data", "--out", out, "--steps", 2, *TINY)
+    _one_line(res, 1, f"{out / 'metrics.jsonl'} exists but {out / 'checkpoint.pt'} does not")
+    assert _tree(out) == {"metrics.jsonl": b'{"step": 1, "loss": 3.0}\n'}
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate", "monitor", "rollout", "whatif", "monitor --rrd"])
+def test_an_output_path_in_the_way_fails_before_any_work(setup, tmp_path, command):
+    """A file where a folder is needed (or a folder where a file is): one line, exit 1, at once, nothing touched."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("keep me")
+    ckpt, data = setup / "model", setup / "data"
+    args = {"train": ["train", data, "--out", blocker, "--steps", 2, *TINY],
+            "evaluate": ["evaluate", ckpt, data, "--out", blocker],
+            "monitor": ["monitor", ckpt, data, "--out", blocker / "sub"],
+            "rollout": ["rollout", ckpt, data, "--out", blocker / "r.rrd"],
+            "whatif": ["whatif", ckpt, data / "run-00001.mcap", "--at", 5, "--out", blocker / "w.rrd"],
+            "monitor --rrd": ["monitor", ckpt, data, "--out", tmp_path / "mon", "--rrd", blocker / "m.rrd"]}[command]
+    start = time.monotonic()
+    res = worldmodel(*args)
+    _one_line(res, 1, str(blocker))
+    assert "not a folder" in res.stderr
+    assert time.monotonic() - start < 30
+    assert blocker.read_text() == "keep me" and sorted(os.listdir(tmp_path)) == ["a-file"]
+    folder = tmp_path / "x.rrd"
+    folder.mkdir()
+    if command in ("rollout", "whatif"):
+        res = worldmodel(*args[:-1], folder, "--overwrite")
+        _one_line(res, 1, f"--out {folder} is a folder")

@@ -1,9 +1,10 @@
-"""The commands' output files: a full file system reported in one line, and nothing complete lost.
+"""The commands' output files: their paths checked before any work, and a full file system reported in one line.
 
 A write that fails for want of space (a full file system, a quota, a file-size limit) raises
 :class:`NoSpaceError`, whose message is ``no space left on device: PATH`` with PATH the file the user asked
 for (not its temporary name); what was complete stays as it was: the atomic writes of :mod:`plants.files`
-leave the earlier file, and :func:`append` leaves a log with whole lines only. Nothing here imports torch.
+leave the earlier file, and :func:`append` leaves a log with whole lines only. :func:`folder` and :func:`file`
+check an output path before a command does any work. Nothing here imports torch.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import errno
 import os
 from contextlib import contextmanager
+from pathlib import Path
 
 FULL = {errno.ENOSPC: "no space left on device", errno.EDQUOT: "disk quota exceeded",
         errno.EFBIG: "file too large"}
@@ -58,3 +60,39 @@ def append(path: str | os.PathLike, text: str) -> None:
         finally:
             os.close(fd)
 
+
+def _made_below(path: Path) -> tuple[Path, list[Path]]:
+    """(the nearest existing ancestor of ``path``, the folders that would be made below it)."""
+    missing = []
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return path, missing
+
+
+def _creatable(path: Path, flag: str, named: Path) -> None:
+    """The folder ``path`` exists or can be made (its nearest existing ancestor is a writable folder)."""
+    base, _ = _made_below(path)
+    if not base.is_dir():
+        raise NotADirectoryError(f"{flag} {named}: {base} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise PermissionError(f"{flag} {named}: {base} is not writable")
+
+
+def folder(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Check, before any work, that the output folder ``path`` is one or can be made; returns it as a Path."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"{flag} {path} exists and is not a folder")
+    _creatable(path, flag, path)
+    return path
+
+
+def file(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Check, before any work, that the output file ``path`` is not a folder and its folder can be made; returns
+    it as a Path."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{flag} {path} is a folder; it names a file")
+    _creatable(path.parent, flag, path)
+    return path

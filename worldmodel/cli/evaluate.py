@@ -91,9 +91,11 @@ def cmd_evaluate(args) -> int:
     from worldmodel.evaluation.evaluate import EvalConfig, evaluate, write_report
 
     require_device(args.device, lambda message: UsageError(f"worldmodel evaluate: error: {message}"))
-    metrics_path = args.out / "metrics.json"
+    metrics_path = outputs.folder(args.out) / "metrics.json"  # the outputs are checked before any work
     if metrics_path.exists() and not args.overwrite:
         raise FileExistsError(f"{metrics_path} exists: pass --overwrite to replace it, or choose another --out")
+    for name in ("nmse_vs_horizon.png", "traces.png"):
+        outputs.file(args.out / name)
     cfg = EvalConfig(context=args.context, horizon=args.horizon, samples=args.samples,
                      windows_per_run=args.windows_per_run, seed=args.seed, arx_p=args.arx_lags[0],
                      arx_q=args.arx_lags[1], ridge=args.ridge, min_runs=args.min_runs, lab_threshold=args.threshold,

@@ -37,7 +37,8 @@ def add_monitor(sub) -> None:
                     "mean of the prediction residuals (a multivariate EWMA) for small offsets that persist. The "
                     "calibration is stored in the checkpoint (key 'monitor'); it is made when missing or asked for "
                     "(--calibrate), from --calibration-data. Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
-                    "Rerun recording of the alarms. With --follow, DATA is one file that may still be being written "
+                    "Rerun recording of the alarms; the outputs of an earlier monitoring in OUT are refused unless "
+                    "--overwrite. With --follow, DATA is one file that may still be being written "
                     "(or not exist yet): new samples are scored as they arrive, and the outputs are updated after "
                     "every poll.")
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
@@ -74,6 +75,9 @@ def add_monitor(sub) -> None:
                         "stopped: go on without it (default 20)")
     p.add_argument("--stall-seconds", type=nonneg_float, default=5.0, help="see --stall-steps (default 5)")
     p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier monitoring in OUT (alarms.json, the runs' scores.csv, "
+                        "OUT/monitor.rrd); without it they are refused")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -105,6 +109,25 @@ def _calibration(args, ckpt: Path, model, state: dict):
     return cal
 
 
+def _check_outputs(args, files) -> None:
+    """Before any work: OUT is a folder or can be made, --rrd a file that can be written, and (without
+    --overwrite) no output of an earlier monitoring would be replaced."""
+    from worldmodel.monitoring.stream import scores_path
+
+    outputs.folder(args.out)
+    rrd = outputs.file(args.rrd, "--rrd") if args.rrd is not None else args.out / "monitor.rrd"
+    if args.overwrite:
+        return
+    earlier = [args.out / "alarms.json", *(scores_path(args.out, f) for f in files)]
+    if args.rrd is None:  # an --rrd that exists gets the alarms added
+        earlier.append(rrd)
+    there = [p for p in earlier if p.exists()]
+    if there:
+        more = f" (and {len(there) - 1} more)" if len(there) > 1 else ""
+        raise FileExistsError(f"{there[0]} exists{more}: pass --overwrite to replace an earlier monitoring's "
+                              f"outputs, or choose another --out")
+
+
 def cmd_monitor(args) -> int:
     from plants.recording import find
     from plants.recording.reader import check_magic
@@ -120,9 +143,8 @@ def cmd_monitor(args) -> int:
         raise _usage("--follow takes exactly one DATA file")
     if args.follow and args.data[0].is_dir():
         raise _usage(f"--follow takes one file, not a folder ({args.data[0]})")
-    if args.out.exists() and not args.out.is_dir():
-        raise FileExistsError(f"{args.out} exists and is not a folder")
     files = args.data if args.follow else find(args.data)
+    _check_outputs(args, files)
     for f in [] if args.follow else files:  # before the model loads: a file that is not MCAP is one line at once
         if Path(f).is_file():
             check_magic(f)

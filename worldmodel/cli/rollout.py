@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from plants.provenance import versions
-from worldmodel import progress
+from worldmodel import outputs, progress
 
 from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int, usage_error
 
@@ -80,8 +80,11 @@ def _usage(cmd: str, message: str) -> UsageError:
 
 
 def _check_out(cmd: str, args) -> None:
+    """Before any work: --out names an .rrd file that can be written (its folder made) and, without --overwrite,
+    does not exist."""
     if args.out.suffix != ".rrd":
         raise _usage(cmd, f"--out must name an .rrd file, got {args.out}")
+    outputs.file(args.out)
     if args.out.exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} already exists; pass --overwrite to replace it")
 

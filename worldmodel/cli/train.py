@@ -8,7 +8,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from worldmodel import progress
+from worldmodel import outputs, progress
 from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
                                DataConfig, ModelConfig, RunConfig, TrainConfig)
 
@@ -112,10 +112,12 @@ def cmd_train(args) -> int:
     from worldmodel.model.world_model import resolve_precision
     from worldmodel.training import checkpoint
     from worldmodel.training.data import load
-    from worldmodel.training.trainer import train
+    from worldmodel.training.trainer import check_out, train
 
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())
     ckpt = args.out / checkpoint.FILENAME
+    outputs.folder(args.out)  # before the recordings are read: a bad --out is one line at once
+    check_out(args.out, args.resume)
     if args.resume:
         base = checkpoint.run_config(checkpoint.load(ckpt), ckpt)
     cfg = _config(args, base)

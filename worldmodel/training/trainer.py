@@ -90,14 +90,33 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
     return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def check_out(out: str | os.PathLike, resume: bool) -> None:
+    """Refuse a run folder that training would mix with another run's files, before any work: without ``resume``
+    one that holds a checkpoint, or the ``metrics.jsonl`` of a run that stopped before its first checkpoint (which
+    a new run would append to); with it, one without a checkpoint."""
+    out = Path(out)
+    ckpt, metrics = out / checkpoint.FILENAME, out / METRICS
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} exists and is not a folder")
+    if resume and not ckpt.is_file():
+        raise checkpoint.CheckpointError(f"{ckpt}: no such checkpoint")
+    if not resume and ckpt.exists():
+        raise TrainError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+    if not resume and metrics.exists():
+        raise TrainError(f"{metrics} exists but {ckpt} does not (a run that stopped before its first checkpoint): "
+                         f"remove {metrics} to train afresh there, or choose another --out")
+
+
 def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
           log=print, stop_after: int | None = None) -> dict:
     """Train on ``data`` into the folder ``out``; returns the last validation figures.
 
-    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``). stop_after: end after this
-    many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
+    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``); without it, ``out`` must hold
+    no other run's checkpoint or metrics (:func:`check_out`). stop_after: end after this many optimiser steps of
+    this call, with a checkpoint (for tests of interrupted runs).
     """
     out = Path(out)
+    check_out(out, resume)
     keep_freed_memory()
     require_device(cfg.train.device, TrainError)
     rank, world, device = _distributed(cfg.train.device)
@@ -121,8 +140,6 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         sampler.load_state_dict(state["sampler"][rank] if rank < len(state["sampler"]) else state["sampler"][0])
         torch.set_rng_state(state["torch_rng"])
         step = int(state["step"])
-    elif ckpt_path.exists():
-        raise TrainError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
     net = _Loss(model)
     if world > 1:  # gradients are averaged across ranks during backward
         net = torch.nn.parallel.DistributedDataParallel(net)
