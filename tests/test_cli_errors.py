@@ -7,6 +7,8 @@ import os
 import time
 
 import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from conftest import worldmodel
 from plants.reactor import campaign, simulate, sensors
@@ -86,6 +88,26 @@ def test_impossible_training_flags_are_usage_errors_before_any_work(setup, tmp_p
 def test_the_library_refuses_the_same_configurations(make, field):
     with pytest.raises(ValueError, match=f"^{field} must be"):
         make()
+
+
+def test_monitor_exits_1_on_a_file_of_which_nothing_decodes(setup, tmp_path):
+    """Written with the plain mcap library: the reactor's channels and schemas, but not one message decodes."""
+    junk = tmp_path / "junk.mcap"
+    with open(setup / "data" / "run-00001.mcap", "rb") as f, open(junk, "wb") as g:
+        reader, writer = make_reader(f), Writer(g)
+        writer.start()
+        summary = reader.get_summary()
+        schemas = {i: writer.register_schema(s.name, s.encoding, s.data) for i, s in summary.schemas.items()}
+        channels = {i: writer.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0), c.metadata)
+                    for i, c in summary.channels.items()}
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, m.metadata)
+        for _, channel, message in reader.iter_messages():
+            writer.add_message(channels[channel.id], message.log_time, b"\xff" * 3, message.publish_time)
+        writer.finish()
+    res = worldmodel("monitor", setup / "model", junk, "--out", tmp_path / "mon", "--quiet")
+    _one_line(res, 1, "not one step could be scored")
+    assert str(junk) in res.stderr and "does not decode" in res.stderr
 
 
 def test_monitor_refuses_to_replace_an_earlier_monitoring_unless_overwrite(setup, tmp_path):

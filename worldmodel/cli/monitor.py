@@ -40,7 +40,7 @@ def add_monitor(sub) -> None:
                     "Rerun recording of the alarms; the outputs of an earlier monitoring in OUT are refused unless "
                     "--overwrite. With --follow, DATA is one file that may still be being written "
                     "(or not exist yet): new samples are scored as they arrive, and the outputs are updated after "
-                    "every poll.")
+                    "every poll. A recording of which not one step can be scored is an error (exit 1).")
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
     p.add_argument("data", nargs="+", type=Path, help="recordings to monitor (.mcap files or folders)")
     p.add_argument("--out", type=Path, required=True, help="output folder")

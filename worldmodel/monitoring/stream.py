@@ -7,7 +7,8 @@ aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gap
 or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
 scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
 line per step to a CSV file (whole lines only, also on a full disk: ``outputs.append``). :func:`monitor_runs` takes
-a list of recordings through it one after the other (or follows one growing file, :func:`follow`).
+a list of recordings through it one after the other (or follows one growing file, :func:`follow`); a run of which
+not one step could be scored (nothing decodes) is a DataError.
 """
 
 from __future__ import annotations
@@ -314,6 +315,7 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
 
     save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
     every change and when a run ends, also when it ends with an error (but a full disk: nothing more is written).
+    A run of which not one step could be scored is a DataError, after its summary is saved.
     """
     summaries: list[dict] = []
     for path in paths:
@@ -339,5 +341,17 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
             if not full:
                 changed()
             run.close()
+        if not len(run):
+            raise DataError(_unscored(run))
         yield run
 
+
+def _unscored(run: RunMonitor) -> str:
+    """The error of a run of which not one step could be scored: its first damage (or its end), else why."""
+    why = [e["message"] for e in run.events if e["kind"] == "damaged"] or \
+        [e["message"] for e in run.events if e["kind"] == "truncated"]
+    if not why:
+        return f"{run.path}: not one step could be scored (no sample of every channel the model reads)"
+    first = why[0] if why[0].startswith(str(run.path)) else f"{run.path}: {why[0]}"
+    more = f" (and {len(why) - 1} more problems)" if len(why) > 1 else ""
+    return f"{first}{more}; not one step could be scored"
