@@ -69,6 +69,8 @@ def full_fs(tmp_path):
     why = _can_mount(tmp_path)
     if why:
         pytest.skip(why)
+    if resource.getpagesize() != 4096:
+        pytest.skip("the file system sizes here are for 4 KiB pages (a tmpfs rounds its size up to whole pages)")
     mnt, after = tmp_path / "fs", tmp_path / "after"
     mnt.mkdir()
 
