@@ -9,9 +9,10 @@ import argparse
 import os
 from pathlib import Path
 
+from worldmodel import outputs
 from worldmodel.device import require_device
 
-from .args import DEVICE_HELP, UsageError, device, nonneg_int, positive_float, positive_int
+from .args import DEVICE_HELP, UsageError, device, nonneg_float, nonneg_int, positive_float, positive_int
 
 
 def _lags(text: str) -> tuple[int | None, int | None]:
@@ -69,7 +70,7 @@ def add_evaluate(sub) -> None:
                         "(give it after DATA)")
     p.add_argument("--arx-lags", type=_lags, default=(2, 2), metavar="P[,Q]|auto",
                    help="ARX output and input lags, or auto: p = q chosen on the training runs (default 2,2)")
-    p.add_argument("--ridge", type=float, default=1e-4,
+    p.add_argument("--ridge", type=nonneg_float, default=1e-4,
                    help="ARX ridge penalty per training row on standardised regressors (default 1e-4)")
     p.add_argument("--min-runs", type=positive_int, default=2,
                    help="fewest held-out runs long enough for context + horizon (default 2)")
@@ -89,12 +90,12 @@ def cmd_evaluate(args) -> int:
     from worldmodel.evaluation import plots
     from worldmodel.evaluation.evaluate import EvalConfig, evaluate, write_report
 
-    if not (args.ridge >= 0 and args.ridge < float("inf")):
-        raise UsageError(f"worldmodel evaluate: error: --ridge must be a number >= 0, got {args.ridge}")
     require_device(args.device, lambda message: UsageError(f"worldmodel evaluate: error: {message}"))
-    metrics_path = args.out / "metrics.json"
+    metrics_path = outputs.folder(args.out) / "metrics.json"  # the outputs are checked before any work
     if metrics_path.exists() and not args.overwrite:
         raise FileExistsError(f"{metrics_path} exists: pass --overwrite to replace it, or choose another --out")
+    for name in ("nmse_vs_horizon.png", "traces.png"):
+        outputs.file(args.out / name)
     cfg = EvalConfig(context=args.context, horizon=args.horizon, samples=args.samples,
                      windows_per_run=args.windows_per_run, seed=args.seed, arx_p=args.arx_lags[0],
                      arx_q=args.arx_lags[1], ridge=args.ridge, min_runs=args.min_runs, lab_threshold=args.threshold,
@@ -103,11 +104,14 @@ def cmd_evaluate(args) -> int:
     report, arrays = evaluate(checkpoints, args.data, cfg, progress=not args.quiet, cache=not args.no_cache)
     args.out.mkdir(parents=True, exist_ok=True)
     written = [args.out / "nmse_vs_horizon.png"]
-    plots.nmse_vs_horizon(report, written[0])
+    with outputs.writing(written[0]):
+        plots.nmse_vs_horizon(report, written[0])
     if args.plot_runs:
         written.append(args.out / "traces.png")
-        plots.traces(report, arrays, written[-1], runs=args.plot_runs)
-    write_report(metrics_path, report)  # last: a metrics.json means the report is complete
+        with outputs.writing(written[-1]):
+            plots.traces(report, arrays, written[-1], runs=args.plot_runs)
+    with outputs.writing(metrics_path):
+        write_report(metrics_path, report)  # last: a metrics.json means the report is complete
     print(table(report))
     print(f"wrote {', '.join(str(p) for p in [metrics_path, *written])}")
     return 0

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from plants.files import write_json
 from plants.provenance import versions
-from worldmodel import progress
+from worldmodel import outputs, progress
 
 from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonneg_int, positive_float, positive_int,
                    usage_error)
@@ -37,9 +37,10 @@ def add_monitor(sub) -> None:
                     "mean of the prediction residuals (a multivariate EWMA) for small offsets that persist. The "
                     "calibration is stored in the checkpoint (key 'monitor'); it is made when missing or asked for "
                     "(--calibrate), from --calibration-data. Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
-                    "Rerun recording of the alarms. With --follow, DATA is one file that may still be being written "
+                    "Rerun recording of the alarms; the outputs of an earlier monitoring in OUT are refused unless "
+                    "--overwrite. With --follow, DATA is one file that may still be being written "
                     "(or not exist yet): new samples are scored as they arrive, and the outputs are updated after "
-                    "every poll.")
+                    "every poll. A recording of which not one step can be scored is an error (exit 1).")
     p.add_argument("checkpoint", type=Path, help="checkpoint.pt, or the run folder that holds it")
     p.add_argument("data", nargs="+", type=Path, help="recordings to monitor (.mcap files or folders)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -74,6 +75,9 @@ def add_monitor(sub) -> None:
                         "stopped: go on without it (default 20)")
     p.add_argument("--stall-seconds", type=nonneg_float, default=5.0, help="see --stall-steps (default 5)")
     p.add_argument("--device", type=device, default="cpu", help=DEVICE_HELP)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier monitoring in OUT (alarms.json, the runs' scores.csv, "
+                        "OUT/monitor.rrd); without it they are refused")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -105,12 +109,32 @@ def _calibration(args, ckpt: Path, model, state: dict):
     return cal
 
 
+def _check_outputs(args, files) -> None:
+    """Before any work: OUT is a folder or can be made, --rrd a file that can be written, and (without
+    --overwrite) no output of an earlier monitoring would be replaced."""
+    from worldmodel.monitoring.stream import scores_path
+
+    outputs.folder(args.out)
+    rrd = outputs.file(args.rrd, "--rrd") if args.rrd is not None else args.out / "monitor.rrd"
+    if args.overwrite:
+        return
+    earlier = [args.out / "alarms.json", *(scores_path(args.out, f) for f in files)]
+    if args.rrd is None:  # an --rrd that exists gets the alarms added
+        earlier.append(rrd)
+    there = [p for p in earlier if p.exists()]
+    if there:
+        more = f" (and {len(there) - 1} more)" if len(there) > 1 else ""
+        raise FileExistsError(f"{there[0]} exists{more}: pass --overwrite to replace an earlier monitoring's "
+                              f"outputs, or choose another --out")
+
+
 def cmd_monitor(args) -> int:
     from plants.recording import find
     from plants.recording.reader import check_magic
 
     from worldmodel.monitoring import calibration as C
     from worldmodel.monitoring.stream import ReadConfig, monitor_runs
+    from worldmodel.outputs import NoSpaceError
     from worldmodel.rerun.alarms import write_monitor
     from worldmodel.training import checkpoint
     from worldmodel.training.trainer import load_model
@@ -119,9 +143,8 @@ def cmd_monitor(args) -> int:
         raise _usage("--follow takes exactly one DATA file")
     if args.follow and args.data[0].is_dir():
         raise _usage(f"--follow takes one file, not a folder ({args.data[0]})")
-    if args.out.exists() and not args.out.is_dir():
-        raise FileExistsError(f"{args.out} exists and is not a folder")
     files = args.data if args.follow else find(args.data)
+    _check_outputs(args, files)
     for f in [] if args.follow else files:  # before the model loads: a file that is not MCAP is one line at once
         if Path(f).is_file():
             check_magic(f)
@@ -137,18 +160,22 @@ def cmd_monitor(args) -> int:
 
     def save(summaries) -> None:
         report["runs"] = list(summaries)
-        write_json(args.out / "alarms.json", report)
+        with outputs.writing(args.out / "alarms.json"):
+            write_json(args.out / "alarms.json", report)
 
-    done = []
+    done, full = [], False
     bar = progress.bar(total=len(files), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
         for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)
             _print_run(run)
             bar.update(1)
+    except NoSpaceError:
+        full = True  # nothing more fits: the recording of the runs done is not tried
+        raise
     finally:
         bar.close()
-        if done:
+        if done and not full:
             rrd = args.rrd or args.out / "monitor.rrd"
             props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
                      "config": report["config"], "versions": report["versions"]}

@@ -4,7 +4,12 @@ Under ``torchrun --nproc_per_node=K`` the same loop runs with DistributedDataPar
 every rank draws its own sequences, gradients are averaged, rank 0 writes metrics and checkpoints.
 
 Outputs in the run folder: ``checkpoint.pt`` (latest; atomically replaced), ``metrics.jsonl`` (one JSON object per
-logged step or validation), ``config.json`` (the full configuration, for reading without torch).
+logged step or validation, appended line by line), ``config.json`` (the full configuration, for reading without
+torch). A full disk is ``outputs.NoSpaceError`` naming the file; the earlier checkpoint stays.
+
+Ctrl-C (SIGINT) writes a checkpoint of the last whole step: one that arrives within a step (from drawing its batch
+to counting it) is held until the step ends (:class:`_Interrupts`), so the model, optimiser, schedule, sampler and
+RNG state saved agree with the step saved, and ``--resume`` ends where an uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +34,7 @@ from worldmodel.evaluation.openloop import horizon_readings
 from worldmodel.evaluation.readings import short_name
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.outputs import append, writing
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 
 from . import checkpoint
@@ -35,6 +43,10 @@ from .data import Dataset, SequenceSampler
 
 VERSIONS = ("worldmodel", "torch", "numpy", "python")
 """Packages whose versions a run folder's config.json and checkpoints record."""
+METRICS = "metrics.jsonl"
+SIGINT_AT_STEP = "WORLDMODEL_TEST_SIGINT_AT_STEP"
+"""For tests of Ctrl-C: with this set to k, the trainer sends itself SIGINT right after drawing the batch of step
+k (1-based), the moment an interrupt is most likely to leave a step half done."""
 
 
 def _distributed(device: str) -> tuple[int, int, str]:
@@ -78,14 +90,33 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
     return cfg.lr_final_fraction + (1.0 - cfg.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def check_out(out: str | os.PathLike, resume: bool) -> None:
+    """Refuse a run folder that training would mix with another run's files, before any work: without ``resume``
+    one that holds a checkpoint, or the ``metrics.jsonl`` of a run that stopped before its first checkpoint (which
+    a new run would append to); with it, one without a checkpoint."""
+    out = Path(out)
+    ckpt, metrics = out / checkpoint.FILENAME, out / METRICS
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} exists and is not a folder")
+    if resume and not ckpt.is_file():
+        raise checkpoint.CheckpointError(f"{ckpt}: no such checkpoint")
+    if not resume and ckpt.exists():
+        raise TrainError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+    if not resume and metrics.exists():
+        raise TrainError(f"{metrics} exists but {ckpt} does not (a run that stopped before its first checkpoint): "
+                         f"remove {metrics} to train afresh there, or choose another --out")
+
+
 def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
           log=print, stop_after: int | None = None) -> dict:
     """Train on ``data`` into the folder ``out``; returns the last validation figures.
 
-    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``). stop_after: end after this
-    many optimiser steps of this call, with a checkpoint (for tests of interrupted runs).
+    resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``); without it, ``out`` must hold
+    no other run's checkpoint or metrics (:func:`check_out`). stop_after: end after this many optimiser steps of
+    this call, with a checkpoint (for tests of interrupted runs).
     """
     out = Path(out)
+    check_out(out, resume)
     keep_freed_memory()
     require_device(cfg.train.device, TrainError)
     rank, world, device = _distributed(cfg.train.device)
@@ -109,15 +140,14 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         sampler.load_state_dict(state["sampler"][rank] if rank < len(state["sampler"]) else state["sampler"][0])
         torch.set_rng_state(state["torch_rng"])
         step = int(state["step"])
-    elif ckpt_path.exists():
-        raise TrainError(f"{ckpt_path} exists: pass --resume to continue it, or choose another --out")
     net = _Loss(model)
     if world > 1:  # gradients are averaged across ranks during backward
         net = torch.nn.parallel.DistributedDataParallel(net)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(), "versions": versions(*VERSIONS),
-                                          "matmul_precision": model.precision})
+        with writing(out / "config.json"):
+            write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(),
+                                              "versions": versions(*VERSIONS), "matmul_precision": model.precision})
 
     def save() -> None:
         samplers = [sampler.state_dict()]
@@ -137,10 +167,15 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                        initial=step, delay=0)
     last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
     result: dict = {}
+    sigint_at = int(os.environ.get(SIGINT_AT_STEP, "0"))
+    interrupts = _Interrupts().install()
     try:
         while step < cfg.train.steps:
+            interrupts.step_begins()
             t0 = time.perf_counter()
             batch = {k: torch.as_tensor(v, device=device) for k, v in sampler.sample().items()}
+            if step + 1 == sigint_at:
+                os.kill(os.getpid(), signal.SIGINT)
             t1 = time.perf_counter()
             model.train()
             loss, metrics = net(batch)
@@ -158,13 +193,14 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             bar.set_postfix(loss=f"{metrics['loss']:.3f}", recon=f"{_recon(metrics):.3f}",
                             kl=f"{metrics['kl']:.2f}", refresh=False)
             if rank == 0 and (step % 10 == 0 or step == 1):
-                _append(out / "metrics.jsonl", {"step": step, **metrics, "grad_norm": grad_norm,
-                                                "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+                _append(out / METRICS, {"step": step, **metrics, "grad_norm": grad_norm,
+                                        "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+            interrupts.step_ends()  # a Ctrl-C held during the step is raised here
             if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
                 result = validate(model, data, cfg, step)
                 result["data_wait_fraction"] = wait / busy
                 if rank == 0:
-                    _append(out / "metrics.jsonl", result)
+                    _append(out / METRICS, result)
                     log(_format_validation(result))
             minutes = (time.monotonic() - last_ckpt) / 60
             if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or \
@@ -175,9 +211,12 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
                 save()
                 break
     except KeyboardInterrupt:
-        save()
         bar.close()
+        if not interrupts.torn:  # else the state is half a step: the last checkpoint stays
+            save()
         raise
+    finally:
+        interrupts.restore()
     bar.close()
     if world > 1:
         result["replica_max_abs_diff"] = _replica_spread(model)
@@ -192,6 +231,45 @@ def _replica_spread(model: WorldModel) -> float:
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
     dist.all_gather(gathered, flat)
     return max(float((g - gathered[0]).abs().max()) for g in gathered)
+
+
+class _Interrupts:
+    """SIGINT (Ctrl-C) during training, from ``install`` to ``restore``. Between ``step_begins`` and ``step_ends``
+    the first one is held and raised as KeyboardInterrupt at ``step_ends``, so that what is saved on interrupt is
+    a whole step; a second one there is raised at once (``torn``: the state is half a step, not to be saved).
+    Elsewhere (validation, checkpoints) it is raised at once, as Python does. Only in the main thread, and only
+    where SIGINT has Python's default handler (an ignored SIGINT stays ignored)."""
+
+    def __init__(self):
+        self.in_step = self.pending = self.torn = False
+        self._old = None
+
+    def install(self) -> "_Interrupts":
+        if threading.current_thread() is threading.main_thread() and \
+                signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.in_step and not self.pending:
+            self.pending = True
+            return
+        self.torn = self.in_step
+        raise KeyboardInterrupt
+
+    def step_begins(self) -> None:
+        self.in_step = True
+
+    def step_ends(self) -> None:
+        self.in_step = False
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
 
 
 class _Loss(torch.nn.Module):
@@ -259,8 +337,7 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
 
 
 def _append(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    append(path, json.dumps(record) + "\n")
 
 
 def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
