@@ -106,8 +106,8 @@ def test_monitor_exits_1_on_a_file_of_which_nothing_decodes(setup, tmp_path):
             writer.add_message(channels[channel.id], message.log_time, b"\xff" * 3, message.publish_time)
         writer.finish()
     res = worldmodel("monitor", setup / "model", junk, "--out", tmp_path / "mon", "--quiet")
-    _one_line(res, 1, "not one step could be scored")
-    assert str(junk) in res.stderr and "does not decode" in res.stderr
+    _one_line(res, 1, "does not decode")  # refused as a whole file (a damaged one too), before any step
+    assert str(junk) in res.stderr
 
 
 def test_monitor_refuses_to_replace_an_earlier_monitoring_unless_overwrite(setup, tmp_path):
