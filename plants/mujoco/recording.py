@@ -135,15 +135,17 @@ def metadata(sim, ep, chans, seed: int, runs: int, versions: dict) -> dict:
     }
 
 
-def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict) -> None:
-    """Record one simulated episode to ``path`` (atomically: a whole file or none)."""
+def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict, overwrite: bool = True) -> None:
+    """Record one simulated episode to ``path`` (atomically: a whole file or none). overwrite False:
+    FileExistsError rather than replace a file at ``path`` (one that appeared meanwhile too)."""
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
     chans = channels(sim)
     b, fam = ep.buffers, sim.plant.family
     t_ns = np.round(b["time"] * 1e9).astype(np.int64)
     t0 = int(t_ns[0])
-    with RecordingWriter(path, metadata(sim, ep, chans, seed, runs, versions), library=f"plants {__version__}") as w:
+    with RecordingWriter(path, metadata(sim, ep, chans, seed, runs, versions), library=f"plants {__version__}",
+                         overwrite=overwrite) as w:
         if fam == "dmc":
             from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
             from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate

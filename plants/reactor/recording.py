@@ -117,14 +117,15 @@ def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> 
 
 
 def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs: int,
-              pace_s: float | None = None) -> None:
+              pace_s: float | None = None, overwrite: bool = True) -> None:
     """Record one simulated run to ``path`` (atomically: under a temporary name, renamed at the end).
 
     pace_s None: all at once. Otherwise as a live recorder writes: sample by sample, every sample's messages (and
     the events that happen in its interval) flushed together, one sample every ``pace_s`` seconds of wall time (0:
     as fast as it goes), so that ``worldmodel monitor --follow`` sees each sample as it arrives. The messages are
     the same either way; only their order in the file and its chunking differ. Ctrl-C during a live recording
-    finishes the file with the samples written so far (under its final name), then re-raises.
+    finishes the file with the samples written so far (under its final name), then re-raises. overwrite False:
+    FileExistsError rather than replace a file at ``path`` (one that appeared meanwhile too).
     """
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
@@ -147,7 +148,8 @@ def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs:
 
     # live: Ctrl-C lands between samples, never inside a message, and the file is finished with what it holds
     with (deferred_interrupt(pace_s is not None) as interrupted,
-          RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}") as w):
+          RecordingWriter(path, run_metadata(cfg, run, seed, runs), library=f"plants {__version__}",
+                          overwrite=overwrite) as w):
         for spec, cols in columns:
             if pace_s is None:  # all at once, channel by channel (a file cut short holds those it got to)
                 w.write_columns(spec, t_ns, cols)

@@ -52,11 +52,13 @@ class RecordingWriter:
     """Context manager writing one recording. Use ``channel`` to declare channels, then ``write_columns``.
 
     metadata: the run's description; every value is stored as JSON text (strings too, so "1.0" stays a string).
-    ``format_version`` is added.
+    ``format_version`` is added. overwrite False: the finished file never replaces a file at ``path``, not even one
+    that appeared while it was written (FileExistsError; ``plants.files.publish``).
     """
 
-    def __init__(self, path: str | os.PathLike, metadata: dict, library: str = "worldmodel"):
+    def __init__(self, path: str | os.PathLike, metadata: dict, library: str = "worldmodel", overwrite: bool = True):
         self.path = Path(path)
+        self.overwrite = overwrite
         self.metadata = {k: json.dumps(v, sort_keys=True)
                          for k, v in {"format_version": FORMAT_VERSION, **metadata}.items()}
         self.library = library
@@ -68,7 +70,7 @@ class RecordingWriter:
     def __enter__(self) -> "RecordingWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with ExitStack() as files:  # on exit: close the file, then rename it into place (clean exit) or remove it
-            self._file = files.enter_context(open(files.enter_context(replacing(self.path)), "wb"))
+            self._file = files.enter_context(open(files.enter_context(replacing(self.path, clobber=self.overwrite)), "wb"))
             self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
             self._writer.start(profile="", library=self.library)
             self._writer.add_metadata(METADATA_NAME, self.metadata)
