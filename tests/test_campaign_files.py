@@ -77,3 +77,62 @@ def test_a_run_file_is_never_renamed_over_one_that_appeared_meanwhile(tmp_path):
     with pytest.raises(FileExistsError):
         write_run(cfg, run, path, 0, 1, overwrite=False)
     assert path.read_text() == "another writer's"
+
+
+# --- the worker processes ----------------------------------------------------------------------------------------
+
+def test_kill_9_of_simulate_takes_its_workers_with_it(tmp_path):
+    out = tmp_path / "k"
+    proc = subprocess.Popen(CMD + ["simulate", "cstr", "--runs", "300", "--steps", "600", "--workers", "2", "--out",
+                                   str(out), "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _wait_for(lambda: _runs(out), what="a first run")
+    workers = _children(proc.pid)
+    try:
+        assert len(workers) >= 2, workers
+        proc.kill()
+        proc.wait(timeout=30)
+        assert not _alive_after(workers, 5), "workers outlived their parent"
+        written = _runs(out)
+        time.sleep(2)
+        assert _runs(out) == written and len(written) < 300
+    finally:
+        for p in workers:
+            if pid_alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+def test_without_a_parent_death_signal_a_worker_still_ends_with_its_parent():
+    """The portable fallback of plants.pool.die_with_parent: a thread that polls the parent's PID."""
+    child = ("import os, sys, time; sys.platform = 'darwin'; from plants.pool import die_with_parent; "
+             "die_with_parent(os.getppid()); print(os.getpid(), flush=True); time.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", "import subprocess, sys, time; "
+                               f"subprocess.Popen([sys.executable, '-c', {child!r}]); time.sleep(60)"],
+                              stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    worker = int(parent.stdout.readline())
+    try:
+        assert pid_alive(worker)
+        parent.kill()
+        parent.wait(timeout=30)
+        assert not _alive_after([worker], 3)
+    finally:
+        if pid_alive(worker):
+            os.kill(worker, signal.SIGKILL)
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["parent-only", "process-group"])
+def test_ctrl_c_stops_a_multi_worker_simulate_at_the_next_run(tmp_path, group):
+    out = tmp_path / "i"
+    proc = subprocess.Popen(CMD + ["simulate", "cstr", "--runs", "300", "--steps", "600", "--workers", "2", "--out",
+                                   str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=default_sigint)
+    _wait_for(lambda: _runs(out), what="a first run")
+    workers = _children(proc.pid)
+    before, start = len(_runs(out)), time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT) if group else proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    took = time.monotonic() - start
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert took < 4.0, f"Ctrl-C took {took:.1f} s"
+    assert len(_runs(out)) <= before + 2  # at most the run each worker was writing
+    assert not _alive_after(workers, 2)
+    assert sorted(p.name for p in out.iterdir()) == _runs(out)

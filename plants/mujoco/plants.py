@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .opengl import configure_gl, pixel_backend  # first: MUJOCO_GL is set before anything can import dm_control
-from plants.pool import check_output, chunks, run_chunks, run_path, shard_indices
+from plants.pool import check_output, check_stop, chunks, run_chunks, run_path, shard_indices
 from plants.reactor.recording import versions as campaign_versions
 from . import exploration
 from .exploration import POLICIES, PolicyConfig
@@ -87,7 +87,9 @@ def _simulate_and_write(plant: str, cfg: EpisodeConfig, seed: int, runs: int, in
     sim = sim or make_sim(plant, cfg)
     versions, summaries = campaign_versions("mujoco", "dm_control", "gymnasium", "mcap", "protobuf"), []
     for i in indices:
+        check_stop()
         ep = simulate_episode(sim, i, seed)
+        check_stop()
         write_episode(sim, ep, run_path(Path(out_dir), i), seed, runs, versions)
         summaries.append({"index": i, "steps": ep.steps, "return": float(ep.reward.sum()),
                           "terminated_early": ep.end is not None, "termination": ep.end, "policy": cfg.policy.name})

@@ -12,7 +12,7 @@ import os
 from functools import partial
 from pathlib import Path
 
-from plants.pool import check_output, chunks, run_chunks, run_path, shard_indices
+from plants.pool import check_output, check_stop, chunks, run_chunks, run_path, shard_indices
 from .recording import write_run
 from .simulate import ReactorCampaign, simulate
 
@@ -20,7 +20,9 @@ from .simulate import ReactorCampaign, simulate
 def _simulate_and_write(cfg: ReactorCampaign, seed: int, runs: int, indices: list[int], out_dir: str,
                         pace_s: float | None = None) -> list[dict]:
     summaries = []
-    for run in simulate(cfg, seed, indices):
+    check_stop()
+    for run in simulate(cfg, seed, indices, poll=check_stop):
+        check_stop()
         write_run(cfg, run, run_path(Path(out_dir), run.plan.index), seed, runs, pace_s)
         summaries.append({"index": run.plan.index, "policy": run.plan.policy,
                           "faults": [f.kind for f in run.plan.faults],

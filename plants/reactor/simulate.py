@@ -141,11 +141,13 @@ def _stack(plans: list[RunPlan], get) -> np.ndarray:
 
 
 def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch", rtol: float | None = None,
-             atol=None, method: str = "Radau") -> list[RunResult]:
+             atol=None, method: str = "Radau", poll=None) -> list[RunResult]:
     """Simulate runs ``indices`` of a campaign together.
 
     integrator: 'batch' (vectorised, per-run adaptive steps) or 'solve_ivp' (a plain loop of per-run, per-interval
     ``solve_ivp`` calls with ``method``; the reference and the speed baseline). rtol/atol default to the config's.
+    poll: optional callable, called whenever runs reach a sample; whatever it raises ends the simulation (a worker
+    told to stop).
     """
     plans = [plan(cfg, seed, int(i)) for i in indices]
     p, dt, K, N = cfg.plant, cfg.sample_period_min, cfg.steps, len(plans)
@@ -178,6 +180,8 @@ def simulate(cfg: ReactorCampaign, seed: int, indices, integrator: str = "batch"
 
     def on_sample(idx, kk, xs):
         """Runs idx reached sample kk: record, measure, choose the coolant input for interval kk."""
+        if poll is not None:
+            poll()
         X[idx, kk] = xs.T
         live = kk < K
         idx, kk, xs = idx[live], kk[live], xs[:, live]
