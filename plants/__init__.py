@@ -2,6 +2,7 @@
 
 - ``files``: atomic writes (temp name, then rename) and JSON output, for both packages
 - ``provenance``: versions of the packages, for metadata
+- ``lock``: one writer per output folder (``FOLDER/.lock``; the shards of one campaign share it)
 - ``pool``: the worker pool of the campaigns: run files, shards, chunks, processes, Ctrl-C
 - ``reactor``: the continuous stirred-tank reactor (id ``plants/CSTR-v0`` as a Gymnasium environment)
 - ``mujoco``: the rigid-body plants (dm_control, Gymnasium)

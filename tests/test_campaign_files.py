@@ -13,6 +13,7 @@ import pytest
 
 from conftest import BIN, default_sigint, worldmodel
 from plants.files import pid_alive, replacing
+from plants.lock import FolderInUse, hold
 from plants.reactor import campaign, simulate
 
 CMD = [str(BIN / "worldmodel")] if (BIN / "worldmodel").exists() else [sys.executable, "-m", "worldmodel.cli"]
@@ -62,6 +63,60 @@ def _seed_of(path: Path) -> int:
 
 
 # --- one writer per folder ---------------------------------------------------------------------------------------
+
+def test_a_second_train_into_a_folder_in_use_is_refused(tmp_path):
+    data = tmp_path / "data"
+    cfg = simulate.ReactorCampaign(steps=60)
+    campaign.run_campaign(cfg, data, runs=4, seed=3)
+    out = tmp_path / "run"
+    tiny = ["--batch", 2, "--seq", 16, "--deter", 16, "--hidden", 16, "--stoch", 4, "--classes", 4, "--context", 4,
+            "--validate-every", 1000, "--quiet"]
+    first = _start("train", data, "--out", out, "--steps", 100000, *tiny)
+    _wait_for(lambda: (out / "metrics.jsonl").exists() or first.poll() is not None, what="the first train")
+    second = worldmodel("train", data, "--out", out, "--steps", 20, *tiny)
+    still_running = first.poll() is None
+    first.send_signal(signal.SIGINT)
+    _, err = first.communicate(timeout=120)
+    assert still_running, err
+    assert second.returncode == 1, second.stderr
+    lines = second.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"in use by worldmodel train (PID {first.pid}, since " in lines[0], lines
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    steps = [s for s in steps if s is not None]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # one writer's log, not two interleaved
+
+
+def test_every_command_that_writes_refuses_an_out_another_process_holds(tmp_path):
+    held, rrd = tmp_path / "held", tmp_path / "r.rrd"
+    with hold(held, "the test's holder"), hold(rrd, "the test's holder", one_file=True):
+        for args in (["train", tmp_path, "--out", held], ["evaluate", tmp_path, tmp_path, "--out", held],
+                     ["monitor", tmp_path, tmp_path, "--out", held], ["rollout", tmp_path, tmp_path, "--out", rrd],
+                     ["whatif", tmp_path, tmp_path / "x.mcap", "--at", 1, "--out", rrd]):
+            res = worldmodel(*args)
+            lines = res.stderr.strip().splitlines()
+            assert res.returncode == 1 and len(lines) == 1, (args, res.stderr)
+            assert f"is in use by the test's holder (PID {os.getpid()}, since" in lines[0], (args, lines[0])
+    assert not list(tmp_path.rglob("*lock"))  # released, and the folder it made removed
+
+
+def test_the_lock_dies_with_its_holder_and_excludes_this_process_too(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from plants.lock import hold\n"
+                               f"with hold({str(tmp_path)!r}, 'a test holder'):\n"
+                               "    print('held', flush=True); time.sleep(600)"],
+                              stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(FolderInUse, match=rf"in use by a test holder \(PID {holder.pid}, since"):
+        with hold(tmp_path):
+            pass
+    holder.kill()
+    holder.wait()
+    assert (tmp_path / ".lock").exists()  # what kill -9 leaves: the file, not the lock
+    with hold(tmp_path, "this test"):
+        with pytest.raises(FolderInUse, match="in use by this test"):
+            with hold(tmp_path):
+                pass
+    assert list(tmp_path.iterdir()) == []
+
 
 def test_a_run_file_is_never_renamed_over_one_that_appeared_meanwhile(tmp_path):
     path = tmp_path / "run-00000.mcap"

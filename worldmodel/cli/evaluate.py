@@ -86,6 +86,13 @@ def add_evaluate(sub) -> None:
 
 
 def cmd_evaluate(args) -> int:
+    from plants.lock import hold
+
+    with hold(args.out):
+        return _evaluate(args)
+
+
+def _evaluate(args) -> int:
     from worldmodel.evaluation import plots
     from worldmodel.evaluation.evaluate import EvalConfig, evaluate, write_report
 

@@ -106,6 +106,13 @@ def _calibration(args, ckpt: Path, model, state: dict):
 
 
 def cmd_monitor(args) -> int:
+    from plants.lock import hold
+
+    with hold(args.out):
+        return _monitor(args)
+
+
+def _monitor(args) -> int:
     from plants.recording import find
     from plants.recording.reader import check_magic
 

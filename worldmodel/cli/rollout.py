@@ -126,6 +126,13 @@ def _config(args, context: int):
 
 
 def cmd_rollout(args) -> int:
+    from plants.lock import hold
+
+    with hold(args.out, one_file=True):
+        return _rollout(args)
+
+
+def _rollout(args) -> int:
     from plants.recording import find, read
 
     from worldmodel.rerun import rollout, writer
@@ -160,6 +167,13 @@ def cmd_rollout(args) -> int:
 
 
 def cmd_whatif(args) -> int:
+    from plants.lock import hold
+
+    with hold(args.out, one_file=True):
+        return _whatif(args)
+
+
+def _whatif(args) -> int:
     from plants.recording import read
 
     from worldmodel.rerun import rollout, whatif, writer

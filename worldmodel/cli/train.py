@@ -107,6 +107,16 @@ def _config(args, base: RunConfig) -> RunConfig:
 
 
 def cmd_train(args) -> int:
+    import os
+    from contextlib import nullcontext
+
+    from plants.lock import hold
+
+    with hold(args.out) if os.environ.get("RANK", "0") == "0" else nullcontext():  # torchrun: rank 0 writes
+        return _train(args)
+
+
+def _train(args) -> int:
     from worldmodel.model.world_model import resolve_precision
     from worldmodel.training import checkpoint
     from worldmodel.training.data import load
