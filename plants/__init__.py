@@ -4,6 +4,7 @@
 - ``provenance``: versions of the packages, for metadata
 - ``lock``: one writer per output folder (``FOLDER/.lock``; the shards of one campaign share it)
 - ``pool``: the worker pool of the campaigns: run files, shards, chunks, processes, Ctrl-C
+- ``campaign_files``: a campaign's output folder: held, checked, completed after an interruption (``--resume``)
 - ``reactor``: the continuous stirred-tank reactor (id ``plants/CSTR-v0`` as a Gymnasium environment)
 - ``mujoco``: the rigid-body plants (dm_control, Gymnasium)
 - ``recording``: the MCAP recording format (the contract with ``worldmodel``)

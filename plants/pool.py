@@ -6,6 +6,7 @@ whose index is i modulo n (:func:`shard_indices`), so a cluster job array of n t
 folder. The runs are split into chunks (:func:`chunks`) that :func:`run_chunks` hands to spawned worker processes,
 which stop between runs when told to (:func:`check_stop`) and die with the process that started them; since
 every run depends only on (seed, index), the files are the same whatever the worker count, chunking or sharding.
+The output folder itself (lock, existing files, ``--resume``): :mod:`plants.campaign_files`.
 """
 
 from __future__ import annotations
@@ -34,18 +35,6 @@ def shard_indices(runs: int, shard: tuple[int, int] = (0, 1)) -> list[int]:
     if not (n >= 1 and 0 <= i < n):
         raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
     return list(range(i, runs, n))
-
-
-def check_output(out_dir: str | os.PathLike, indices: list[int], overwrite: bool) -> Path:
-    """The output folder, after making sure no existing recording would be replaced (unless ``overwrite``)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a folder")
-    existing = [run_path(out, i) for i in indices if run_path(out, i).exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"{existing[0]} already exists ({len(existing)} of the {len(indices)} files); "
-                              f"choose another --out or pass --overwrite")
-    return out
 
 
 def chunks(indices: list[int], workers: int, size: int | None = None, max_size: int = 100) -> list[list[int]]:

@@ -64,6 +64,44 @@ def _seed_of(path: Path) -> int:
 
 # --- one writer per folder ---------------------------------------------------------------------------------------
 
+def test_a_second_simulate_into_a_folder_in_use_is_refused_and_names_the_first(tmp_path):
+    out = tmp_path / "c"
+    first = _start("simulate", "cstr", "--runs", 1, "--steps", 1000, "--live", 0.01, "--seed", 1, "--out", out,
+                   "--quiet")
+    _wait_for(lambda: list(out.glob("run-00000.mcap.tmp-*")), what="the first writer")
+    second = worldmodel("simulate", "cstr", "--runs", 2, "--seed", 2, "--out", out, *SMALL)
+    still_running = first.poll() is None
+    first.send_signal(signal.SIGINT)
+    first.communicate(timeout=60)
+    assert still_running, "the first simulate ended before the second was tried"
+    assert second.returncode == 1, second.stderr
+    lines = second.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{out} is in use by worldmodel simulate (PID {first.pid}, since " in lines[0], lines
+    assert "wait for it or choose another --out" in lines[0]
+    assert _runs(out) == ["run-00000.mcap"] and _seed_of(out / "run-00000.mcap") == 1
+    assert not (out / ".lock").exists()  # released with the holder
+
+
+def test_shards_of_one_campaign_share_a_folder_others_are_refused(tmp_path):
+    out = tmp_path / "d"
+    first = _start("simulate", "cstr", "--runs", 4, "--steps", 1000, "--live", 0.01, "--seed", 1, "--shard", "0/2",
+                   "--out", out, "--quiet")
+    _wait_for(lambda: list(out.glob("run-00000.mcap.tmp-*")), what="shard 0/2")
+    foreign = worldmodel("simulate", "cstr", "--runs", 4, "--seed", 2, "--shard", "1/2", "--out", out, *SMALL)
+    shard = worldmodel("simulate", "cstr", "--runs", 4, "--steps", 1000, "--seed", 1, "--shard", "1/2", "--out", out,
+                       "--quiet")
+    whole = worldmodel("simulate", "cstr", "--runs", 4, "--seed", 1, "--out", out, "--overwrite", *SMALL)
+    still_running = first.poll() is None
+    first.send_signal(signal.SIGINT)
+    first.communicate(timeout=60)
+    assert still_running, "shard 0/2 ended before the others were tried"
+    assert shard.returncode == 0, shard.stderr
+    assert foreign.returncode == 1 and "shards of another campaign" in foreign.stderr, foreign.stderr
+    assert whole.returncode == 1 and f"in use by worldmodel simulate (PID {first.pid}" in whole.stderr, whole.stderr
+    assert all(_seed_of(p) == 1 for p in out.glob("run-*.mcap"))
+    assert {"run-00001.mcap", "run-00003.mcap"} <= set(_runs(out))
+
+
 def test_a_second_train_into_a_folder_in_use_is_refused(tmp_path):
     data = tmp_path / "data"
     cfg = simulate.ReactorCampaign(steps=60)
@@ -132,6 +170,101 @@ def test_a_run_file_is_never_renamed_over_one_that_appeared_meanwhile(tmp_path):
     with pytest.raises(FileExistsError):
         write_run(cfg, run, path, 0, 1, overwrite=False)
     assert path.read_text() == "another writer's"
+
+
+# --- completing an interrupted campaign --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted campaign, the one the interrupted ones are completed into."""
+    out = tmp_path_factory.mktemp("reference")
+    res = worldmodel("simulate", "cstr", "--runs", 24, "--steps", 300, "--seed", 7, "--fault", "random", "--workers",
+                     2, "--out", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "ctrl-c"])
+def test_an_interrupted_campaign_is_completed_by_resume(reference, tmp_path, sig):
+    out = tmp_path / "cut"
+    args = ["simulate", "cstr", "--runs", 24, "--steps", 300, "--seed", 7, "--fault", "random", "--out", out,
+            "--quiet"]
+    proc = _start(*args, "--workers", 2)
+    _wait_for(lambda: _runs(out), what="a first run")
+    proc.send_signal(sig)
+    proc.communicate(timeout=60)
+    assert proc.returncode == (-9 if sig == signal.SIGKILL else 130)
+    time.sleep(1.0)
+    done = _runs(out)
+    assert 0 < len(done) < 24, "the campaign was not cut in the middle"
+    again = worldmodel(*args)
+    assert again.returncode == 1 and "--resume" in again.stderr
+    info = worldmodel("info", out)
+    assert f"incomplete campaign: {24 - len(done)} of its 24 runs missing" in info.stdout, info.stdout
+    assert "--resume completes it" in info.stdout
+    res = worldmodel(*args, "--resume", "--workers", 2)
+    assert res.returncode == 0, res.stderr
+    assert f"wrote {24 - len(done)} runs" in res.stdout and f"{len(done)} runs of the campaign were there" in res.stdout
+    assert sorted(p.name for p in out.iterdir()) == _runs(reference)  # no temporaries, no lock file
+    for name in _runs(reference):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert "incomplete" not in worldmodel("info", out).stdout
+
+
+def test_resume_replaces_a_live_run_cut_short_and_removes_only_dead_writers_temporaries(tmp_path):
+    out, reference = tmp_path / "live", tmp_path / "reference"
+    args = ["simulate", "cstr", "--runs", 2, "--steps", 600, "--seed", 7, "--fault", "random", "--quiet"]
+    assert worldmodel(*args, "--out", reference).returncode == 0
+    args += ["--out", out]
+    proc = _start(*args, "--live", 0.005)
+    _wait_for(lambda: list(out.glob("run-00000.mcap.tmp-*")), what="the live run")
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=60)
+    assert proc.returncode == 130 and _runs(out) == ["run-00000.mcap"]  # finished with the samples it had
+    assert (out / "run-00000.mcap").read_bytes() != (reference / "run-00000.mcap").read_bytes()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (out / f"run-00001.mcap.tmp-{dead.pid}").write_bytes(b"left by a killed writer")
+    live = out / f"run-00001.mcap.tmp-{os.getpid()}"
+    live.write_bytes(b"a live writer's")
+    assert not pid_alive(dead.pid) and pid_alive(os.getpid())
+    res = worldmodel(*args, "--resume")
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["run-00000.mcap", "run-00001.mcap", live.name]
+    for name in _runs(out):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+def test_resume_refuses_a_folder_of_another_campaign(tmp_path):
+    out = tmp_path / "other"
+    assert worldmodel("simulate", "cstr", "--runs", 3, "--seed", 1, "--out", out, *SMALL).returncode == 0
+    (out / "run-00001.mcap").unlink()
+    cases = [(["--seed", 2], "seed 1 there, 2 in this one"), (["--wavelengths", 64], "config.sensors.n_wavelengths"),
+             (["--steps", 61], "steps 60 there, 61 in this one"), (["--runs", 2], "campaign_runs 3 there, 2 in this one")]
+    for flags, text in cases:
+        res = worldmodel("simulate", "cstr", "--runs", 3, "--seed", 1, "--out", out, *SMALL, *flags, "--resume")
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 1 and len(lines) == 1 and "another campaign" in lines[0], (flags, res.stderr)
+        assert text in lines[0], (flags, lines[0])
+    assert _runs(out) == ["run-00000.mcap", "run-00002.mcap"]
+    both = worldmodel("simulate", "cstr", "--runs", 3, "--out", out, "--resume", "--overwrite", *SMALL)
+    assert both.returncode == 2 and "choose one" in both.stderr
+
+
+def test_resume_completes_a_gym_campaign(tmp_path):
+    from plants.mujoco import plants as mp
+
+    kw = dict(runs=4, steps=20, seed=3)
+    mp.run_campaign("gym:Pendulum-v1", tmp_path / "ref", **kw)
+    out = tmp_path / "cut"
+    mp.run_campaign("gym:Pendulum-v1", out, shard=(0, 2), **kw)
+    done = mp.run_campaign("gym:Pendulum-v1", out, resume=True, **kw)
+    assert [s["index"] for s in done] == [1, 3]
+    for name in _runs(tmp_path / "ref"):
+        assert (out / name).read_bytes() == (tmp_path / "ref" / name).read_bytes(), name
+    with pytest.raises(FileExistsError, match="another campaign .policy"):
+        mp.run_campaign("gym:Pendulum-v1", out, resume=True, policy="ou", **kw)
 
 
 # --- the worker processes ----------------------------------------------------------------------------------------

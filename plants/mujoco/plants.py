@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from .opengl import configure_gl, pixel_backend  # first: MUJOCO_GL is set before anything can import dm_control
-from plants.pool import check_output, check_stop, chunks, run_chunks, run_path, shard_indices
+from plants.campaign_files import campaign_output
+from plants.pool import check_stop, chunks, run_chunks, run_path, shard_indices
 from plants.reactor.recording import versions as campaign_versions
 from . import exploration
 from .exploration import POLICIES, PolicyConfig
-from .recording import write_episode
+from .recording import expected_metadata, write_episode
 from .simulators import PLANTS_DMC, PLANTS_GYM, EpisodeConfig, Plant, make_sim, parse_plant
 
 __all__ = ["PLANTS_DMC", "PLANTS_GYM", "POLICIES", "EpisodeConfig", "Plant", "configure_gl", "make_sim", "parse_plant",
@@ -83,14 +84,14 @@ def simulate_episode(sim, index: int, seed: int) -> Episode:
 
 
 def _simulate_and_write(plant: str, cfg: EpisodeConfig, seed: int, runs: int, indices: list[int], out_dir: str,
-                        sim=None, progress=None) -> list[dict]:
+                        sim=None, progress=None, overwrite: bool = True) -> list[dict]:
     sim = sim or make_sim(plant, cfg)
     versions, summaries = campaign_versions("mujoco", "dm_control", "gymnasium", "mcap", "protobuf"), []
     for i in indices:
         check_stop()
         ep = simulate_episode(sim, i, seed)
         check_stop()
-        write_episode(sim, ep, run_path(Path(out_dir), i), seed, runs, versions)
+        write_episode(sim, ep, run_path(Path(out_dir), i), seed, runs, versions, overwrite=overwrite)
         summaries.append({"index": i, "steps": ep.steps, "return": float(ep.reward.sum()),
                           "terminated_early": ep.end is not None, "termination": ep.end, "policy": cfg.policy.name})
         if progress:
@@ -119,12 +120,14 @@ def _preflight(plant: Plant, cfg: EpisodeConfig, backend: str | None):
 def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: str = "uniform", workers: int = 1,
                  shard=(0, 1), overwrite: bool = False, progress=None, pixels: bool = False, *, repeat: int = 4,
                  theta: float = 0.15, sigma: float = 0.3, image_size: int = 64,
-                 image_format: str = "png") -> list[dict]:
+                 image_format: str = "png", resume: bool = False) -> list[dict]:
     """Simulate and record episodes ``shard_indices(runs, shard)`` of ``plant`` into ``out_dir/run-NNNNN.mcap``.
 
     policy: uniform, repeat (with ``repeat``) or ou (with ``theta``, ``sigma``). pixels: also record camera 0
     (``image_size`` square, png or jpeg) on /camera, dm_control plants only. Everything is checked before any file
-    is written. Returns one summary per episode (index, steps, return, terminated_early, ...), sorted by index.
+    is written. Returns one summary per episode simulated (index, steps, return, terminated_early, ...), sorted by
+    index. resume: keep the episodes of this campaign already in ``out_dir`` and simulate the missing ones
+    (:mod:`plants.campaign_files`, which also holds the folder for the campaign).
     """
     p = parse_plant(plant)
     if int(steps) != steps or steps < 1:
@@ -139,12 +142,22 @@ def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: 
                         image_format)
     backend = pixel_backend() if pixels and p.family == "dmc" else None
     indices = shard_indices(int(runs), shard)
-    out = check_output(out_dir, indices, overwrite)
-    sim = _preflight(p, cfg, backend)
-    exploration.check(cfg.policy, sim.action_space, p.name)
-    out.mkdir(parents=True, exist_ok=True)
-    if workers <= 1 or len(indices) <= 1:
-        return _simulate_and_write(p.name, cfg, seed, runs, indices, str(out), sim, progress)
-    work = partial(_simulate_and_write, p.name, cfg, seed, runs, out_dir=str(out))
-    return run_chunks(work, chunks(indices, workers, max_size=20), workers, progress)
+    made = []
+
+    def checked_sim():  # built once, when the folder's files are checked or the first episode needs it
+        if not made:
+            made.append(_preflight(p, cfg, backend))
+            exploration.check(cfg.policy, made[0].action_space, p.name)
+        return made[0]
+
+    campaign = {"plant": p.name, "seed": seed, "campaign_runs": runs, "steps": cfg.steps, "policy": policy,
+                "policy_params": cfg.policy.params(), "pixels": cfg.pixels}
+    with campaign_output(out_dir, indices, runs, campaign=campaign, overwrite=overwrite, resume=resume, shard=shard,
+                         expected=lambda i: expected_metadata(checked_sim(), i, episode_seeds(seed, i)[0], seed, runs)
+                         ) as (out, todo):
+        sim = checked_sim()
+        if workers <= 1 or len(todo) <= 1:
+            return _simulate_and_write(p.name, cfg, seed, runs, todo, str(out), sim, progress, overwrite)
+        work = partial(_simulate_and_write, p.name, cfg, seed, runs, out_dir=str(out), overwrite=overwrite)
+        return run_chunks(work, chunks(todo, workers, max_size=20), workers, progress)
 

@@ -108,6 +108,20 @@ def channels(sim) -> dict[str, ChannelSpec]:
     return out
 
 
+EPISODE_KEYS = ("steps", "terminated_early", "termination")
+"""Metadata only simulating the episode tells."""
+
+
+def expected_metadata(sim, index: int, env_seed: int, seed: int, runs: int) -> dict:
+    """The metadata episode ``index`` (environment seed ``env_seed``) of the campaign gets, less ``EPISODE_KEYS``
+    and its provenance (the versions)."""
+    from types import SimpleNamespace
+
+    meta = metadata(sim, SimpleNamespace(index=index, env_seed=env_seed, steps=0, end=None), channels(sim), seed,
+                    runs, {})
+    return {k: v for k, v in meta.items() if k not in EPISODE_KEYS + ("versions",)}
+
+
 def metadata(sim, ep, chans, seed: int, runs: int, versions: dict) -> dict:
     cfg, fam = sim.cfg, sim.plant.family
     topics = {role: [c.topic for c in chans.values() if c.role == role]

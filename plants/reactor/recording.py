@@ -95,9 +95,14 @@ def config_from_dict(d: dict) -> ReactorCampaign:
 
 
 def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> dict:
+    return plan_metadata(cfg, run.plan, seed, runs)
+
+
+def plan_metadata(cfg: ReactorCampaign, pl, seed: int, runs: int, provenance: bool = True) -> dict:
+    """The metadata of the run planned as ``pl`` (``simulate.plan``): known before it is simulated. provenance
+    False: without the versions and the writer (slow to look up)."""
     chans = channels(cfg)
-    pl = run.plan
-    return {
+    meta = {
         "plant": PLANT,
         "run_index": pl.index,
         "campaign_runs": runs,
@@ -111,9 +116,10 @@ def run_metadata(cfg: ReactorCampaign, run: RunResult, seed: int, runs: int) -> 
         "observation_channels": [c.topic for c in chans.values() if c.role == "observation"],
         "action_channels": [c.topic for c in chans.values() if c.role == "action"],
         "state_channels": [c.topic for c in chans.values() if c.role == "state"],
-        "versions": versions("scipy", "mcap", "protobuf"),
-        "writer": f"plants {__version__}",
     }
+    if provenance:
+        meta.update(versions=versions("scipy", "mcap", "protobuf"), writer=f"plants {__version__}")
+    return meta
 
 
 def write_run(cfg: ReactorCampaign, run: RunResult, path: Path, seed: int, runs: int,

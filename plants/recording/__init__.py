@@ -10,6 +10,7 @@ This package is the only code that knows the MCAP byte layout. Writers use :clas
 - ``writer``: one run to one MCAP file, atomically
 - ``reader``: read, read_many, the decoded-column cache
 - ``follow``: reading a file still being written
+- ``peek``: a file's metadata record and message count, without decoding its messages
 """
 
 from . import foxglove

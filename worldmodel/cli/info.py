@@ -78,12 +78,15 @@ def cmd_info(args) -> int:
             if len(files) == 1:
                 raise
             errors.append(str(exc))
+    campaign = _campaign(args.path, runs) if args.path.is_dir() else None
     if args.json:
-        print(json.dumps({"runs": runs, "errors": errors} if args.path.is_dir() else runs[0], indent=1, default=str))
+        print(json.dumps({"runs": runs, "errors": errors, "campaign": campaign} if args.path.is_dir() else runs[0],
+                         indent=1, default=str))
     elif not args.path.is_dir():
         _print_run(runs[0])
     else:
         _print_folder(args.path, runs, errors, args.all)
+        _print_campaign(args.path, campaign)
     warnings = [w for r in runs for w in r["warnings"]]
     if errors:
         print(f"worldmodel info: error: {len(errors)} unreadable file(s), first: {errors[0]}", file=sys.stderr)
@@ -91,6 +94,36 @@ def cmd_info(args) -> int:
         more = f" (and {len(warnings) - 1} more)" if len(warnings) > 1 else ""
         print(f"worldmodel info: warning: {warnings[0]}{more}", file=sys.stderr)
     return 1 if errors or warnings else 0
+
+
+def _campaign(path: Path, runs: list[dict]) -> dict | None:
+    """A folder's campaign when it is incomplete: {"runs", "missing", "writers"}; the writers (live holders of the
+    folder, plants.lock) also when it is complete."""
+    from plants.campaign_files import missing_runs
+    from plants.lock import describe, holders
+    from plants.recording import RecordingError
+    from plants.recording.peek import peek
+
+    try:
+        gaps = missing_runs([peek(r["path"]).metadata for r in runs])
+    except (RecordingError, OSError):  # changed since it was read: no verdict
+        gaps = None
+    writers = [describe(h) for h in holders(path)]
+    if gaps is None and not writers:
+        return None
+    return {**(gaps or {"runs": None, "missing": []}), "writers": writers}
+
+
+def _print_campaign(path: Path, campaign: dict | None) -> None:
+    if campaign is None:
+        return
+    for w in campaign["writers"]:
+        print(f"  being written by {w}")
+    missing = campaign["missing"]
+    if missing:
+        shown = ", ".join(map(str, missing[:20])) + (f", ... ({len(missing) - 20} more)" if len(missing) > 20 else "")
+        print(f"  incomplete campaign: {len(missing)} of its {campaign['runs']} runs missing (run indices {shown}); "
+              f"the same 'worldmodel simulate' command with --resume completes it")
 
 
 def _print_folder(path, runs, errors, show_all) -> None:

@@ -53,6 +53,10 @@ def add_simulate(sub) -> None:
     p.add_argument("--shard", type=shard, default=(0, 1), metavar="i/n",
                    help="simulate only runs with index = i mod n, for cluster job arrays (default 0/1)")
     p.add_argument("--overwrite", action="store_true", help="replace recordings that already exist")
+    p.add_argument("--resume", action="store_true",
+                   help="complete an interrupted campaign: keep the runs of this campaign (same plant, seed, runs "
+                        "and settings) already in --out, simulate the missing ones; a folder of another campaign "
+                        "is refused")
     p.add_argument("--pixels", action="store_true", help="dmc: also record camera frames (needs EGL or OSMesa)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     r = p.add_argument_group("reactor only")
@@ -99,6 +103,8 @@ def _usage(message: str) -> UsageError:
 
 
 def cmd_simulate(args) -> int:
+    if args.resume and args.overwrite:
+        raise _usage("--resume completes a campaign and --overwrite replaces it: choose one")
     if args.out is None:
         args.out = Path("recordings") / args.plant.replace(":", "-").replace("/", "-")
     if args.plant == "cstr":
@@ -131,14 +137,19 @@ def _simulate_reactor(args) -> int:
     try:
         summaries = campaign.run_campaign(cfg, args.out, args.runs, args.seed, workers=args.workers,
                                           shard=args.shard, overwrite=args.overwrite, progress=bar.update,
-                                          pace_s=args.live)
+                                          pace_s=args.live, resume=args.resume)
     finally:
         bar.close()
     faulted = sum(bool(s["faults"]) for s in summaries)
     runaways = sum(s["runaway"] for s in summaries)
     print(f"wrote {len(summaries)} runs x {args.steps} steps to {args.out} in {time.perf_counter() - start:.1f} s "
-          f"({faulted} with faults, {runaways} with a runaway above {cfg.safety_limit_K:g} K)")
+          f"({faulted} with faults, {runaways} with a runaway above {cfg.safety_limit_K:g} K)"
+          + _kept(args, len(indices) - len(summaries)))
     return 0
+
+
+def _kept(args, kept: int) -> str:
+    return f"; {kept} runs of the campaign were there already" if args.resume else ""
 
 
 def _simulate_mujoco(args) -> int:
@@ -162,7 +173,7 @@ def _simulate_mujoco(args) -> int:
     try:
         summaries = mujoco_plants.run_campaign(args.plant, args.out, args.runs, args.steps, args.seed, policy=policy,
                                                workers=args.workers, shard=args.shard, overwrite=args.overwrite,
-                                               progress=bar.update, pixels=args.pixels)
+                                               progress=bar.update, pixels=args.pixels, resume=args.resume)
     except ValueError as exc:  # run_campaign checks its arguments against the plant before writing anything
         raise _usage(str(exc)) from None
     finally:
@@ -170,5 +181,5 @@ def _simulate_mujoco(args) -> int:
     steps = sum(s["steps"] for s in summaries)
     mean_return = sum(s["return"] for s in summaries) / max(1, len(summaries))
     print(f"wrote {len(summaries)} episodes ({steps} steps) to {args.out} in {time.perf_counter() - start:.1f} s "
-          f"(mean return {mean_return:.3g})")
+          f"(mean return {mean_return:.3g})" + _kept(args, len(indices) - len(summaries)))
     return 0
