@@ -94,6 +94,11 @@ def holders(folder: str | os.PathLike) -> list[dict]:
         os.close(fd)
 
 
+def _first_key(fd: int) -> str | None:
+    """The campaign key of the first holder written in the lock file (the shards' campaign)."""
+    return next((r.get("key") for r in _records(fd)), None)
+
+
 def _refusal(target: Path, fd: int, why: str = "") -> FolderInUse:
     live = [r for r in _records(fd) if pid_alive(r["pid"])]
     who = describe(live[-1]) if live else "another process"
@@ -146,12 +151,12 @@ def _acquire(path: Path, target: Path, label: str, key: str | None) -> int | Non
                     raise _refusal(target, fd) from None
             if not _same_file(fd, path):
                 continue
+            if not exclusive and _first_key(fd) not in (None, key):
+                raise _refusal(target, fd, " (shards of another campaign)")
             _write(fd, _record(label, key), append=not exclusive)
             if key is not None and exclusive:  # the first shard: keep it shared from here on
                 fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            if key is not None:
-                first = next((r for r in _records(fd) if "key" in r), None)
-                if first is not None and first["key"] != key:
+                if _first_key(fd) != key:  # another campaign's shard came in while it was turned
                     raise _refusal(target, fd, " (shards of another campaign)")
             result, fd = fd, None
             return result

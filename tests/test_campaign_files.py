@@ -97,6 +97,7 @@ def test_shards_of_one_campaign_share_a_folder_others_are_refused(tmp_path):
     assert still_running, "shard 0/2 ended before the others were tried"
     assert shard.returncode == 0, shard.stderr
     assert foreign.returncode == 1 and "shards of another campaign" in foreign.stderr, foreign.stderr
+    assert f"in use by worldmodel simulate (PID {first.pid}, since" in foreign.stderr, foreign.stderr
     assert whole.returncode == 1 and f"in use by worldmodel simulate (PID {first.pid}" in whole.stderr, whole.stderr
     assert all(_seed_of(p) == 1 for p in out.glob("run-*.mcap"))
     assert {"run-00001.mcap", "run-00003.mcap"} <= set(_runs(out))
