@@ -108,6 +108,20 @@ def channels(sim) -> dict[str, ChannelSpec]:
     return out
 
 
+EPISODE_KEYS = ("steps", "terminated_early", "termination")
+"""Metadata only simulating the episode tells."""
+
+
+def expected_metadata(sim, index: int, env_seed: int, seed: int, runs: int) -> dict:
+    """The metadata episode ``index`` (environment seed ``env_seed``) of the campaign gets, less ``EPISODE_KEYS``
+    and its provenance (the versions)."""
+    from types import SimpleNamespace
+
+    meta = metadata(sim, SimpleNamespace(index=index, env_seed=env_seed, steps=0, end=None), channels(sim), seed,
+                    runs, {})
+    return {k: v for k, v in meta.items() if k not in EPISODE_KEYS + ("versions",)}
+
+
 def metadata(sim, ep, chans, seed: int, runs: int, versions: dict) -> dict:
     cfg, fam = sim.cfg, sim.plant.family
     topics = {role: [c.topic for c in chans.values() if c.role == role]
@@ -135,15 +149,17 @@ def metadata(sim, ep, chans, seed: int, runs: int, versions: dict) -> dict:
     }
 
 
-def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict) -> None:
-    """Record one simulated episode to ``path`` (atomically: a whole file or none)."""
+def write_episode(sim, ep, path: Path, seed: int, runs: int, versions: dict, overwrite: bool = True) -> None:
+    """Record one simulated episode to ``path`` (atomically: a whole file or none). overwrite False:
+    FileExistsError rather than replace a file at ``path`` (one that appeared meanwhile too)."""
     from foxglove_schemas_protobuf.Log_pb2 import Log
 
     chans = channels(sim)
     b, fam = ep.buffers, sim.plant.family
     t_ns = np.round(b["time"] * 1e9).astype(np.int64)
     t0 = int(t_ns[0])
-    with RecordingWriter(path, metadata(sim, ep, chans, seed, runs, versions), library=f"plants {__version__}") as w:
+    with RecordingWriter(path, metadata(sim, ep, chans, seed, runs, versions), library=f"plants {__version__}",
+                         overwrite=overwrite) as w:
         if fam == "dmc":
             from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
             from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate

@@ -11,6 +11,7 @@ This package is the only code that knows the MCAP byte layout. Writers use :clas
 - ``reader``: read, read_many, the decoded-column cache
 - ``integrity``: checked reading of MCAP bytes (chunk, summary and data CRCs), damaged spans located
 - ``follow``: reading a file still being written
+- ``peek``: a file's metadata record and message count, without decoding its messages
 """
 
 from . import foxglove

@@ -129,6 +129,13 @@ def _check_outputs(args, files) -> None:
 
 
 def cmd_monitor(args) -> int:
+    from plants.lock import hold
+
+    with hold(args.out):
+        return _monitor(args)
+
+
+def _monitor(args) -> int:
     from plants.recording import find
     from plants.recording.reader import check_magic
 
