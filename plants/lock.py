@@ -195,8 +195,11 @@ def hold(target: str | os.PathLike, label: str | None = None, shared_key: str | 
     """
     target = Path(target)
     folder = target.parent if one_file else target
-    if folder.exists() and not folder.is_dir():
-        raise FileExistsError(f"{folder} exists and is not a folder")
+    for above in (folder, *folder.parents):  # the nearest that exists must be a folder (a file: one clear line)
+        if above.exists():
+            if not above.is_dir():
+                raise FileExistsError(f"{above} exists and is not a folder")
+            break
     made = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / (f".{target.name}.lock" if one_file else FILENAME)
