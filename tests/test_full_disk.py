@@ -156,6 +156,23 @@ def test_evaluate_and_rollout_on_a_full_disk_and_the_earlier_report_stays(setup,
     assert "ev/metrics.json" not in files
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_simulate_on_a_full_disk_names_the_run_file_and_keeps_the_complete_runs(full_fs, workers):
+    """The MCAP writer's buffered writes raise an error that names no file: it names the run's file here."""
+    out = full_fs.mnt / "c"
+    code, err, files = full_fs(160 << 10, _cli("simulate", "cstr", "--runs", 6, "--steps", 200, "--wavelengths",
+                                               64, "--workers", workers, "--out", out, "--quiet"))
+    _failed_with_one_line(code, err, f"no space left on device: {out}{os.sep}run-0000")
+    assert not [n for n in files if ".tmp-" in n], list(files)
+    kept = [n for n in files if n.endswith(".mcap")]
+    assert kept, "some runs fit before the disk filled"
+    from plants.recording import read  # every run file that is there is whole
+    for name in kept:
+        path = full_fs.mnt.parent / "kept.mcap"
+        path.write_bytes(files[name])
+        assert len(read(path).channel("/cstr/sensors")) == 200
+
+
 # --- without privileges: a file-size limit ---------------------------------------------------------------------
 
 def _limited(limit: int):

@@ -86,10 +86,20 @@ class RecordingWriter:
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
+            except OSError as error:
+                self._files.__exit__(*sys.exc_info())
+                raise self._named(error) from None
             except BaseException:
                 self._files.__exit__(*sys.exc_info())
                 raise
         self._files.__exit__(exc_type, exc, tb)
+        if isinstance(exc, OSError) and exc.filename is None:
+            raise self._named(exc) from None
+
+    def _named(self, error: OSError) -> OSError:
+        """A write error that names no file (a full disk inside the MCAP writer's buffered writes) names this
+        recording: ``No space left on device: PATH``."""
+        return error if error.filename is not None else OSError(error.errno, error.strerror, str(self.path))
 
     def channel(self, spec: ChannelSpec) -> int:
         """Register a channel (and its schema) once; returns its id."""

@@ -54,6 +54,16 @@ def _command(name: str):
 COMMANDS = {name: _command(name) for name in MODULES}
 
 
+def _message(exc: Exception) -> str:
+    """The one line of an error: an operating-system error as 'no space left on device: PATH' (its errno and
+    quotes left out), anything else as its text."""
+    if type(exc) in (OSError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) \
+            and exc.strerror:
+        text = exc.strerror[0].lower() + exc.strerror[1:]
+        return f"{text}: {exc.filename}" if exc.filename is not None else text
+    return str(exc)
+
+
 def main(argv: list[str] | None = None) -> int:
     from plants.recording import RecordingError
 
@@ -70,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (RecordingError, DataError, TrainError, CheckpointError, FileExistsError, ValueError, OSError,
             RuntimeError) as exc:
-        print(f"worldmodel: error: {exc}", file=sys.stderr)
+        print(f"worldmodel: error: {_message(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("worldmodel: interrupted; recordings that were complete are kept", file=sys.stderr)
