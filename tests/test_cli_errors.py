@@ -124,6 +124,12 @@ def test_monitor_refuses_to_replace_an_earlier_monitoring_unless_overwrite(setup
     assert [r["name"] for r in json.loads((out / "alarms.json").read_text())["runs"]] == ["run-00002"]
 
 
+def test_a_validation_fraction_that_holds_out_every_run_is_one_line(setup, tmp_path):
+    runs = len(list((setup / "data").glob("*.mcap")))
+    res = worldmodel("train", setup / "data", "--out", tmp_path / "run", "--validation-fraction", 0.95, *TINY)
+    _one_line(res, 1, f"--validation-fraction 0.95 holds out all {runs} runs")
+
+
 def test_train_refuses_a_folder_with_the_metrics_of_a_run_that_never_checkpointed(setup, tmp_path):
     out = tmp_path / "run"
     out.mkdir()

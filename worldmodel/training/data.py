@@ -132,6 +132,9 @@ def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
         raise DataError("need at least 2 runs: validation holds out whole runs")
     order = np.random.default_rng(cfg.split_seed).permutation(len(long_enough))
     n_val = max(1, int(round(cfg.validation_fraction * len(long_enough))))
+    if n_val >= len(long_enough):
+        raise DataError(f"--validation-fraction {cfg.validation_fraction:g} holds out all {len(long_enough)} runs; "
+                        f"lower it so that at least one run is left to train on")
     val = [long_enough[i] for i in sorted(order[:n_val])]
     train = [long_enough[i] for i in sorted(order[n_val:])]
     obs_all = np.concatenate([ep.obs for ep in train])
