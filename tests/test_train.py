@@ -93,6 +93,24 @@ def test_resume_ends_where_an_uninterrupted_run_would(reactor_runs, tmp_path):
         torch.testing.assert_close(whole[k], split[k], rtol=0, atol=0, msg=k)
 
 
+def test_resume_after_kill_logs_each_step_once(reactor_runs, tmp_path):
+    """After kill -9 the log holds lines past the last checkpoint (and maybe one cut short); the resumed run logs
+    those steps again, so they are dropped first: the log reads as an uninterrupted run's."""
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    cfg = _cfg()
+    T.train(ds, tmp_path / "whole", cfg, progress=False, log=lambda s: None)
+    T.train(ds, tmp_path / "split", cfg, progress=False, log=lambda s: None, stop_after=12)
+    log = tmp_path / "split" / "metrics.jsonl"
+    whole = [json.loads(x) for x in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    later = [json.dumps(r) + "\n" for r in whole if r["step"] > 12][:2]
+    assert later, "the uninterrupted run logs steps after 12"
+    with open(log, "a") as f:  # what a run killed after its checkpoint at 12 leaves behind
+        f.write("".join(later) + '{"step": 2')
+    T.train(ds, tmp_path / "split", cfg, resume=True, progress=False, log=lambda s: None)
+    split = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [r["step"] for r in split] == [r["step"] for r in whole]
+
+
 def test_resume_refuses_a_changed_config_and_other_data(reactor_runs, tmp_path):
     ds = D.load([reactor_runs], DataConfig(), seq=24)
     T.train(ds, tmp_path / "r", _cfg(), progress=False, log=lambda s: None, stop_after=3)

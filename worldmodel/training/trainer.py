@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from plants.files import write_json
+from plants.files import write_json, write_text_atomic
 from plants.provenance import versions
 from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
 from worldmodel.device import require_device
@@ -140,6 +140,8 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         sampler.load_state_dict(state["sampler"][rank] if rank < len(state["sampler"]) else state["sampler"][0])
         torch.set_rng_state(state["torch_rng"])
         step = int(state["step"])
+        if rank == 0:
+            _trim_metrics(out / METRICS, step)
     net = _Loss(model)
     if world > 1:  # gradients are averaged across ranks during backward
         net = torch.nn.parallel.DistributedDataParallel(net)
@@ -334,6 +336,24 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
         elif a[key] != b.get(key):
             return f"{prefix}{key} was {a[key]!r}, now {b.get(key)!r}"
     return ""
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """Before a resume from ``step``: drop the lines a killed run logged after its last checkpoint, which the
+    resumed run logs again (atomically; a missing log stays missing)."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    def logged_by_then(line: str) -> bool:
+        try:  # a line cut short by kill -9 goes too
+            return line.endswith("\n") and json.loads(line).get("step", 0) <= step
+        except ValueError:
+            return False
+
+    kept = [line for line in lines if logged_by_then(line)]
+    if len(kept) != len(lines):
+        with writing(path):
+            write_text_atomic(path, "".join(kept))
 
 
 def _append(path: Path, record: dict) -> None:
