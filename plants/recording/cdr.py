@@ -19,7 +19,7 @@ from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.msg import normalize_msgtype
 
-from .fieldtree import FieldPathError, Leaf, Tree, column_names
+from .fieldtree import FieldPathError, Leaf, Tree, Unreadable
 
 MAX_LAYOUTS = 32
 """Layouts decoded in batches per message length before the rest go through rosbags' deserializer."""
@@ -27,10 +27,6 @@ _DTYPES = {"bool": "u1", "byte": "u1", "char": "u1", "int8": "i1", "uint8": "u1"
            "int32": "i4", "uint32": "u4", "int64": "i8", "uint64": "u8", "float32": "f4", "float64": "f8"}
 _SEP = "=" * 80 + "\n"
 _STAMP = ("header.stamp.sec", "header.stamp.nanosec")
-
-
-class Unreadable(Exception):
-    """A message this module's walker cannot lay out (cut short, or not plain CDR)."""
 
 
 def parse_types(name: str, encoding: str, text: str) -> tuple[dict, str]:
@@ -219,8 +215,3 @@ class RosSchema:
                     value = getattr(value, part)
                 values = np.atleast_1d(np.asarray(value, dtype=np.float64)).reshape(1, -1)
                 self._store_rows(got, path, np.array([i]), n, values.shape[1], t_s, values)
-
-
-def columns_of(leaf: Leaf, values: np.ndarray) -> dict[str, np.ndarray]:
-    """One leaf's (n, count) values as named (n,) columns."""
-    return dict(zip(column_names(leaf, values.shape[1]), values.T))

@@ -18,6 +18,10 @@ class FieldPathError(RecordingError, ValueError):
     the message is one line naming the topic, the path and what the topic has."""
 
 
+class Unreadable(Exception):
+    """A message that does not decode as its schema says (cut short, damaged, an encapsulation not read)."""
+
+
 @dataclass(frozen=True)
 class Leaf:
     """One field that is not a message: its path below the message root, the schema's type name, its element

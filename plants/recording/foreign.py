@@ -17,8 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cdr import RosSchema, Unreadable
-from .fieldtree import FieldPathError, column_names, leaves, resolve
+from .fieldtree import FieldPathError, Unreadable, column_names, leaves, resolve
 from .jsonfields import JsonSchema
 from .mcapscan import indexed, opened, walk
 from .protofields import ProtoSchema
@@ -216,6 +215,8 @@ def _reader(topic: str, channel, schema):
     enc, kind = channel.message_encoding, schema.encoding if schema is not None else ""
     try:
         if enc == "cdr" and kind in ("ros2msg", "ros2idl"):
+            from .cdr import RosSchema  # rosbags' parsers: imported where a file has ROS 2 topics
+
             return RosSchema(topic, schema.name, kind, schema.data.decode("utf-8")), ""
         if enc == "protobuf" and kind == "protobuf":
             return ProtoSchema(topic, schema.name, schema.data), ""

@@ -87,30 +87,106 @@ def cmd_info(args) -> int:
     from plants.recording import RecordingError, find, read
 
     files = find(args.path)
-    runs, errors = [], []
+    runs, errors, foreign = [], [], []
     for f in files:
         try:
             runs.append(_describe(read(f, check_finite=True, damaged="skip")))  # damaged spans: warnings
         except RecordingError as exc:
+            other = _foreign(f)
+            if other is not None:
+                foreign.append(other)
+                continue
             if len(files) == 1:
                 raise
             errors.append(str(exc))
-    campaign = _campaign(args.path, runs) if args.path.is_dir() else None
+    campaign = _campaign(args.path, runs) if args.path.is_dir() and runs else None
     if args.json:
-        print(json.dumps({"runs": runs, "errors": errors, "campaign": campaign} if args.path.is_dir() else runs[0],
-                         indent=1, default=str))
+        one = runs[0] if runs else (foreign[0] if foreign else None)
+        print(json.dumps({"runs": runs, "foreign": foreign, "errors": errors, "campaign": campaign}
+                         if args.path.is_dir() else one, indent=1, default=str))
     elif not args.path.is_dir():
-        _print_run(runs[0])
+        _print_run(runs[0]) if runs else _print_foreign(foreign[0])
     else:
-        _print_folder(args.path, runs, errors, args.all)
+        if runs or not foreign:
+            _print_folder(args.path, runs, errors, args.all)
+        elif errors:
+            print(f"{args.path}: {len(foreign)} MCAP files without a worldmodel metadata record, {len(errors)} "
+                  f"unreadable")
+        for other in foreign:
+            _print_foreign(other)
         _print_campaign(args.path, campaign)
-    warnings = [w for r in runs for w in r["warnings"]]
+    warnings = [w for r in runs for w in r["warnings"]] + [w for o in foreign for w in o["warnings"]]
     if errors:
         print(f"worldmodel info: error: {len(errors)} unreadable file(s), first: {errors[0]}", file=sys.stderr)
     elif warnings:
         more = f" (and {len(warnings) - 1} more)" if len(warnings) > 1 else ""
         print(f"worldmodel info: warning: {warnings[0]}{more}", file=sys.stderr)
     return 1 if errors or warnings else 0
+
+
+def _foreign(path: Path) -> dict | None:
+    """The description of an MCAP file without this project's metadata record (a ROS 2 bag, another writer's
+    log): its topics with their numeric field paths; None for a worldmodel recording or an unreadable file."""
+    from dataclasses import asdict
+
+    from plants.recording import RecordingError
+    from plants.recording.foreign import survey
+
+    try:
+        s = survey(path)
+    except RecordingError:
+        return None
+    if s.worldmodel or (not s.topics and (s.truncated or s.damaged)):
+        return None
+    duration = (s.end_ns - s.start_ns) / 1e9 if s.start_ns is not None else 0.0
+    warnings = [f"{path}: damaged {d}; left out" for d in s.damaged]
+    if s.truncated:
+        warnings.append(f"{path} is truncated (incomplete write); its complete records are listed")
+    return {"path": str(path), "foreign": True, "profile": s.profile, "library": s.library,
+            "messages": sum(t.messages for t in s.topics), "duration_s": duration, "start_ns": s.start_ns,
+            "topics": [asdict(t) for t in s.topics], "example": _example(path, s.topics), "truncated": s.truncated,
+            "damaged": s.damaged, "warnings": warnings}
+
+
+_ACTION_WORDS = ("cmd", "command", "action", "control", "setpoint", "input")
+
+
+def _example(path: Path, topics) -> str:
+    """A train command line choosing fields of this file: observations from the topics that do not look like
+    commands, the action from one that does."""
+    def pick(t):  # a real-valued field first (Float64MultiArray: data, not layout.data_offset)
+        ok = [f for f in t.fields if f.size != 0]
+        return next((f.path for f in ok if f.type in ("float64", "float32", "double", "float", "number")),
+                    ok[0].path if ok else None)
+
+    first = {t.topic: pick(t) for t in topics if pick(t) is not None}
+    usable = [t for t in topics if t.topic in first]
+    action = next((t.topic for t in usable if any(w in t.topic.lower() for w in _ACTION_WORDS)), None)
+    obs = [f"{t.topic}.{first[t.topic]}" for t in usable if t.topic != action][:3] or ["TOPIC.FIELD"]
+    act = f"{action}.{first[action]}" if action else "TOPIC.FIELD"
+    return f"worldmodel train {path} --obs {' '.join(obs)} --action {act} --out RUN"
+
+
+def _print_foreign(d: dict) -> None:
+    print(d["path"])
+    who = " ".join(x for x in (d["profile"] and f"profile {d['profile']}", d["library"] and f"written by "
+                                                                                          f"{d['library']}") if x)
+    print(f"  MCAP file without a worldmodel metadata record{': ' + who if who else ''}")
+    print(f"  {len(d['topics'])} topics, {d['messages']} messages, duration {_duration(d['duration_s'])}"
+          + ("  (TRUNCATED)" if d["truncated"] else "")
+          + (f"  (DAMAGED: {len(d['damaged'])} span(s) left out)" if d["damaged"] else ""))
+    print("  topics (numeric field paths [array size]):")
+    for t in d["topics"]:
+        rate = f"{t['rate_hz']:.4g} Hz" if t["rate_hz"] else "-"
+        stamp = "  header.stamp" if t["has_header_stamp"] else ""
+        print(f"    {t['topic']:<20} {t['schema_name']:<30} {t['schema_encoding']}/{t['message_encoding']:<10} "
+              f"{t['messages']:>7} msgs {rate:>10}{stamp}")
+        fields = ", ".join(f["path"] + ("" if f["size"] == 1 else f"[{'?' if f['size'] is None else f['size']}]")
+                           + f" {f['type']}" for f in t["fields"])
+        print(f"      {fields or t['note'] or 'no numeric fields'}")
+    print(f"  choose fields with: {d['example']}")
+    for w in d["warnings"]:
+        print(f"  warning: {w}")
 
 
 def _campaign(path: Path, runs: list[dict]) -> dict | None:
