@@ -142,6 +142,12 @@ class RosSchema:
         stamp = self.has_header_stamp
         want = [leaf.path for leaf in leaves] + (list(_STAMP) if stamp else [])
         got: dict[str, np.ndarray] = {}
+        bad: list[tuple[int, str, int]] = []  # (message, path, count) of arrays whose length differs from the first's
+        try:
+            first, _ = self.layout(datas[0]) if n else ({}, [])
+            got = {path: np.zeros((n, first[path][1])) for path in want}
+        except Unreadable:
+            pass
         lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
         slow: list[int] = []
         for size in np.unique(lengths).tolist():
@@ -164,12 +170,17 @@ class RosSchema:
                     off, k = offsets[path]
                     dtype = np.dtype(order + _DTYPES[self._type(path)])
                     view = np.ndarray((len(hit), k), dtype, block, off, (size, dtype.itemsize))
-                    self._store_rows(got, path, rows[hit], n, k, t_s, view)
+                    self._store_rows(got, bad, path, rows[hit], n, k, view)
                 rows, raw = rows[~match], raw[~match]
                 joined = raw.tobytes()
             slow.extend(rows.tolist())
         if slow:
-            self._deserialize(got, want, datas, sorted(slow), n, t_s)
+            self._deserialize(got, bad, want, datas, sorted(slow), n, t_s)
+        if bad:
+            i, path, k = min(bad)
+            raise FieldPathError(f"field {self.topic}.{path}: an array whose length changes within the file "
+                                 f"({got[path].shape[1]} values in the first message, {k} in the message at t = "
+                                 f"{t_s[i]:.9g} s); only arrays of one length are read")
         columns = {leaf.path: got[leaf.path] for leaf in leaves}
         stamps = None
         if stamp:
@@ -186,19 +197,17 @@ class RosSchema:
             node = node[part]
         return node
 
-    def _store_rows(self, got: dict, path: str, rows: np.ndarray, n: int, k: int, t_s: np.ndarray, values) -> None:
+    @staticmethod
+    def _store_rows(got: dict, bad: list, path: str, rows: np.ndarray, n: int, k: int, values) -> None:
         out = got.get(path)
         if out is None:
-            out = got[path] = np.zeros((n, k), dtype=np.float64) if k else np.zeros((n, 0))
-        elif out.shape[1] != k:
-            raise FieldPathError(self._length_error(path, out.shape[1], k, t_s[rows[0]]))
-        out[rows] = values
+            out = got[path] = np.zeros((n, k))
+        if out.shape[1] != k:
+            bad.append((int(rows[0]), path, k))
+        else:
+            out[rows] = values
 
-    def _length_error(self, path: str, first: int, other: int, t: float) -> str:
-        return (f"field {self.topic}.{path}: an array whose length changes within the file ({first} values in one "
-                f"message, {other} in the message at t = {t:.9g} s); only arrays of one length are read")
-
-    def _deserialize(self, got: dict, want: list[str], datas: list[bytes], rows: list[int], n: int,
+    def _deserialize(self, got: dict, bad: list, want: list[str], datas: list[bytes], rows: list[int], n: int,
                      t_s: np.ndarray) -> None:
         """Messages one by one through rosbags' CDR deserializer."""
         if self._store is None:
@@ -214,4 +223,4 @@ class RosSchema:
                 for part in path.split("."):
                     value = getattr(value, part)
                 values = np.atleast_1d(np.asarray(value, dtype=np.float64)).reshape(1, -1)
-                self._store_rows(got, path, np.array([i]), n, values.shape[1], t_s, values)
+                self._store_rows(got, bad, path, np.array([i]), n, values.shape[1], values)

@@ -36,7 +36,7 @@ class ProtoSchema:
     def _tree(self, desc, prefix: str) -> Tree:
         out: Tree = {}
         for f in desc.fields:
-            path, repeated = prefix + f.name, f.label == _F.LABEL_REPEATED
+            path, repeated = prefix + f.name, f.is_repeated
             if f.type == _F.TYPE_MESSAGE:
                 if repeated:
                     kind = "map" if f.message_type.GetOptions().map_entry else f.message_type.full_name + "[]"
@@ -95,7 +95,7 @@ class ProtoSchema:
         sizes = self.sizes(datas[0])
         if any(sizes.get(f.name, 1) == 0 for f in desc.fields):
             return None
-        fields = tuple(FieldSpec(f.name, shape=(sizes[f.name],) if f.label == _F.LABEL_REPEATED else (),
+        fields = tuple(FieldSpec(f.name, shape=(sizes[f.name],) if f.is_repeated else (),
                                  dtype=_CODEC[f.type]) for f in desc.fields)
         spec = ChannelSpec(self.topic, self.name, "observation", fields, schema=self.data)
         try:
