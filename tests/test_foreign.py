@@ -167,9 +167,10 @@ def _proto_schema():
     inner.field.add(name="z", number=1, type=descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE)
     F = descriptor_pb2.FieldDescriptorProto
     mixed = fdp.message_type.add(name="Arm")
-    for name, number, type_, label in (("x", 1, F.TYPE_DOUBLE, F.LABEL_OPTIONAL), ("y", 2, F.TYPE_FLOAT, F.LABEL_OPTIONAL),
-                                       ("q", 3, F.TYPE_DOUBLE, F.LABEL_REPEATED), ("mode", 4, F.TYPE_INT32, F.LABEL_OPTIONAL),
-                                       ("label", 6, F.TYPE_STRING, F.LABEL_OPTIONAL)):
+    one, many = F.LABEL_OPTIONAL, F.LABEL_REPEATED
+    for name, number, type_, label in (("x", 1, F.TYPE_DOUBLE, one), ("y", 2, F.TYPE_FLOAT, one),
+                                       ("q", 3, F.TYPE_DOUBLE, many), ("mode", 4, F.TYPE_INT32, one),
+                                       ("label", 6, F.TYPE_STRING, one)):
         mixed.field.add(name=name, number=number, type=type_, label=label)
     mixed.field.add(name="inner", number=5, type=F.TYPE_MESSAGE, type_name=".lab.Inner")
     flat = fdp.message_type.add(name="Flat")
@@ -262,7 +263,8 @@ def test_error_lines(ros2_bag, tmp_path):
         decode(ros2_bag, {"/joints": ["position"]})
     grows = write_ros2(tmp_path / "grows", lambda i: joint(i, joints=7 if i < 130 else 6))
     with pytest.raises(FieldPathError, match=r"field /joint_states.position: an array whose length changes within "
-                                             r"the file \(7 values in the first message, 6 in the message at t = 1.3 s\)"):
+                                             r"the file \(7 values in the first message, 6 in the message at "
+                                             r"t = 1.3 s\)"):
         decode(grows, {"/joint_states": ["position"]})
     proto = write_proto(tmp_path / "p.mcap", q_length=lambda i: 3 if i < 10 else 2)
     with pytest.raises(FieldPathError, match=r"/arm.q: an array whose length changes .*3 values in the first "
@@ -297,7 +299,8 @@ def test_info_on_foreign_files(ros2_bag, tmp_path):
     write_json(tmp_path / "j.mcap")
     res = worldmodel("info", tmp_path)
     assert res.returncode == 0, res.stderr
-    for text in ("lab.Arm", "protobuf/protobuf", "inner.z double", "q[3] double", "Sensor", "jsonschema/json", "arr[4] number", "--obs /sensor.pos.x"):
+    for text in ("lab.Arm", "protobuf/protobuf", "inner.z double", "q[3] double", "Sensor", "jsonschema/json",
+                 "arr[4] number", "--obs /sensor.pos.x"):
         assert text in res.stdout, text
     data = json.loads(worldmodel("info", tmp_path, "--json").stdout)
     assert [len(f["topics"]) for f in data["foreign"]] == [1, 2] and data["runs"] == []
