@@ -11,7 +11,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from plants.recording import FieldPathError, RecordingError, decode, list_topics
-from plants.recording import cdr
+from plants.recording import cdr, mcapscan
 from plants.recording.foreign import survey
 from plants.recording.schema import message_class_from_schema
 
@@ -86,6 +86,9 @@ def test_list_topics_of_a_ros2_bag(ros2_bag):
     assert [(f.path, f.size) for f in cmd.fields] == [("layout.data_offset", 1), ("data", 3)]
     assert [f.path for f in tw.fields] == ["linear.x", "linear.y", "linear.z", "angular.x", "angular.y", "angular.z"]
     assert [(f.path, f.size) for f in imu.fields][4:6] == [("orientation_covariance", 9), ("angular_velocity.x", 1)]
+    with mcapscan.opened(ros2_bag) as (f, size, _):  # from the summary and message indexes, not the whole file
+        scan = mcapscan.indexed(f, size)
+    assert scan is not None and sorted(len(t) for t in scan.times.values()) == [N // 5, N // 2, N, N]
 
 
 def test_decode_a_ros2_bag_exactly(ros2_bag):
