@@ -133,12 +133,20 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Which channels are observations and actions, and how the runs are split."""
+    """Which channels are observations and actions, the sample clock of foreign files, and how the runs are split."""
 
     obs: tuple[str, ...] = ()
-    """Observation channels (topics); empty: the recordings' observation_channels metadata."""
+    """Observation channels (topics) or field paths (``/joint_states.position``: a topic, a dot, the field below
+    the message root); empty: the recordings' observation_channels metadata."""
     action: tuple[str, ...] = ()
-    """Action channels; empty: the recordings' action_channels metadata."""
+    """Action channels or field paths; empty: the recordings' action_channels metadata."""
+    rate_hz: float | None = None
+    """The sample clock (Hz) that foreign files' topics (``plants.recording.resample``) are aligned to; None: the
+    slowest observation topic's median rate. A checkpoint stores the rate its training used. Set, or with field
+    paths, or for files without this project's metadata record, the files are read by field path."""
+    gap_periods: float = 3.0
+    """Foreign files: a topic silent for longer than this many periods (of the clock, or its own where longer)
+    splits the run into segments."""
     validation_fraction: float = 0.1
     """Share of runs held out for validation, within (0, 1) (rounded; at least one run). Split by run, never by
     time."""
@@ -148,7 +156,10 @@ class DataConfig:
     def __post_init__(self) -> None:
         for name in ("obs", "action"):
             if not all(isinstance(t, str) for t in getattr(self, name)):
-                raise ValueError(f"{name} must be channel names (topics), got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be channel names (topics) or field paths, got {getattr(self, name)!r}")
+        if self.rate_hz is not None:
+            _number(self, "rate_hz", low_open=True)
+        _number(self, "gap_periods", low_open=True)
         _number(self, "validation_fraction", 0, 1, low_open=True, high_open=True)
         _count(self, 0, "split_seed")
 

@@ -306,9 +306,9 @@ def cache_dir() -> Path:
     return Path(base) / "worldmodel" / "recordings"
 
 
-def _cache_key(files: list[Path], topics, check_finite: bool) -> str:
+def _cache_key(files: list[Path], topics, check_finite: bool, source: dict | None = None) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps([CACHE_VERSION, FORMAT_VERSION, topics, check_finite]).encode())
+    h.update(json.dumps([CACHE_VERSION, FORMAT_VERSION, topics, check_finite] + ([source] if source else [])).encode())
     for p in files:
         st = p.stat()
         h.update(f"{p.resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
@@ -357,12 +357,21 @@ def _load_cache(entry: Path) -> list[Recording]:
 
 
 def read_many(paths, topics: list[str] | None = None, check_finite: bool = True, cache: bool = True,
-              progress=None) -> list[Recording]:
+              progress=None, source=None) -> list[Recording]:
     """Read every recording under ``paths`` (files or folders). With ``cache``, decoded columns are stored under
     :func:`cache_dir` and memory-mapped on the next call while no file changed. progress: callable(n_done).
+
+    source: a :class:`.resample.Source` (or its dict): the files are read by field path and aligned to one clock
+    (:func:`.resample.read_source`), one recording per segment; without a rate, the first file's clock is every
+    file's.
     """
     files = find(paths)
-    entry = cache_dir() / _cache_key(files, topics, check_finite) if cache else None
+    if source is not None:
+        from .resample import Source
+
+        source = Source.of(source)
+    key_source = source.to_dict() if source is not None else None
+    entry = cache_dir() / _cache_key(files, topics, check_finite, key_source) if cache else None
     if entry is not None and (entry / "index.pkl").is_file():
         try:
             return _load_cache(entry)
@@ -370,7 +379,14 @@ def read_many(paths, topics: list[str] | None = None, check_finite: bool = True,
             shutil.rmtree(entry, ignore_errors=True)
     runs = []
     for p in files:
-        runs.append(read(p, topics, check_finite))
+        if source is not None:
+            from .resample import read_source
+
+            runs.extend(read_source(p, source))
+            if source.rate_hz is None:
+                source = Source.of({**source.to_dict(), "rate_hz": 1 / runs[-1].metadata["sample_period_s"]})
+        else:
+            runs.append(read(p, topics, check_finite))
         if progress is not None:
             progress(1)
     if entry is not None:

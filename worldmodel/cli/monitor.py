@@ -158,6 +158,7 @@ def _monitor(args) -> int:
     read_cfg = ReadConfig(args.follow, args.poll_seconds, args.idle_timeout, args.stall_steps, args.stall_seconds)
     ckpt = checkpoint.resolve(args.checkpoint)
     model, state = load_model(ckpt, args.device)
+    runs = _runs(args, files, checkpoint.run_config(state, ckpt).data)
     cal = _calibration(args, ckpt, model, state)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)), "threshold": cal.threshold,
@@ -171,9 +172,9 @@ def _monitor(args) -> int:
             write_json(args.out / "alarms.json", report)
 
     done, full = [], False
-    bar = progress.bar(total=len(files), desc="monitor", unit="run", quiet=args.quiet or args.follow)
+    bar = progress.bar(total=len(runs), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
-        for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
+        for run in monitor_runs(runs, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)
             _print_run(run)
             bar.update(1)
@@ -191,6 +192,23 @@ def _monitor(args) -> int:
     print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
           f"{cal.threshold:.4g}")
     return 0
+
+
+def _runs(args, files, data_cfg) -> list:
+    """What to monitor: the files, or, where the model was trained on files read by field path (its DataConfig
+    has field paths or a clock), their aligned runs read whole (``training.data.read_runs``)."""
+    from plants.recording.resample import is_field_path
+    from worldmodel.training.data import read_runs, source_of
+
+    by_path = data_cfg.rate_hz is not None or any(is_field_path(n) for n in (*data_cfg.obs, *data_cfg.action))
+    if args.follow:
+        if by_path:
+            raise _usage("--follow is not supported yet for a model trained on files read by field path; monitor "
+                         "the finished file without --follow")
+        return files
+    if not by_path and source_of(files, data_cfg) is None:
+        return files
+    return read_runs(files, data_cfg)
 
 
 def _print_run(run) -> None:

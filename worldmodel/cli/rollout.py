@@ -136,10 +136,11 @@ def cmd_rollout(args) -> int:
 
 
 def _rollout(args) -> int:
-    from plants.recording import find, read
+    from plants.recording import find
 
     from worldmodel.rerun import rollout, writer
     from worldmodel.training import checkpoint
+    from worldmodel.training.data import read_run
 
     _check_out("rollout", args)
     start = time.perf_counter()
@@ -149,7 +150,8 @@ def _rollout(args) -> int:
     files = find(args.data)
     validation, threshold, source = rollout.validation_threshold(
         model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)
-    recs = [read(p) for p in _select(args.runs, files, validation, "rollout")]
+    data_cfg = checkpoint.run_config(state, ckpt).data  # read as training read them (field paths, clock)
+    recs = [r for p in _select(args.runs, files, validation, "rollout") for r in read_run(p, data_cfg)]
     bar = progress.bar(total=0, desc="rollout", unit="forecast", quiet=args.quiet)
     results, notes = rollout.run_rollouts(model, state["data"], recs, cfg, threshold, source, progress=bar)
     bar.close()
@@ -177,14 +179,18 @@ def cmd_whatif(args) -> int:
 
 
 def _whatif(args) -> int:
-    from plants.recording import read
-
     from worldmodel.rerun import rollout, whatif, writer
+    from worldmodel.training import checkpoint
+    from worldmodel.training.data import read_run
 
     _check_out("whatif", args)
     specs = args.actions or ["recorded", "hold"]
     ckpt, model, state = _load(args.checkpoint, args.device)
-    rec = read(args.run)
+    recs = read_run(args.run, checkpoint.run_config(state, ckpt).data)
+    if len(recs) > 1:
+        raise _usage("whatif", f"{args.run} has {len(recs)} segments at the model's clock; name one as "
+                               f"{recs[1].path}")
+    rec = recs[0]
     obs, act = rollout.run_arrays(rec, state["data"])
     if args.at > len(obs) - 1:
         raise _usage("whatif", f"--at {args.at} is past the run's last step {len(obs) - 1}")

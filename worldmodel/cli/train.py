@@ -24,6 +24,7 @@ _FLAGS = {
     "decoder_action": ("model", "decoder_action"), "decoder_basis": ("model", "decoder_basis"),
     "decoder_symlog": ("model", "decoder_symlog"), "prior_recon": ("model", "prior_recon"),
     "obs": ("data", "obs"), "action": ("data", "action"), "validation_fraction": ("data", "validation_fraction"),
+    "rate": ("data", "rate_hz"),
     "steps": ("train", "steps"), "batch": ("train", "batch"), "seq": ("train", "seq"), "lr": ("train", "lr"),
     "warmup": ("train", "warmup"), "lr_schedule": ("train", "lr_schedule"), "seed": ("train", "seed"),
     "validate_every": ("train", "validate_every"),
@@ -40,10 +41,15 @@ def add_train(sub) -> None:
     p.add_argument("data", nargs="+", type=Path, help="recordings: .mcap files or folders")
     p.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/cstr")
     p.add_argument("--resume", action="store_true", help="continue OUT/checkpoint.pt (flags must not change it)")
-    p.add_argument("--obs", nargs="+", default=None, metavar="TOPIC",
-                   help="observation channels (default: the recordings' observation_channels)")
-    p.add_argument("--action", nargs="+", default=None, metavar="TOPIC",
-                   help="action channels (default: the recordings' action_channels)")
+    p.add_argument("--obs", nargs="+", default=None, metavar="TOPIC[.FIELD]",
+                   help="observation channels, or field paths of any MCAP file such as a ROS 2 bag "
+                        "(/joint_states.position; 'worldmodel info FILE' lists them) (default: the recordings' "
+                        "observation_channels)")
+    p.add_argument("--action", nargs="+", default=None, metavar="TOPIC[.FIELD]",
+                   help="action channels or field paths (default: the recordings' action_channels)")
+    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
+                   help="files read by field path: the sample clock their topics are aligned to (default: the "
+                        "slowest observation topic's median rate); the checkpoint keeps it")
     p.add_argument("--steps", type=positive_int, default=None, help="optimiser steps (default 2000)")
     p.add_argument("--batch", type=positive_int, default=None, help="sequences per batch (default 16)")
     p.add_argument("--seq", type=positive_int, default=None, help="sequence length T (default 64)")
@@ -134,6 +140,7 @@ def _train(args) -> int:
     bar = progress.bar(desc="read recordings", unit="file", quiet=args.quiet)
     data = load(args.data, cfg.data, cfg.train.seq, cache=not args.no_cache, progress=bar.update)
     bar.close()
+    cfg = dataclasses.replace(cfg, data=data.config or cfg.data)  # the clock foreign files were read at
     for w in data.warnings:
         print(f"worldmodel train: warning: {w}", file=sys.stderr)
     print(f"training on {len(data.train)} runs ({sum(len(e) for e in data.train)} steps), validating on "

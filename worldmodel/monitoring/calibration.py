@@ -53,17 +53,15 @@ def stored_calibration(state: dict, cfg: MonitorConfig, recalibrate: bool = Fals
 
 def normal_validation_runs(paths, state: dict):
     """The validation runs (as training split them) of ``paths`` that have no fault events, and warnings."""
-    from plants.recording import read_many
-
     from worldmodel.config import run_config_from_dict
     from worldmodel.errors import CheckpointError, DataError
-    from worldmodel.training.data import load
+    from worldmodel.training.data import load, read_runs
 
     run_cfg = run_config_from_dict(state["config"])
     ds = load(paths, run_cfg.data, run_cfg.train.seq)
     if ds.describe() != state["data"]:
         raise CheckpointError("the calibration data's channels differ from the checkpoint's")
-    faulted = {r.path for r in read_many(paths) if any(e.get("kind") == "fault" for e in r.events)
+    faulted = {r.path for r in read_runs(paths, run_cfg.data) if any(e.get("kind") == "fault" for e in r.events)
                or r.metadata.get("faults")}
     normal = [e for e in ds.val if e.name not in faulted]
     if not normal:

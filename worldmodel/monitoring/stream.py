@@ -19,10 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from plants.recording import Columns, RecordingError
+from plants.recording import Columns, Recording, RecordingError
 from plants.recording.columns import sample_period_s
-from plants.recording.follow import Follower
+from plants.recording.follow import Follower, Update
 from plants.recording.reader import matrix
+from plants.recording.resample import split_segment
 
 from worldmodel.errors import DataError
 from worldmodel.model.world_model import WorldModel
@@ -90,9 +91,39 @@ class OnlineMonitor:
 CSV_HEADER = "step,t_min,kl,score,smoothed,threshold,flag\n"
 
 
+def run_name(recording) -> str:
+    """A run's name: its file's name without ``.mcap``; a segment's (``FILE#segment-K``) with ``-segment-K``."""
+    file, k = split_segment(recording.path if isinstance(recording, Recording) else recording)
+    return Path(file).name.removesuffix(".mcap") + (f"-segment-{k}" if k is not None else "")
+
+
 def scores_path(scores_dir, recording) -> Path:
-    """The scores CSV of the recording ``recording`` in ``scores_dir``: ``<run>.scores.csv``."""
-    return Path(scores_dir) / f"{Path(recording).name.removesuffix('.mcap')}.scores.csv"
+    """The scores CSV of the recording ``recording`` (a path, or a Recording read whole) in ``scores_dir``:
+    ``<run>.scores.csv``."""
+    return Path(scores_dir) / f"{run_name(recording)}.scores.csv"
+
+
+class RecordedFollower:
+    """A recording read whole (a foreign file's aligned run, :mod:`plants.recording.resample`) as a finished
+    stream: its first poll gives every channel, sample and event, as :class:`plants.recording.follow.Follower`'s
+    would for a closed file."""
+
+    def __init__(self, rec: Recording):
+        self.rec, self.file, self.finished, self.incomplete_bytes = rec, rec.path, False, 0
+        self.channels: dict = {}
+        self.metadata = rec.metadata
+
+    def poll(self) -> Update:
+        if self.finished:
+            return Update(finished=True)
+        self.finished = True
+        self.channels = {t: c.spec for t, c in self.rec.channels.items()}
+        samples = {t: (np.asarray(c.t_ns), {f.name: np.asarray(c.data[f.name]) for f in c.spec.fields})
+                   for t, c in self.rec.channels.items()}
+        return Update(self.metadata, dict(self.channels), samples, list(self.rec.events), finished=True, new_bytes=1)
+
+    def close(self) -> None:
+        pass
 
 
 class RunMonitor:
@@ -101,8 +132,11 @@ class RunMonitor:
 
     def __init__(self, path, model, cal, describe: dict, device: str = "cpu", stall_steps: int = 20,
                  stall_seconds: float = 5.0, csv_path: Path | None = None, damaged: str = "error"):
-        self.path, self.name = Path(path), Path(path).name.removesuffix(".mcap")
-        self.follower = Follower(path, damaged)  # "skip": a damaged chunk becomes an event and the run goes on
+        if isinstance(path, Recording):  # read whole already (a foreign file's run)
+            self.path, self.name, self.follower = Path(path.path), run_name(path), RecordedFollower(path)
+        else:
+            self.path, self.name = Path(path), run_name(path)
+            self.follower = Follower(path, damaged)  # "skip": a damaged chunk becomes an event and the run goes on
         self.model, self.cal = model, cal
         self.columns = Columns.of(describe["columns"])
         self.obs_topics, self.action_topics = list(describe["obs_topics"]), list(describe["action_topics"])
@@ -312,6 +346,7 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
                  device: str = "cpu", save=None):
     """Monitor the recordings ``paths`` one after the other (``cfg.follow``: the one path as it grows), each run's
     scores into ``scores_dir/<run>.scores.csv``; yields each run (a :class:`RunMonitor`, closed) when it is done.
+    An item of ``paths`` may be a Recording read whole (a foreign file's aligned run, ``training.data.read_runs``).
 
     save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
     every change and when a run ends, also when it ends with an error (but a full disk: nothing more is written).

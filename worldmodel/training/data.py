@@ -5,17 +5,24 @@ Every run becomes arrays obs (T, O), action (T, A) and, where the plant records 
 columns (:class:`plants.recording.Columns`) are the fields of the chosen channels, flattened, in channel then field
 order; each channel is one decoder group. Runs are split into training and validation by run,
 never by time; normalisation statistics come from the training split only.
+
+Files without this project's metadata record (ROS 2 bags, other writers' MCAP), or any file when the
+configuration names field paths (``/joint_states.position``) or a rate, are read by field path and aligned to one
+sample clock (:mod:`plants.recording.resample`), one run per segment: :func:`read_runs` is the one place that
+decides, for training and for every command that reads data with a checkpoint's ``DataConfig``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
 import numpy as np
 
-from plants.recording import Columns, Recording, RecordingError, read_many
+from plants.recording import Columns, Recording, RecordingError, find, read, read_many
 from plants.recording.columns import group_name
+from plants.recording.resample import Source, has_metadata_record, is_field_path, split_segment, topics
 
 from worldmodel.config import DataConfig
 from worldmodel.model.world_model import DataSpec
@@ -56,6 +63,9 @@ class Dataset:
     act_mean: np.ndarray
     act_std: np.ndarray
     warnings: list[str]
+    config: DataConfig | None = None
+    """The data configuration as read: for foreign files, with the clock its reading used (``rate_hz``), which
+    is what a checkpoint stores."""
 
     @functools.cached_property
     def readings(self) -> list:
@@ -94,18 +104,66 @@ def _episode(rec: Recording, obs_topics, action_topics, reward_topics) -> Episod
     return Episode(rec.path, obs, action, reward, cont, t0, rec.sample_period_s)
 
 
+def source_of(paths, cfg: DataConfig) -> Source | None:
+    """How the recordings ``paths`` are read under ``cfg``: None as this project's recordings (plain topics, no
+    rate, and the first file carries the metadata record), else the :class:`Source` of their field paths. Raises
+    DataError, one line, for a foreign file without --obs and --action."""
+    names = (*cfg.obs, *cfg.action)
+    files = find(paths)
+    if cfg.rate_hz is None and not any(is_field_path(n) for n in names) and has_metadata_record(files[0]):
+        return None
+    info = f"run 'worldmodel info {files[0]}' to see its field paths"
+    if not cfg.obs or not cfg.action:
+        what = "has no worldmodel metadata record (a ROS 2 bag or another writer's MCAP)" \
+            if cfg.rate_hz is None and not any(is_field_path(n) for n in names) else "is read by field path"
+        raise DataError(f"{files[0]}: {what}; choose its observations and actions with --obs and --action "
+                        f"/topic.field ... ({info})")
+    try:
+        return Source(tuple(cfg.obs), tuple(cfg.action), cfg.rate_hz, cfg.gap_periods)
+    except ValueError as exc:
+        raise DataError(f"{exc} ({info})") from None
+
+
+def read_runs(paths, cfg: DataConfig, cache: bool = True, progress=None) -> list[Recording]:
+    """The runs of the recordings ``paths`` (files or folders) as ``cfg`` reads them (:func:`source_of`); a
+    foreign file gives one run per segment."""
+    return read_many(paths, cache=cache, progress=progress, source=source_of(paths, cfg))
+
+
+def read_run(name, cfg: DataConfig) -> list[Recording]:
+    """The runs of one recording as ``cfg`` reads them: the file's (a foreign file's segments), or the one
+    segment a ``FILE#segment-K`` name picks. RecordingError / DataError, one line, where it is not there."""
+    file, k = split_segment(name)
+    source = source_of([file], cfg)
+    if source is None:
+        return [read(file)]
+    runs = read_many([file], source=source)
+    if k is None:
+        return runs
+    picked = [r for r in runs if r.path == str(name)]
+    if not picked:
+        raise DataError(f"{name}: {file} has {len(runs)} segment(s) under this clock, not a segment {k}")
+    return picked
+
+
 def load(paths, cfg: DataConfig, seq: int, cache: bool = True, progress=None) -> Dataset:
     """Read recordings (files or folders) and prepare them for training with sequences of ``seq`` steps."""
     try:
-        return _load(read_many(paths, cache=cache, progress=progress), cfg, seq)
+        runs = read_runs(paths, cfg, cache=cache, progress=progress)
+        if "source" in runs[0].metadata and cfg.rate_hz is None:  # the clock the files were read at
+            cfg = dataclasses.replace(cfg, rate_hz=float(runs[0].metadata["source"]["rate_hz"]))
+        return _load(runs, cfg, seq)
     except RecordingError as exc:
         raise DataError(str(exc)) from None
 
 
 def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
     first = runs[0]
-    obs_topics = tuple(cfg.obs) or tuple(_default_topics(first, "observation_channels", "observation"))
-    action_topics = tuple(cfg.action) or tuple(_default_topics(first, "action_channels", "action"))
+    foreign = "source" in first.metadata
+    obs_topics = tuple(topics(cfg.obs) if foreign else cfg.obs) or \
+        tuple(_default_topics(first, "observation_channels", "observation"))
+    action_topics = tuple(topics(cfg.action) if foreign else cfg.action) or \
+        tuple(_default_topics(first, "action_channels", "action"))
     reward_topics = tuple(_default_topics(first, "reward_channels", "reward"))[:1]
     if not obs_topics:
         raise DataError(f"{first.path}: no observation channels; name them with --obs")
@@ -144,7 +202,7 @@ def _load(runs: list[Recording], cfg: DataConfig, seq: int) -> Dataset:
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, in one line
         stats = obs_all.mean(0), _std(obs_all), act_all.mean(0), _std(act_all)
     _check_finite(stats, columns.labels(), Columns.of_recording(first, action_topics).labels(), train)
-    return Dataset(spec, obs_topics, action_topics, columns, train, val, *stats, warnings)
+    return Dataset(spec, obs_topics, action_topics, columns, train, val, *stats, warnings, config=cfg)
 
 
 def _std(x: np.ndarray) -> np.ndarray:
