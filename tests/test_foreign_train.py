@@ -148,3 +148,58 @@ def test_evaluate_rollout_whatif_monitor_without_the_flags(trained, tmp_path):
     aligned = [read_foreign(data / f"episode-{i}.mcap", OBS, ["/cmd.data"], 50)[0] for i in (2, 3)]
     assert [r["steps"] for r in alarms["runs"]] == [len(r.channel("/cmd")) for r in aligned]
     assert 390 < len(aligned[0].channel("/cmd")) < 400  # 8 s at 50 Hz, from the later first stamp to the earlier last
+
+
+@needs_decode
+def test_info_says_what_was_aligned_and_held(bags):
+    root, data = bags
+    f = data / "episode-0.mcap"
+    res = worldmodel("info", f, "--obs", *OBS, "--action", "/cmd.data", "--rate", "50", "--json")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)[str(f)]
+    assert summary["rate_hz"] == 50 and len(summary["segments"]) == 1
+    cmd = summary["topics"]["/cmd"]
+    # commands at 20 Hz on a 50 Hz clock: 3 of every 5 ticks hold the command of the tick before
+    assert cmd["role"] == "action" and cmd["held_share"] == pytest.approx(0.6, abs=0.02)
+    assert cmd["age_max_s"] < 0.05 + 1e-6 and cmd["messages"] == 160
+    res = worldmodel("info", f, "--obs", *OBS, "--action", "/cmd.data")
+    assert res.returncode == 0, res.stderr
+    assert "the median rate of the slowest observation topic /joint_states" in res.stdout
+    assert "hold the previous tick's value" in res.stdout
+
+
+@needs_decode
+def test_a_gap_in_a_real_file_gives_segments_with_their_own_names(tmp_path):
+    from mcap.reader import make_reader
+
+    from plants.recording import read_many
+    from plants.recording.resample import Source
+    from worldmodel.config import DataConfig
+    from worldmodel.training.data import read_run, read_runs
+
+    whole, gapped = tmp_path / "whole.mcap", tmp_path / "gapped.mcap"
+    write_json_mcap(whole, seed=5)
+    with open(whole, "rb") as f, open(gapped, "wb") as g:  # /joint_states silent from 3 to 4 s
+        w = Writer(g)
+        w.start(profile="", library="test")
+        reader = make_reader(f)
+        ids = {}
+        for schema, channel, m in reader.iter_messages():
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            if channel.topic == "/joint_states" and 3e9 <= m.log_time - EPOCH_NS < 4e9:
+                continue
+            w.add_message(ids[channel.topic], log_time=m.log_time, data=m.data, publish_time=m.publish_time)
+        w.finish()
+    src = Source(tuple(OBS), ("/cmd.data",), 50.0)
+    runs = read_many([gapped, whole], source=src)
+    assert [r.path for r in runs] == [f"{gapped}#segment-1", f"{gapped}#segment-2", str(whole)]
+    assert [r.path for r in read_many([gapped, whole], source=src)] == [r.path for r in runs]  # from the cache
+    assert runs[0].channel("/joint_states").t_s[-1] < 3.0 < 4.0 <= runs[1].channel("/joint_states").t_s[0]
+    assert len(read_many([whole], source=Source(tuple(OBS), ("/cmd.data",), 25.0))[0].channel("/cmd")) < \
+        len(runs[2].channel("/cmd")) / 1.9  # another clock is another cache entry
+    cfg = DataConfig(obs=tuple(OBS), action=("/cmd.data",), rate_hz=50.0)
+    assert len(read_runs([gapped], cfg)) == 2
+    [second] = read_run(f"{gapped}#segment-2", cfg)
+    assert second.metadata["segment"] == {"index": 2, "of": 2}

@@ -13,6 +13,11 @@ def add_info(sub) -> None:
     p.add_argument("path", type=Path, help="an .mcap file or a folder of them")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--all", action="store_true", help="for a folder, list every run (default: the first 20)")
+    p.add_argument("--obs", nargs="+", default=None, metavar="TOPIC.FIELD",
+                   help="with --action: say how these field paths align to one clock (what was held, how old)")
+    p.add_argument("--action", nargs="+", default=None, metavar="TOPIC.FIELD", help="action field paths (--obs)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="with --obs: the clock (default: the slowest observation topic's median rate)")
 
 
 def _describe(rec) -> dict:
@@ -86,6 +91,8 @@ def _print_run(d: dict) -> None:
 def cmd_info(args) -> int:
     from plants.recording import RecordingError, find, read
 
+    if args.obs or args.action or args.rate is not None:
+        return cmd_alignment(args)
     files = find(args.path)
     runs, errors = [], []
     for f in files:
@@ -177,3 +184,35 @@ def _print_folder(path, runs, errors, show_all) -> None:
               + (" TRUNCATED" if r["truncated"] else "") + (" DAMAGED" if r["damaged"] else ""))
     if len(runs) > len(shown):
         print(f"    ... {len(runs) - len(shown)} more (--all lists them)")
+
+
+def cmd_alignment(args) -> int:
+    """``info FILE --obs ... --action ... [--rate HZ]``: how the topics of each file align to one clock
+    (``plants.recording.resample.alignment_summary``), as text or JSON."""
+    from plants.recording import find
+    from plants.recording.resample import alignment_summary
+
+    from .args import usage_error
+
+    if not args.obs or not args.action:
+        raise usage_error("info", "give both --obs and --action field paths (and --rate HZ, optional) to see how "
+                                  "they align")
+    if args.rate is not None and not args.rate > 0:
+        raise usage_error("info", f"--rate must be > 0 Hz, got {args.rate:g}")
+    out = {str(f): alignment_summary(f, args.obs, args.action, args.rate) for f in find(args.path)}
+    if args.json:
+        print(json.dumps(out, indent=1, default=str))
+        return 0
+    for f, a in out.items():
+        segs = a["segments"]
+        print(f"{f}: aligned at {a['clock']}; {a['ticks']} ticks in {len(segs)} segment(s), {a['ticks_dropped']} "
+              f"dropped (before every topic's first value, after one's last, or in a gap over {a['gap_periods']:g} "
+              f"periods)")
+        for i, g in enumerate(segs, 1):
+            print(f"  segment {i}: {g['start_s']:.3f} to {g['end_s']:.3f} s, {g['ticks']} ticks, ends at {g['ends_at']}")
+        for t, v in a["topics"].items():
+            rate = f"{v['rate_hz']:.4g} Hz" if v["rate_hz"] else "no rate"
+            print(f"  {t:<24} {v['role']:<12} {v['messages']:>6} msgs at {rate}, {v['used']} used; "
+                  f"{v['held_share']:.1%} of ticks hold the previous tick's value; age median {v['age_median_s']:.3g} s, "
+                  f"max {v['age_max_s']:.3g} s; stamps {v['stamps']}")
+    return 0
