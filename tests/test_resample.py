@@ -67,6 +67,11 @@ def test_header_stamps_preferred_over_log_times():
     assert np.allclose(ages(rec)["/obs"], 0)
     assert rec.metadata["alignment"]["topics"]["/obs"]["stamps"] == "header.stamp"
     assert rec.metadata["alignment"]["topics"]["/cmd"]["stamps"] == "log_time"
+    # a publisher that leaves header.stamp unset (0): the log times are used
+    unset = topic("/obs", [0, 10, 20, 30, 40], header_ms=[0, 0, 0, 0, 0], x=[0, 1, 2, 3, 4])
+    _, [rec] = build([unset], [cmd])
+    assert rec.channel("/obs").data["x"].tolist() == [0, 1, 2, 3, 4]
+    assert rec.metadata["alignment"]["topics"]["/obs"]["stamps"] == "log_time (header.stamp unset)"
 
 
 def test_jittered_stamps():

@@ -10,8 +10,8 @@ rate), from the latest first stamp of the chosen topics to the earliest last one
   format's "the action recorded at ``t_k`` is held from ``t_k`` to ``t_k+1``", with the action recorded at
   ``t_k`` being the command in force at ``t_k``.
 
-Stamps are ``Decoded.t_ns``: ``header.stamp`` where the messages carry one, ``log_time`` otherwise; each topic
-is sorted by them. A topic silent for longer than ``gap_periods`` times the clock period or its own median period
+Stamps are ``Decoded.t_ns``: ``header.stamp`` where the messages carry one (and set it: not all 0), ``log_time``
+otherwise; each topic is sorted by them. A topic silent for longer than ``gap_periods`` times the clock period or its own median period
 (whichever is longer) is a gap: ticks strictly inside it are dropped, and the recording splits into segments
 there instead of holding a stale value across it. Ticks before every topic has a first value (or after one has
 its last) are dropped likewise. Each segment of at least ``min_ticks`` ticks becomes one :class:`.Recording`
@@ -115,9 +115,13 @@ class _Topic:
 
 
 def _prepare(decoded: foreign.Decoded, role: str) -> _Topic:
-    t = np.asarray(decoded.t_ns, np.int64)
+    """A topic sorted by its stamps: ``Decoded.t_ns``, but log_time where every header stamp is 0 (a publisher that
+    leaves ``header.stamp`` unset)."""
+    t, stamps = np.asarray(decoded.t_ns, np.int64), "header.stamp" if decoded.header_stamp_ns is not None else \
+        "log_time"
+    if decoded.header_stamp_ns is not None and not np.any(decoded.header_stamp_ns):
+        t, stamps = np.asarray(decoded.log_time_ns, np.int64), "log_time (header.stamp unset)"
     order = np.argsort(t, kind="stable")
-    stamps = "header.stamp" if decoded.header_stamp_ns is not None else "log_time"
     return _Topic(decoded.topic, role, t[order], {k: np.asarray(v, np.float64)[order] for k, v in
                                                  decoded.columns.items()}, median_period_ns(t[order]), stamps)
 
