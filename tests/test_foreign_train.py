@@ -148,6 +148,10 @@ def test_evaluate_rollout_whatif_monitor_without_the_flags(trained, tmp_path):
     aligned = [read_foreign(data / f"episode-{i}.mcap", OBS, ["/cmd.data"], 50)[0] for i in (2, 3)]
     assert [r["steps"] for r in alarms["runs"]] == [len(r.channel("/cmd")) for r in aligned]
     assert 390 < len(aligned[0].channel("/cmd")) < 400  # 8 s at 50 Hz, from the later first stamp to the earlier last
+    res = worldmodel("monitor", ckpt, data / "episode-2.mcap", "--follow", "--out", tmp_path / "mon2", "--quiet",
+                     env=env)
+    assert res.returncode == 2 and "--follow is not supported yet" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
 
 
 @needs_decode
