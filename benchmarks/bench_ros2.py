@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -32,16 +30,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from plants.recording.foreign import decode
+from worldmodel import results
+from worldmodel.results import cpu_model
 
 JOINTS = 7
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except (OSError, StopIteration, subprocess.SubprocessError):
-        return platform.processor() or "unknown"
 
 
 def write_bag(folder: Path, seconds: int) -> tuple[Path, int]:
@@ -98,6 +90,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=int, default=1000, help="seconds of bag (150 messages each)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", action="store_true")
+    results.add_flag(ap)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "bag"
@@ -130,6 +123,17 @@ def main() -> None:
         print(f"  {label:<34} {med[name]:7.3f} s  {count / med[name]:>10,.0f} messages/s  (median of "
               f"{args.repeats})")
     print(f"  decode is {result['speedup']:.1f}x rosbags on this file; both give the same values")
+    if args.results:
+        body = (f"A ROS 2 bag of {count:,} messages ({args.seconds * 100:,} `sensor_msgs/msg/JointState` with {JOINTS} "
+                f"joints at 100 Hz, {count - args.seconds * 100:,} `std_msgs/msg/Float64MultiArray` at 50 Hz; "
+                f"{size / 1e6:.1f} MB, MCAP storage, written by rosbags), every field read, median of "
+                f"{args.repeats}; both readers give the same values:\n\n"
+                + results.table(["reader", "seconds", "messages/s"],
+                                [[label, f"{med[name]:.3f}", f"{count / med[name]:,.0f}"] for name, label in
+                                 (("decode", "`plants.recording.foreign.decode`"),
+                                  ("rosbags", "rosbags `AnyReader` + `deserialize_cdr`"))])
+                + f"\n\n`decode` is {result['speedup']:.1f}× rosbags' reader on this file.")
+        print(f"wrote {results.write_section('ros2-decode', body, args.results)}")
 
 
 if __name__ == "__main__":
