@@ -25,7 +25,7 @@ from .reader import RecordingError
 from .writer import METADATA_NAME
 
 __all__ = ["Decoded", "FieldPathError", "NumericField", "Survey", "TopicInfo", "decode", "list_topics",
-           "split_field_path", "survey"]
+           "TopicDecoder", "split_field_path", "survey"]
 
 
 def split_field_path(path: str) -> tuple[str, str]:
@@ -161,35 +161,68 @@ def decode(path, selection: dict[str, list[str]], damaged: str = "error") -> dic
         ids = by_topic.get(topic)
         if ids is None:
             raise RecordingError(f"{path}: no topic {topic}; it has {', '.join(sorted(by_topic)) or 'none'}")
-        channel = walked.channels[ids[0]]
         if len({walked.channels[c].schema_id for c in ids}) > 1:
             raise RecordingError(f"{path}: topic {topic} is written with more than one schema; it cannot be read "
                                  f"as one series")
-        reader, note = _reader(topic, channel, walked.schemas.get(channel.schema_id))
-        if reader is None:
-            raise RecordingError(f"{path}: topic {topic}: {note}")
+        channel = walked.channels[ids[0]]
+        decoder = TopicDecoder(path, topic, channel, walked.schemas.get(channel.schema_id), paths, t0)
         msgs = sorted((m for c in ids for m in walked.messages.get(c, [])), key=lambda m: m.log_time)
+        got = decoder.decode(msgs)
+        got.damaged, got.truncated = list(walked.damaged), walked.truncated
+        out[topic] = got
+    return out
+
+
+class TopicDecoder:
+    """The chosen field paths of one topic's messages, decoded batch by batch into a :class:`Decoded` each
+    (:func:`decode` reads a file's messages in one batch; a follower of a growing file gives it each poll's new
+    ones). The paths are resolved at the first message (it fixes array lengths); a later batch whose arrays have
+    other lengths is a FieldPathError. ``t0``: the log time (ns) that the times in error messages count from
+    (default: the first message's). RecordingError (one line, starting ``name:``) for a topic whose encoding is
+    not read, or messages that do not decode."""
+
+    def __init__(self, name, topic: str, channel, schema, paths: list[str], t0: int | None = None):
+        reader, note = _reader(topic, channel, schema)
+        if reader is None:
+            raise RecordingError(f"{name}: topic {topic}: {note}")
+        self.name, self.topic, self.reader, self.paths, self.t0 = name, topic, reader, list(paths), t0
+        self.leaves: list | None = None
+        self.widths: dict[str, int] = {}
+
+    def decode(self, msgs) -> Decoded:
+        """The messages ``msgs`` (MCAP Message records, in the order to keep), decoded."""
         datas = [m.data for m in msgs]
         log = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
-        sizes = reader.sizes(datas[0]) if datas else {}
-        skip = ("header.",) if reader.has_header_stamp else ()
-        leaves, seen = [], set()
+        if self.t0 is None and len(log):
+            self.t0 = int(log[0])
         try:
-            for p in paths or [""]:
-                for leaf in resolve(topic, reader.tree, p, sizes, skip):
-                    if leaf.path not in seen:
-                        seen.add(leaf.path)
-                        leaves.append(leaf)
-            values, stamps = reader.extract(leaves, datas, (log - t0) / 1e9)
+            if self.leaves is None:
+                self.leaves = self._resolve(self.reader.sizes(datas[0]) if datas else {})
+            values, stamps = self.reader.extract(self.leaves, datas, (log - (self.t0 or 0)) / 1e9)
         except FieldPathError as exc:
-            raise FieldPathError(f"{path}: {exc}") from None
+            raise FieldPathError(f"{self.name}: {exc}") from None
         except (Unreadable, ValueError) as exc:
-            raise RecordingError(f"{path}: topic {topic}: {exc}") from None
+            raise RecordingError(f"{self.name}: topic {self.topic}: {exc}") from None
         columns = {}
-        for leaf in leaves:
-            columns.update(zip(column_names(leaf, values[leaf.path].shape[1]), values[leaf.path].T.copy()))
-        out[topic] = Decoded(topic, log, stamps, columns, list(walked.damaged), walked.truncated)
-    return out
+        for leaf in self.leaves:
+            width = values[leaf.path].shape[1]
+            if len(log) and self.widths.setdefault(leaf.path, width) != width:
+                raise FieldPathError(f"{self.name}: field {self.topic}.{leaf.path}: an array whose length changes "
+                                     f"within the file ({self.widths[leaf.path]} values in the first message, "
+                                     f"{width} in the message at t = {(log[0] - self.t0) / 1e9:.9g} s); only "
+                                     f"arrays of one length are read")
+            columns.update(zip(column_names(leaf, width), values[leaf.path].T.copy()))
+        return Decoded(self.topic, log, stamps, columns)
+
+    def _resolve(self, sizes: dict[str, int]) -> list:
+        skip = ("header.",) if self.reader.has_header_stamp else ()
+        found, seen = [], set()
+        for p in self.paths or [""]:
+            for leaf in resolve(self.topic, self.reader.tree, p, sizes, skip):
+                if leaf.path not in seen:
+                    seen.add(leaf.path)
+                    found.append(leaf)
+        return found
 
 
 def _topic_info(topic: str, channel, schema, times: np.ndarray, first: bytes | None) -> TopicInfo:
