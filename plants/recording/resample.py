@@ -114,13 +114,25 @@ class _Topic:
     stamps: str
 
 
+def stamps_of(decoded: foreign.Decoded) -> tuple[np.ndarray, str]:
+    """The stamps a topic is aligned by and what they are: ``Decoded.t_ns``, but log_time where every header
+    stamp is 0 (a publisher that leaves ``header.stamp`` unset)."""
+    if decoded.header_stamp_ns is None:
+        return np.asarray(decoded.log_time_ns, np.int64), "log_time"
+    if not np.any(decoded.header_stamp_ns):
+        return np.asarray(decoded.log_time_ns, np.int64), "log_time (header.stamp unset)"
+    return np.asarray(decoded.header_stamp_ns, np.int64), "header.stamp"
+
+
+def gap_limit_ns(period_ns: int, topic_period_ns: int | None, gap_periods: float) -> float:
+    """The longest silence of a topic that is held across rather than a gap: ``gap_periods`` times the clock
+    period or the topic's median period, whichever is longer."""
+    return gap_periods * max(period_ns, topic_period_ns or 0)
+
+
 def _prepare(decoded: foreign.Decoded, role: str) -> _Topic:
-    """A topic sorted by its stamps: ``Decoded.t_ns``, but log_time where every header stamp is 0 (a publisher that
-    leaves ``header.stamp`` unset)."""
-    t, stamps = np.asarray(decoded.t_ns, np.int64), "header.stamp" if decoded.header_stamp_ns is not None else \
-        "log_time"
-    if decoded.header_stamp_ns is not None and not np.any(decoded.header_stamp_ns):
-        t, stamps = np.asarray(decoded.log_time_ns, np.int64), "log_time (header.stamp unset)"
+    """A topic sorted by its stamps (:func:`stamps_of`)."""
+    t, stamps = stamps_of(decoded)
     order = np.argsort(t, kind="stable")
     return _Topic(decoded.topic, role, t[order], {k: np.asarray(v, np.float64)[order] for k, v in
                                                  decoded.columns.items()}, median_period_ns(t[order]), stamps)
@@ -162,7 +174,7 @@ def align(obs: list[foreign.Decoded], action: list[foreign.Decoded], rate_hz: fl
     held, gaps = {}, {}
     for tp in tops.values():
         idx = np.searchsorted(tp.t_ns, ticks, side="right") - 1
-        limit = gap_periods * max(period, tp.period_ns or 0)
+        limit = gap_limit_ns(period, tp.period_ns, gap_periods)
         step = np.diff(tp.t_ns)
         gap_after = np.r_[step > limit, False]  # message i is followed by a gap
         inside = gap_after[idx] & (ticks > tp.t_ns[idx])
@@ -226,16 +238,27 @@ def _fields(columns: list[str]) -> list[tuple[str, list[str]]]:
     return out
 
 
+def aligned_spec(path: str, topic: str, role: str, columns: list[str]) -> tuple[ChannelSpec, list]:
+    """The channel spec of an aligned topic with the columns ``columns`` (grouped into fields, see
+    :func:`_fields`), and the groups (field name, its columns) that :func:`held_data` takes."""
+    groups = _fields(columns)
+    fields = tuple(FieldSpec(name, shape=(len(cols),) if len(cols) > 1 or cols[0] != name else ())
+                   for name, cols in groups)
+    return ChannelSpec(topic, MESSAGE, role, fields, doc=f"aligned from {path}"), groups
+
+
+def held_data(spec: ChannelSpec, groups: list, columns: dict[str, np.ndarray], idx: np.ndarray) -> dict:
+    """A channel's data at the ticks that hold the messages ``idx``: field -> (n, *shape)."""
+    return {name: np.stack([columns[c][idx] for c in cols], 1) if spec.fields[i].shape else columns[cols[0]][idx]
+            for i, (name, cols) in enumerate(groups)}
+
+
 def recordings(path: str, al: Alignment, tops: dict[str, _Topic], source: Source) -> list[Recording]:
     """One :class:`.Recording` per segment of an alignment (module docstring)."""
     origin = min(int(tp.t_ns[0]) for tp in tops.values())
     obs_topics = [t for t, tp in tops.items() if tp.role == "observation"]
     act_topics = [t for t, tp in tops.items() if tp.role == "action"]
-    specs = {}
-    for t, tp in tops.items():
-        fields = tuple(FieldSpec(name, shape=(len(cols),) if len(cols) > 1 or cols[0] != name else ())
-                       for name, cols in _fields(list(tp.columns)))
-        specs[t] = (ChannelSpec(t, MESSAGE, tp.role, fields, doc=f"aligned from {path}"), _fields(list(tp.columns)))
+    specs = {t: aligned_spec(path, t, tp.role, list(tp.columns)) for t, tp in tops.items()}
     resolved = replace(source, rate_hz=1e9 / al.period_ns)
     runs = []
     n = len(al.segments)
@@ -244,8 +267,7 @@ def recordings(path: str, al: Alignment, tops: dict[str, _Topic], source: Source
         for t, tp in tops.items():
             idx = al.held[t][k]
             spec, groups = specs[t]
-            data = {name: np.stack([tp.columns[c][idx] for c in cols], 1) if spec.fields[i].shape
-                    else tp.columns[cols[0]][idx] for i, (name, cols) in enumerate(groups)}
+            data = held_data(spec, groups, tp.columns, idx)
             data[AGE] = (ticks - tp.t_ns[idx]) / 1e9
             chans[t] = Channel(spec, ticks - origin, data)
         meta = {"plant": "foreign", "file": path, "sample_period_s": al.period_ns / 1e9,
