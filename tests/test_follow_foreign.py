@@ -123,6 +123,8 @@ def follow_all(path: Path, grow) -> list[dict]:
             for p in stream.take(k):
                 segs.setdefault(k, []).append(p)
     stream.read()
+    if not stream.ended:  # a file without its footer: the writer stopped, the monitor stops waiting
+        stream.end()
     assert stream.ended and stream.alignment.closed == stream.started
     out = []
     for k in sorted(segs):
@@ -161,3 +163,161 @@ def test_following_a_growing_bag_aligns_as_the_finished_file(tmp_path, skip):
         assert set(g) == set(e)
         for key in e:
             np.testing.assert_array_equal(g[key], e[key], err_msg=key)
+
+
+def test_a_tail_cut_mid_record_aligns_as_the_truncated_file(tmp_path):
+    done, cut = tmp_path / "done.mcap", tmp_path / "cut.mcap"
+    write_growing(done, messages(5))
+    data = done.read_bytes()
+    cut.write_bytes(data[:len(data) * 2 // 3 + 7])  # the writer stopped inside a chunk
+    expected = as_file_mode(cut)
+    got = follow_all(tmp_path / "grow.mcap", grow_by_bytes(cut, tmp_path / "grow.mcap", 1500))
+    assert len(got) == len(expected) == 1 and len(got[0]["t_ns"]) > 100
+    for key in expected[0]:
+        np.testing.assert_array_equal(got[0][key], expected[0][key], err_msg=key)
+
+
+def test_a_damaged_chunk_is_reported_and_the_stream_goes_on(tmp_path):
+    done, bad = tmp_path / "done.mcap", tmp_path / "bad.mcap"
+    write_growing(done, messages(6))
+    data = bytearray(done.read_bytes())
+    pos, chunks = 8, []
+    while data[pos] != 0x0F:  # top-level records up to the data end: where the chunks (opcode 6) are
+        length = int.from_bytes(data[pos + 1:pos + 9], "little")
+        chunks += [(pos, length)] if data[pos] == 0x06 else []
+        pos += 9 + length
+    at, length = chunks[len(chunks) // 2]
+    data[at + 9 + length - 40] ^= 0xFF  # inside the chunk's last message: its CRC no longer matches
+    bad.write_bytes(bytes(data))
+    stream = ForeignFollower(tmp_path / "grow.mcap", SOURCE)  # damaged="skip", as the monitor follows
+    problems, ticks = [], 0
+    for _ in grow_by_bytes(bad, tmp_path / "grow.mcap", 2500):
+        stream.read()
+        problems += stream.take_problems()
+        ticks += sum(len(p.ticks) for k in range(stream.started) for p in stream.take(k))
+    assert stream.ended and len(problems) == 1 and "damaged chunk" in problems[0], problems
+    assert stream.started == 2 and ticks > 250  # the lost chunk is a gap: a second segment after it
+    stream.close()
+
+
+def test_a_bag_with_only_one_of_the_chosen_topics_gives_no_ticks(tmp_path):
+    done = tmp_path / "done.mcap"
+    write_growing(done, [m for m in messages(4) if m[1] == "/joint_states"])
+    stream = ForeignFollower(tmp_path / "grow.mcap", SOURCE, damaged="error")
+    for _ in grow_by_bytes(done, tmp_path / "grow.mcap", 2000):
+        stream.read()
+        assert stream.started == 0 and not stream.take(0)
+    assert stream.ended and "no message of /cmd arrived" in stream.why_unscored()
+    stream.close()
+
+
+# --- the command, on a bag being recorded ------------------------------------------------------------------------
+
+def _command() -> list[str]:
+    from conftest import BIN
+
+    exe = BIN / "worldmodel"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "worldmodel.cli"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model trained by field path on three finished rosbags bags (its calibration made and stored by a
+    file-mode monitoring of two finished bags: one whole, one with a gap)."""
+    root = tmp_path_factory.mktemp("follow-foreign")
+    for i in range(3):
+        write_rosbags(root / "bags" / f"episode-{i}", seed=i)
+    env = {"WORLDMODEL_CACHE": str(root / "cache")}
+    res = worldmodel("train", root / "bags", "--out", root / "run", "--obs", *OBS, "--action", *ACTION, "--rate", "50",
+                     "--validation-fraction", "0.34", *TINY, env=env)
+    assert res.returncode == 0, res.stderr
+    write_growing(root / "whole.mcap", messages(7))
+    write_growing(root / "gapped.mcap", messages(8, skip=(2.0, 2.5)))
+    res = worldmodel("monitor", root / "run", root / "whole.mcap", root / "gapped.mcap", "--out", root / "file",
+                     "--calibration-data", root / "bags", "--quiet", env=env)
+    assert res.returncode == 0, res.stderr
+    return root, env
+
+
+def follow_while_writing(root: Path, env: dict, out: Path, msgs, name: str = "live", wait_for: str | None = None,
+                         idle: float = 20.0):
+    """``monitor --follow`` on ``out.parent/NAME.mcap`` while a thread writes ``msgs`` into it (waiting, after
+    the first quarter, until ``out/WAIT_FOR`` exists). Returns (the process's result, the scores CSVs seen in
+    ``out`` while the file was growing)."""
+    live = out.parent / f"{name}.mcap"
+    seen: set[str] = set()
+    started = (lambda: (out / wait_for).exists()) if wait_for else None
+    writer = threading.Thread(target=write_growing, args=(live, msgs),
+                              kwargs={"pause": 0.05, "every": 10, "started": started})
+    proc = subprocess.Popen(_command() + ["monitor", str(root / "run"), str(live), "--follow", "--out", str(out),
+                                          "--poll-seconds", "0.1", "--idle-timeout", str(idle), "--quiet"],
+                            env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        writer.start()
+        while writer.is_alive():
+            if out.is_dir():
+                seen |= {p.name for p in out.glob("*.scores.csv")}
+            time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        writer.join()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), seen
+
+
+def rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def assert_same_scores(followed: Path, whole: Path) -> None:
+    a, b = rows(followed), rows(whole)
+    assert len(a) == len(b) > 50
+    for key in ("step", "flag"):
+        assert [r[key] for r in a] == [r[key] for r in b]
+    for key in ("t_min", "threshold"):
+        assert [r[key] for r in a] == [r[key] for r in b], key
+    for key in ("kl", "score", "smoothed"):  # equal up to float32 rounding: other batches, the same filter
+        np.testing.assert_allclose([float(r[key]) for r in a], [float(r[key]) for r in b], rtol=1e-4, atol=1e-4,
+                                   err_msg=key)
+
+
+def test_follow_scores_a_growing_bag_as_the_finished_one(trained, tmp_path):
+    root, env = trained
+    out = tmp_path / "mon"
+    res, seen = follow_while_writing(root, env, out, messages(7), wait_for="live.scores.csv")
+    assert res.returncode == 0, res.stderr
+    assert "live.scores.csv" in seen  # scored while it grew
+    assert_same_scores(out / "live.scores.csv", root / "file" / "whole.scores.csv")
+    report = json.loads((out / "alarms.json").read_text())
+    (run,) = report["runs"]
+    whole = json.loads((root / "file" / "alarms.json").read_text())["runs"][0]
+    assert run["finished"] and run["steps"] == whole["steps"]
+    assert not [e for e in run["events"] if e["kind"] == "truncated"], run["events"]
+    assert f"live: {run['steps']} steps" in res.stdout
+
+
+def test_follow_a_bag_with_a_gap_gives_the_file_modes_segments(trained, tmp_path):
+    root, env = trained
+    out = tmp_path / "mon"
+    res, seen = follow_while_writing(root, env, out, messages(8, skip=(2.0, 2.5)), wait_for="live.scores.csv")
+    assert res.returncode == 0, res.stderr
+    for k in (1, 2):
+        assert_same_scores(out / f"live-segment-{k}.scores.csv", root / "file" / f"gapped-segment-{k}.scores.csv")
+    assert not (out / "live.scores.csv").exists()  # renamed when the second segment began
+    report = json.loads((out / "alarms.json").read_text())
+    assert [r["name"] for r in report["runs"]] == ["live-segment-1", "live-segment-2"]
+    assert all(r["finished"] for r in report["runs"])
+
+
+def test_follow_waits_for_every_chosen_topic(trained, tmp_path):
+    root, env = trained
+    out = tmp_path / "mon"
+    res, seen = follow_while_writing(root, env, out, [m for m in messages(9) if m[1] == "/joint_states"])
+    assert not seen  # no step scored, not even a CSV begun, while only /joint_states came
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert "no message of /cmd arrived" in lines[0] and "not one step could be scored" in lines[0]

@@ -149,9 +149,10 @@ def test_evaluate_rollout_whatif_monitor_without_the_flags(trained, tmp_path):
     assert [r["steps"] for r in alarms["runs"]] == [len(r.channel("/cmd")) for r in aligned]
     assert 390 < len(aligned[0].channel("/cmd")) < 400  # 8 s at 50 Hz, from the later first stamp to the earlier last
     res = worldmodel("monitor", ckpt, data / "episode-2.mcap", "--follow", "--out", tmp_path / "mon2", "--quiet",
-                     env=env)
-    assert res.returncode == 2 and "--follow is not supported yet" in res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
+                     "--idle-timeout", "1", env=env)  # a finished file followed: the same steps (growing ones:
+    assert res.returncode == 0, res.stderr  # tests/test_follow_foreign.py)
+    followed = json.loads((tmp_path / "mon2" / "alarms.json").read_text())
+    assert [r["steps"] for r in followed["runs"]] == [alarms["runs"][0]["steps"]]
 
 
 @needs_decode

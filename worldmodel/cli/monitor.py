@@ -202,9 +202,19 @@ def _runs(args, files, data_cfg) -> list:
 
     by_path = data_cfg.rate_hz is not None or any(is_field_path(n) for n in (*data_cfg.obs, *data_cfg.action))
     if args.follow:
-        if by_path:
-            raise _usage("--follow is not supported yet for a model trained on files read by field path; monitor "
-                         "the finished file without --follow")
+        if by_path:  # followed as it grows, aligned by the stored field paths and clock, a run per segment
+            from plants.recording.resample import Source
+            from worldmodel.errors import DataError
+            from worldmodel.monitoring.follow_segments import FieldPathFile
+
+            if data_cfg.rate_hz is None:
+                raise DataError(f"{args.checkpoint}: the model stores no clock rate for its field paths; monitor the "
+                                f"finished file without --follow")
+            try:
+                source = Source(tuple(data_cfg.obs), tuple(data_cfg.action), data_cfg.rate_hz, data_cfg.gap_periods)
+            except ValueError as exc:
+                raise DataError(f"{args.checkpoint}: {exc}") from None
+            return [FieldPathFile(Path(files[0]), source)]
         return files
     if not by_path and source_of(files, data_cfg) is None:
         return files

@@ -13,6 +13,7 @@ not one step could be scored (nothing decodes) is a DataError.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -134,6 +135,8 @@ class RunMonitor:
                  stall_seconds: float = 5.0, csv_path: Path | None = None, damaged: str = "error"):
         if isinstance(path, Recording):  # read whole already (a foreign file's run)
             self.path, self.name, self.follower = Path(path.path), run_name(path), RecordedFollower(path)
+        elif hasattr(path, "poll"):  # a follower already (a segment of a followed foreign file)
+            self.path, self.name, self.follower = Path(path.path), run_name(path.path), path
         else:
             self.path, self.name = Path(path), run_name(path)
             self.follower = Follower(path, damaged)  # "skip": a damaged chunk becomes an event and the run goes on
@@ -204,6 +207,15 @@ class RunMonitor:
         more = f"; it ends mid-record ({n} bytes of an incomplete record)" if n else ""
         self._event("truncated", f"{reason}{more}; scored its {len(self)} complete steps", None)
         self.done = True
+
+    def rename(self, path: str, scores_dir: Path) -> None:
+        """Name the run after ``path`` from now on (a followed file's first segment, once a second one begins:
+        ``FILE#segment-1``, as the file mode names it); its scores CSV is renamed with it."""
+        self.path, self.name = Path(path), run_name(path)
+        if self.csv_path is not None:
+            new = scores_path(scores_dir, path)
+            os.replace(self.csv_path, new)
+            self.csv_path = new
 
     @property
     def _required(self) -> list[str]:
@@ -346,39 +358,52 @@ def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Pat
                  device: str = "cpu", save=None):
     """Monitor the recordings ``paths`` one after the other (``cfg.follow``: the one path as it grows), each run's
     scores into ``scores_dir/<run>.scores.csv``; yields each run (a :class:`RunMonitor`, closed) when it is done.
-    An item of ``paths`` may be a Recording read whole (a foreign file's aligned run, ``training.data.read_runs``).
+    An item of ``paths`` may be a Recording read whole (a foreign file's aligned run, ``training.data.read_runs``),
+    or, with ``cfg.follow``, a :class:`.follow_segments.FieldPathFile`: a foreign file followed as it grows, each
+    of its segments one run (:func:`.follow_segments.follow_segments`).
 
     save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
     every change and when a run ends, also when it ends with an error (but a full disk: nothing more is written).
     A run of which not one step could be scored is a DataError, after its summary is saved.
     """
+    from .follow_segments import FieldPathFile, follow_segments
+
     summaries: list[dict] = []
     for path in paths:
+        if isinstance(path, FieldPathFile):
+            yield from follow_segments(path, model, cal, describe, scores_dir, cfg, device, save, summaries)
+            continue
         run = RunMonitor(path, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
                          csv_path=scores_path(scores_dir, path), damaged="skip" if cfg.follow else "error")
-        summaries.append(run.summary())
+        yield run_through(run, cfg, save, summaries)
 
-        def changed(run=run) -> None:
-            summaries[-1] = run.summary()
-            if save is not None:
-                save(summaries)
 
-        full = False
-        try:
-            if cfg.follow:
-                follow(run, cfg, changed)
-            else:
-                run.read_finished()
-        except NoSpaceError:
-            full = True
-            raise
-        finally:
-            if not full:
-                changed()
-            run.close()
-        if not len(run):
-            raise DataError(_unscored(run))
-        yield run
+def run_through(run: RunMonitor, cfg: ReadConfig, save, summaries: list[dict]) -> RunMonitor:
+    """Read and score ``run`` to its end (following it with ``cfg.follow``), its summary the last of
+    ``summaries``; closes it."""
+    summaries.append(run.summary())
+
+    def changed() -> None:
+        summaries[-1] = run.summary()
+        if save is not None:
+            save(summaries)
+
+    full = False
+    try:
+        if cfg.follow:
+            follow(run, cfg, changed)
+        else:
+            run.read_finished()
+    except NoSpaceError:
+        full = True
+        raise
+    finally:
+        if not full:
+            changed()
+        run.close()
+    if not len(run):
+        raise DataError(_unscored(run))
+    return run
 
 
 def _unscored(run: RunMonitor) -> str:
