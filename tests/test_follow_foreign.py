@@ -309,6 +309,7 @@ def test_follow_a_bag_with_a_gap_gives_the_file_modes_segments(trained, tmp_path
     assert not (out / "live.scores.csv").exists()  # renamed when the second segment began
     report = json.loads((out / "alarms.json").read_text())
     assert [r["name"] for r in report["runs"]] == ["live-segment-1", "live-segment-2"]
+    assert [line.split(":")[0] for line in res.stdout.splitlines()[:2]] == ["live-segment-1", "live-segment-2"]
     assert all(r["finished"] for r in report["runs"])
 
 

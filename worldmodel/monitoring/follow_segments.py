@@ -33,25 +33,33 @@ def follow_segments(item: FieldPathFile, model, cal: Calibration, describe: dict
                     cfg: ReadConfig, device: str = "cpu", save=None, summaries: list[dict] | None = None):
     """Follow a foreign file as it grows (:class:`plants.recording.follow_foreign.ForeignFollower`), each of its
     segments one run, as the file mode reads it: the first named after the file, and renamed
-    ``FILE#segment-1`` (its CSV ``<run>-segment-1.scores.csv``) when a second one begins. Between segments, and
-    before the first, it polls like :func:`follow` (idle for cfg.idle_timeout s: the stream ends). A file of which
-    no segment began is a DataError."""
+    ``FILE#segment-1`` (its CSV ``<run>-segment-1.scores.csv``) when a second one begins; it is yielded once its
+    name is final (the second began, or the stream ended), the later ones when they end. Between segments, and
+    before the first, it polls like :func:`.stream.follow` (idle for cfg.idle_timeout s: the stream ends). A file
+    of which no segment began is a DataError."""
     summaries = [] if summaries is None else summaries
     stream = ForeignFollower(item.path, item.source, damaged="skip")
     first: tuple[int, RunMonitor] | None = None
     try:
         k = 0
-        while _next_segment(stream, k, cfg):
-            seg = stream.segment(k)
-            if k == 1 and first is not None:
+        while True:
+            more = _next_segment(stream, k, cfg)
+            if k == 1:  # the first run's name is final now: the file's, or FILE#segment-1 if a second began
                 i, run0 = first
-                run0.rename(f"{item.path}#segment-1", scores_dir)
-                summaries[i] = run0.summary()
+                if more:
+                    run0.rename(f"{item.path}#segment-1", scores_dir)
+                    summaries[i] = run0.summary()
+                yield run0
+            if not more:
+                break
+            seg = stream.segment(k)
             run = RunMonitor(seg, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
                              csv_path=scores_path(scores_dir, seg.path))
             if k == 0:
                 first = (len(summaries), run)
-            yield run_through(run, cfg, save, summaries)
+                run_through(run, cfg, save, summaries)
+            else:
+                yield run_through(run, cfg, save, summaries)
             k += 1
     finally:
         stream.close()

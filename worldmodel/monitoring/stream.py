@@ -7,8 +7,9 @@ aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gap
 or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
 scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
 line per step to a CSV file (whole lines only, also on a full disk: ``outputs.append``). :func:`monitor_runs` takes
-a list of recordings through it one after the other (or follows one growing file, :func:`follow`); a run of which
-not one step could be scored (nothing decodes) is a DataError.
+a list of recordings through it one after the other (or follows one growing file, :func:`follow`; a foreign one read
+by field path segment by segment, :mod:`.follow_segments`); a run of which not one step could be scored (nothing
+decodes) is a DataError.
 """
 
 from __future__ import annotations
