@@ -23,8 +23,9 @@ channels (:func:`.resample.aligned_spec`) as samples at the ticks, the held valu
 (``resample.AGE``), as :func:`.resample.recordings` builds a finished file's segments.
 
 Where following can differ from reading the finished file: a topic's median period (in its gap limit) and
-whether its header stamps are set at all are judged from its messages so far; a message that arrives after the
-ticks past its stamp were final (stamps far out of order between topics) cannot change those ticks.
+whether its header stamps are set at all are judged from its messages so far (from its first batch, for the
+stamps); a message that arrives after the ticks past its stamp were final (stamps far out of order between
+topics), or stamped before its topic's first one, cannot change those ticks or the anchor.
 """
 
 from __future__ import annotations
