@@ -138,7 +138,10 @@ def test_smoothing_calibration_and_alarms():
     got = MS.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
     assert [(a["start_step"], a["end_step"]) for a in got] == [(3, 8), (20, 21)]
     assert got[0]["channels"] == ["/a/y", "/a/x"] and got[1]["channels"][0] == "/a/x"
-    assert got[0]["score"] == 8.0 and got[1]["start_min"] == pytest.approx(2.0)
+    assert got[0]["score"] == 8.0 and got[1]["start_s"] == pytest.approx(2.0) and "start_min" not in got[1]
+    mins = MS.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 6.0, merge_gap=2, minutes=True,
+                     min_duration=3)  # a plant whose clock counts minutes; the lone 2-step stretch is no episode
+    assert [(a["start_step"], a["raised_step"], a["start_min"]) for a in mins] == [(3, 5, pytest.approx(0.3))]
 
 
 def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
@@ -244,13 +247,16 @@ def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_p
     cut = tmp_path / "data" / "cut.mcap"
     cut.write_bytes(gaps.read_bytes()[:second + 40])  # ends in the middle of its second chunk
     out = tmp_path / "mon"
+    # the per-sample target on the training recordings' 2 validation runs (a per-day one needs far more hours)
     res = worldmodel("monitor", trained["ckpt"], trained["fault"], gaps, cut, "--out", out, "--quiet",
-                     "--calibration-data", trained["normal"])
+                     "--calibration-data", trained["normal"], "--false-alarm-rate", "0.01")
     assert res.returncode == 0, res.stderr
-    assert "calibrated on 2 normal validation runs" in res.stdout
+    assert "calibrated on 2 held-out normal runs" in res.stdout and "validation runs only" in res.stderr
     stored = checkpoint.load(trained["ckpt"])["monitor"]
     report = json.loads((out / "alarms.json").read_text())
     assert stored["threshold"] == report["threshold"] and stored["config"]["false_alarm_rate"] == 0.01
+    assert stored["config"]["false_alarms_per_day"] is None and stored["version"] == 3
+    assert stored["false_alarms"]["hours"] == pytest.approx(2 * (STEPS - 30) * 6 / 3600)
     assert sorted(Path(r).name for r in stored["runs"]) == sorted(Path(e.name).name for e in trained["data"].val)
     fault, g, c = report["runs"]
     # the cooling failure (+20 K coolant at 8 min) is flagged within a minute of its onset (its first flag from the
@@ -322,8 +328,11 @@ def test_monitor_cli_bad_input_is_one_line(trained, tmp_path):
     other = tmp_path / "other"
     cfg = simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=128))
     campaign.run_campaign(cfg, other, runs=1, seed=0)
-    res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o2", "--smoothing", "cusum")
-    assert res.returncode == 2 and "pass --calibration-data" in res.stderr, res.stderr
+    # without --calibration-data the monitor simulates fault-free runs of the monitored recording's plant: its
+    # 128-wavelength sensors are not the model's
+    res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o2", "--smoothing", "cusum",
+                     "--calibration-hours", "1")
+    assert res.returncode == 1 and "simulated calibration runs' channels differ" in res.stderr, res.stderr
     res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o3", "--calibration-data",
                      trained["normal"])
     assert res.returncode == 1 and "absorbance[128]; the model reads absorbance[64]" in res.stderr, res.stderr

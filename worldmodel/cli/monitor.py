@@ -8,6 +8,7 @@ and a Rerun recording with the alarms (``--rrd``, worldmodel/rerun/alarms.py).
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -21,8 +22,8 @@ from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonne
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
 _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "combine", "smoothing": "smoothing",
           "alpha": "alpha", "shift_lambda": "shift_lambda",
-          "cusum_k": "cusum_k", "false_alarm_rate": "false_alarm_rate", "warmup": "warmup",
-          "merge_gap": "merge_gap", "seed": "seed"}
+          "cusum_k": "cusum_k", "false_alarm_rate": "false_alarm_rate", "false_alarms_per_day": "false_alarms_per_day",
+          "warmup": "warmup", "merge_gap": "merge_gap", "min_duration": "min_duration", "seed": "seed"}
 _rate = checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
 _alpha = checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
 
@@ -32,11 +33,19 @@ def add_monitor(sub) -> None:
         "monitor", help="monitor runs with a world model: KL and likelihood surprise, calibrated alarms",
         description="Filter each run step by step with a trained model and score its surprise: KL(posterior || "
                     "prior) and the predictive -log likelihood of every observation field under K prior samples, "
-                    "combined, smoothed (EWMA or CUSUM) and compared with a threshold calibrated on the normal "
-                    "validation runs to a target false-alarm rate; beside it, the shift term watches the running "
-                    "mean of the prediction residuals (a multivariate EWMA) for small offsets that persist. The "
-                    "calibration is stored in the checkpoint (key 'monitor'); it is made when missing or asked for "
-                    "(--calibrate), from --calibration-data. Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
+                    "combined, smoothed (EWMA or CUSUM) and compared with a threshold; beside it, the shift term "
+                    "watches the running mean of the prediction residuals (a multivariate EWMA) for small offsets "
+                    "that persist. An alarm episode: flagged steps (the smoothed score over the threshold, after "
+                    "the warm-up), gaps of up to --merge-gap steps joined, spanning at least --min-duration steps; "
+                    "it is false where it starts before a fault's onset. The threshold is calibrated so that alarm "
+                    "episodes on normal operation occur at most --false-alarms-per-day times a day (default 1; "
+                    "hours on the recordings' clock), or to a per-sample --false-alarm-rate, on held-out normal "
+                    "recordings (--calibration-data) or else on fresh fault-free runs simulated from the metadata "
+                    "of the model's plant (reactor recordings: --training-data, default the monitored ones; "
+                    "--calibration-hours). It is stored in the checkpoint (key 'monitor') with the hours it rests "
+                    "on, the episodes counted and the achieved rate's 95 %% interval, made when missing or asked for "
+                    "(--calibrate); one resting on too little data is refused. Times are the recordings' own "
+                    "(seconds; the reactor's also in minutes). Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
                     "Rerun recording of the alarms; the outputs of an earlier monitoring in OUT are refused unless "
                     "--overwrite. With --follow, DATA is one file that may still be being written "
                     "(or not exist yet): new samples are scored as they arrive, and the outputs are updated after "
@@ -47,8 +56,23 @@ def add_monitor(sub) -> None:
     p.add_argument("--follow", action="store_true", help="DATA is one growing file: score it as it is written")
     p.add_argument("--calibrate", action="store_true", help="calibrate again even if the checkpoint holds one")
     p.add_argument("--calibration-data", nargs="+", type=Path, default=None, metavar="PATH",
-                   help="the recordings the model was trained on: calibration uses their fault-free validation runs")
-    p.add_argument("--false-alarm-rate", type=_rate, default=None, help="target false-alarm rate (default 0.01)")
+                   help="held-out normal recordings to calibrate on (their fault-free runs; the model's own "
+                        "training recordings: their fault-free validation runs only)")
+    p.add_argument("--training-data", nargs="+", type=Path, default=None, metavar="PATH",
+                   help="without --calibration-data: the recordings the model was trained on, whose metadata gives "
+                        "the plant configuration to simulate fault-free calibration runs of (default: the "
+                        "monitored recordings'; reactor recordings only)")
+    p.add_argument("--calibration-hours", type=positive_float, default=None, metavar="H",
+                   help="hours of fault-free operation to simulate for calibration (default 200 / the target per "
+                        "day: 200 h at 1 a day; 20 h for a per-sample rate)")
+    p.add_argument("--allow-short-calibration", action="store_true",
+                   help="use a threshold that rests on too little normal operation (its rate's upper 95 %% bound "
+                        "above twice the target), with a warning, instead of refusing it")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--false-alarms-per-day", type=positive_float, default=None, metavar="R",
+                        help="target alarm episodes per day of normal operation (default 1)")
+    target.add_argument("--false-alarm-rate", type=_rate, default=None,
+                        help="instead: target share of normal samples flagged, e.g. 0.01")
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
     p.add_argument("--cusum-k", type=nonneg_float, default=None, help="CUSUM allowance, standard deviations (0.5)")
@@ -63,6 +87,8 @@ def add_monitor(sub) -> None:
     p.add_argument("--floor", type=positive_float, default=None, help="smallest predictive std, normalised (0.02)")
     p.add_argument("--warmup", type=nonneg_int, default=None, help="steps never flagged at a run's start (30)")
     p.add_argument("--merge-gap", type=nonneg_int, default=None, help="join alarms this few steps apart (10)")
+    p.add_argument("--min-duration", type=positive_int, default=None,
+                   help="steps an alarm episode spans at least, first to last flagged step (1)")
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of the prior samples (0)")
     p.add_argument("--rrd", type=Path, default=None,
                    help="Rerun recording for the alarms: an existing rollout recording (from 'worldmodel "
@@ -85,7 +111,8 @@ def _usage(message: str) -> UsageError:
     return usage_error("monitor", message)
 
 
-def _calibration(args, ckpt: Path, model, state: dict):
+def _calibration(args, ckpt: Path, model, state: dict, files):
+    from worldmodel.errors import DataError
     from worldmodel.monitoring import calibration as C
 
     try:  # the flags given, else the stored calibration's settings, else the defaults
@@ -94,19 +121,75 @@ def _calibration(args, ckpt: Path, model, state: dict):
         raise _usage(str(exc)) from None
     cal, why = C.stored_calibration(state, cfg, recalibrate=args.calibrate)
     if cal is not None:
+        if cal.false_alarms.get("enough") is False:
+            print(f"worldmodel monitor: warning: {_short(cal, ckpt)}", file=sys.stderr)
         return cal
-    if args.calibration_data is None:
-        raise _usage(f"{ckpt}: {why}; pass --calibration-data with the recordings the model was trained on")
-    episodes, warnings = C.normal_validation_runs(args.calibration_data, state)
+    if args.calibration_data is not None:
+        episodes, warnings = C.normal_runs(args.calibration_data, state)
+        source = f"{len(episodes)} held-out normal runs"
+    else:
+        episodes, warnings, source = _simulated(args, ckpt, cfg, state, files, why)
     for w in warnings:
         print(f"worldmodel monitor: warning: {w}", file=sys.stderr)
     bar = progress.bar(total=len(episodes), desc="calibrate", unit="run", quiet=args.quiet)
     cal, kl_threshold, _ = C.calibrate_model(model, state, episodes, cfg, args.device, bar.update)
     bar.close()
+    if cal.false_alarms.get("enough") is False:
+        if not args.allow_short_calibration:
+            raise DataError(f"{_short(cal, ckpt)}; the calibration was not stored")
+        print(f"worldmodel monitor: warning: {_short(cal, ckpt)}", file=sys.stderr)
     C.store_calibration(ckpt, state, cal, versions(*C.VERSIONS), {"kl_threshold": kl_threshold})
-    print(f"calibrated on {len(episodes)} normal validation runs ({cal.steps} steps): threshold {cal.threshold:.4g} "
-          f"for a {cfg.false_alarm_rate:.2%} false-alarm rate ({cal.achieved_rate:.2%} there); stored in {ckpt}")
+    fa = cal.false_alarms
+    lo, hi = fa["per_day_ci"]
+    target = (f"{cfg.false_alarms_per_day:g} false alarm(s) per day" if cfg.per_day else
+              f"a {cfg.false_alarm_rate:.2%} per-sample false-alarm rate ({cal.achieved_rate:.2%} there)")
+    print(f"calibrated on {source} ({fa['hours']:.4g} h of normal operation, {cal.steps} steps): threshold "
+          f"{cal.threshold:.4g} for {target}; {fa['episodes']} alarm episode(s) there, {fa['per_day']:.3g} a day "
+          f"(95 % interval {lo:.3g}-{hi:.3g}); stored in {ckpt}")
     return cal
+
+
+def _short(cal, ckpt: Path) -> str:
+    """The line about a threshold that rests on too little normal operation, with what to do."""
+    from worldmodel.monitoring import episodes as E
+
+    fa = cal.false_alarms
+    need = E.hours_needed(fa["target_per_day"])
+    return (f"{ckpt}: the monitor's threshold rests on {fa['hours']:.3g} h of normal operation ({fa['episodes']} "
+            f"alarm episodes): the rate's upper 95 % bound, {fa['per_day_ci'][1]:.3g} a day, is above twice the "
+            f"target {fa['target_per_day']:g} a day; pass --calibration-hours {math.ceil(need)} or more (or "
+            f"--calibration-data with more normal recordings), or --allow-short-calibration to use it anyway")
+
+
+def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
+    """(episodes, warnings, what they are): fresh fault-free runs of the plant of the first readable recording of
+    --training-data (else of the monitored ones)."""
+    from plants.recording import RecordingError, find
+    from plants.recording.peek import peek
+
+    from worldmodel.monitoring import calibration as C, normal_runs as N
+
+    given = args.training_data
+    candidates = list(find(given)) if given else [f for f in files if Path(f).is_file()]
+    meta, path = None, None
+    for f in candidates:
+        try:
+            meta, path = peek(f).metadata, f
+            break
+        except (RecordingError, OSError):
+            continue
+    if meta is None:
+        raise _usage(f"{ckpt}: {why}; pass --calibration-data with held-out normal recordings (or --training-data "
+                     f"with the reactor recordings the model was trained on)")
+    not_here = N.why_not(meta)
+    if not_here:
+        raise _usage(f"{path}: {not_here}: pass --calibration-data with held-out normal recordings to calibrate on")
+    hours = args.calibration_hours or (200.0 / cfg.false_alarms_per_day if cfg.per_day else 20.0)
+    runs = N.runs_for(meta, hours)
+    bar = progress.bar(total=runs, desc="simulate", unit="run", quiet=args.quiet)
+    episodes = C.simulated_runs(meta, hours, state, progress=bar.update)
+    bar.close()
+    return episodes, [], f"{len(episodes)} fresh fault-free runs simulated from {path}'s metadata"
 
 
 def _check_outputs(args, files) -> None:
@@ -158,11 +241,12 @@ def _monitor(args) -> int:
     read_cfg = ReadConfig(args.follow, args.poll_seconds, args.idle_timeout, args.stall_steps, args.stall_seconds)
     ckpt = checkpoint.resolve(args.checkpoint)
     model, state = load_model(ckpt, args.device)
-    cal = _calibration(args, ckpt, model, state)
+    cal = _calibration(args, ckpt, model, state, files)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)), "threshold": cal.threshold,
               "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
-                                                              "achieved_rate": cal.achieved_rate},
+                                                              "achieved_rate": cal.achieved_rate,
+                                                              "false_alarms": cal.false_alarms},
               "versions": versions(*C.VERSIONS), "runs": []}
 
     def save(summaries) -> None:
@@ -170,12 +254,13 @@ def _monitor(args) -> int:
         with outputs.writing(args.out / "alarms.json"):
             write_json(args.out / "alarms.json", report)
 
-    done, full = [], False
+    done, rows, full = [], [], False
     bar = progress.bar(total=len(files), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
         for run in monitor_runs(files, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)
-            _print_run(run)
+            rows.append(_judged(run, cal.config.warmup))
+            _print_run(run, rows[-1])
             bar.update(1)
     except NoSpaceError:
         full = True  # nothing more fits: the recording of the runs done is not tried
@@ -187,18 +272,46 @@ def _monitor(args) -> int:
             props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
                      "config": report["config"], "versions": report["versions"]}
             write_monitor(rrd, done, props, add=args.rrd is not None and rrd.exists())
+    from worldmodel.monitoring.detection import summarise_episodes
+
+    report["scoring"] = {**summarise_episodes(rows), "runs": rows}
+    save(report["runs"])
     n_alarms = sum(len(r["alarms"]) for r in report["runs"])
+    fa = report["scoring"]["false_alarms"]
+    rate = "" if not fa["hours"] else (f"; {fa['episodes']} false alarm(s) in {fa['hours']:.3g} h of normal "
+                                       f"operation ({fa['per_day']:.3g} a day, 95 % interval "
+                                       f"{fa['per_day_ci'][0]:.3g}-{fa['per_day_ci'][1]:.3g})")
     print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
-          f"{cal.threshold:.4g}")
+          f"{cal.threshold:.4g}{rate}")
     return 0
 
 
-def _print_run(run) -> None:
+def _judged(run, warmup: int) -> dict:
+    """The run judged by its ground truth (``detection.score_episodes``): its first fault event, if any."""
+    from worldmodel.monitoring.detection import score_episodes
+
     s = run.summary()
-    truth = ", ".join(f"{g['name']} at {g['t_min']:.1f} min" for g in s["ground_truth"] if g.get("kind") == "fault")
+    faults = sorted((g for g in s["ground_truth"] if g.get("kind") == "fault"), key=lambda g: g["t_s"])
+    f = faults[0] if faults else None
+    mag = None if f is None or f.get("magnitude") is None else float(f["magnitude"])
+    return score_episodes(s["name"], "normal" if f is None else str(f.get("name")), mag,
+                          None if f is None else float(f["t_s"]), run.series("t_s"), run.dt_s, s["alarms"], warmup)
+
+
+def _print_run(run, judged: dict) -> None:
+    from worldmodel.monitoring.clock import label
+
+    s = run.summary()
+    mins = run.minutes
+    truth = ", ".join(f"{g['name']} at {label(g['t_s'], mins)}" for g in s["ground_truth"] if g.get("kind") == "fault")
     first = s["alarms"][0] if s["alarms"] else None
-    where = f"first at {first['start_min']:.1f} min ({', '.join(first['channels'])})" if first else "none"
+    where = f"first at {label(first['start_s'], mins)} ({', '.join(first['channels'])})" if first else "none"
+    verdict = [f"false alarm at {label(t, mins)}" for t in judged["false_alarms_s"]]
+    if judged["onset_s"] is not None:
+        d = judged["delay_s"]
+        verdict.insert(0, "missed" if d is None else f"detected after {label(d, mins)}")
     print(f"{s['name']}: {s['steps']} steps, {len(s['alarms'])} alarm(s), {where}"
-          + (f"; faults: {truth}" if truth else "") + (f"; {len(s['events'])} monitor event(s)" if s["events"] else ""))
+          + (f"; faults: {truth}" if truth else "") + (f"; {'; '.join(verdict)}" if verdict else "")
+          + (f"; {len(s['events'])} monitor event(s)" if s["events"] else ""))
     for e in s["events"]:
         print(f"worldmodel monitor: {s['name']}: {e['message']}", file=sys.stderr)

@@ -1,10 +1,13 @@
 """The monitor's calibration of a trained model: on which runs, with which settings, and where it is kept.
 
 A checkpoint holds at most one calibration, under the key ``"monitor"``: the :class:`~.score.Calibration` (its
-settings, floors, standardisation and thresholds) with the versions that made it and ``kl_threshold``, the KL
-(nats) that the calibration runs pass at the same false-alarm rate (the threshold line of a Rerun rollout; the
-calibration's own ``threshold`` is on the smoothed monitor score, another scale). It is made on the validation runs
-(as training split them) that have no fault events, and used again while its settings are the ones asked for.
+settings, floors, standardisation and thresholds, and what the thresholds rest on: hours of normal operation,
+alarm episodes counted, the achieved rate per day with its 95 % interval) with the versions that made it and
+``kl_threshold``, the KL (nats) that the calibration runs pass at the same per-sample rate (the threshold line of a
+Rerun rollout; the calibration's own ``threshold`` is on the smoothed monitor score, another scale). A calibration
+of another version (an older monitor's) is not used: the monitor calibrates again. It is made on normal
+operation: held-out normal recordings (``normal_runs``), or fresh fault-free runs of the plant simulated from a
+recording's metadata (``normal_runs.simulate_normal``); and used again while its settings are the ones asked for.
 """
 
 from __future__ import annotations
@@ -13,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .filter import MonitorConfig, trace_run
-from .score import Calibration, calibrate
+from . import episodes as E
+from .batch import trace_runs
+from .filter import MonitorConfig
+from .score import CALIBRATION_VERSION, Calibration, calibrate
 from .threshold import threshold
 
 VERSIONS = ("worldmodel", "torch", "numpy", "python")
@@ -28,11 +33,17 @@ def stored_entry(state: dict) -> dict | None:
 
 def monitor_config(stored: dict | None, overrides: dict) -> MonitorConfig:
     """The MonitorConfig asked for: ``overrides`` {field: value} where not None, else the settings of the stored
-    calibration entry ``stored``, else the defaults. Raises TypeError or ValueError for settings that do not go."""
-    base = dict(stored["config"]) if stored else MonitorConfig().to_dict()
+    calibration entry ``stored`` (one of this version), else the defaults. A target given (per day or per sample)
+    replaces the other. Raises TypeError or ValueError for settings that do not go."""
+    current = stored is not None and stored.get("version") == CALIBRATION_VERSION
+    base = dict(stored["config"]) if current else MonitorConfig().to_dict()
     for name, value in overrides.items():
         if value is not None:
             base[name] = list(value) if isinstance(value, (list, tuple)) else value
+    if overrides.get("false_alarm_rate") is not None:
+        base["false_alarms_per_day"] = None
+    elif overrides.get("false_alarms_per_day") is not None:
+        base["false_alarm_rate"] = None
     return MonitorConfig.from_dict(base)
 
 
@@ -44,15 +55,31 @@ def stored_calibration(state: dict, cfg: MonitorConfig, recalibrate: bool = Fals
         return None, "recalibration was asked for" if stored else "it holds no monitor calibration"
     try:
         cal = Calibration.from_dict(stored)
-    except (KeyError, TypeError, ValueError):
+    except ValueError as exc:
+        return None, str(exc)
+    except (KeyError, TypeError):
         return None, "its calibration is unreadable"
     if cal.config == cfg:
         return cal, ""
     return None, "its stored calibration has other settings"
 
 
-def normal_validation_runs(paths, state: dict):
-    """The validation runs (as training split them) of ``paths`` that have no fault events, and warnings."""
+def run_hours(episodes, warmup: int) -> list[float]:
+    """Hours of normal operation after the warm-up of every episode (``training.data.Episode``: its stamps and
+    sample period, the recording's clock)."""
+    out = []
+    for ep in episodes:
+        dt = ep.sample_period_s
+        if dt is None:
+            raise ValueError(f"{ep.name}: no sample period: its hours of operation are unknown")
+        out.append(E.operation_hours(len(ep), dt, warmup, ep.t_ns))
+    return out
+
+
+def normal_runs(paths, state: dict):
+    """(episodes, warnings): the runs of the recordings ``paths`` that have no fault events, as the checkpoint's
+    channels read them; where ``paths`` are the model's own training recordings (their training split has the
+    checkpoint's normalisation), only their validation runs, as training split them (the model fit the others)."""
     from plants.recording import read_many
 
     from worldmodel.config import run_config_from_dict
@@ -65,27 +92,51 @@ def normal_validation_runs(paths, state: dict):
         raise CheckpointError("the calibration data's channels differ from the checkpoint's")
     faulted = {r.path for r in read_many(paths) if any(e.get("kind") == "fault" for e in r.events)
                or r.metadata.get("faults")}
-    normal = [e for e in ds.val if e.name not in faulted]
-    if not normal:
-        raise DataError(f"none of the {len(ds.val)} validation runs is free of faults: nothing to calibrate on")
+    mean = np.asarray(state.get("normalisation", {}).get("obs_mean", np.full_like(ds.obs_mean, np.nan)),
+                      dtype=np.float32)
+    training = mean.shape == ds.obs_mean.shape and np.allclose(ds.obs_mean, mean, rtol=1e-4, atol=1e-6)
+    pool = ds.val if training else ds.train + ds.val
+    normal = [e for e in pool if e.name not in faulted]
     warnings = []
-    mean = np.asarray(state.get("normalisation", {}).get("obs_mean", ds.obs_mean), dtype=np.float32)
-    if not np.allclose(ds.obs_mean, mean, rtol=1e-4, atol=1e-6):
-        warnings.append("the calibration data's training split is not the checkpoint's (other recordings?); "
-                        "calibrating on its validation runs anyway")
+    if training:
+        warnings.append(f"the calibration data are the model's training recordings: calibrating on their "
+                        f"{len(normal)} fault-free validation runs only")
+    if not normal:
+        raise DataError(f"none of the {len(pool)} calibration runs is free of faults: nothing to calibrate on")
     return normal, warnings
 
 
-def calibrate_model(model, state: dict, episodes, cfg: MonitorConfig, device: str = "cpu", progress=None):
-    """(calibration, KL threshold, traces): ``score.calibrate`` on the traces of normal episodes, and the KL
-    threshold at the same false-alarm rate (after the same warm-up). progress: callable(runs done)."""
-    traces = []
-    for ep in episodes:
-        traces.append(trace_run(model, ep.obs, ep.action, cfg, device))
-        if progress:
-            progress(1)
-    cal = calibrate(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes])
-    kl_threshold = threshold([t.kl for t in traces], cfg.false_alarm_rate, cfg.warmup)
+def simulated_runs(metadata: dict, hours: float, state: dict, workers: int = 1, progress=None):
+    """Episodes of fresh fault-free runs of the plant of a recording's ``metadata`` (``normal_runs``), at least
+    ``hours`` hours, read as the checkpoint's channels; simulated into a temporary folder that is removed."""
+    import tempfile
+
+    from worldmodel.config import run_config_from_dict
+    from worldmodel.errors import CheckpointError
+    from worldmodel.training.data import load
+    from . import normal_runs as N
+
+    run_cfg = run_config_from_dict(state["config"])
+    with tempfile.TemporaryDirectory(prefix="worldmodel-calibration-") as tmp:
+        paths = N.simulate_normal(metadata, hours, Path(tmp) / "runs", workers, progress)
+        ds = load(paths, run_cfg.data, 1, cache=False)
+    if ds.describe() != state["data"]:
+        raise CheckpointError("the simulated calibration runs' channels differ from the checkpoint's (the "
+                              "recording whose metadata they come from is not of the model's plant)")
+    return ds.train + ds.val
+
+
+def calibrate_model(model, state: dict, episodes, cfg: MonitorConfig, device: str = "cpu", progress=None,
+                    hours: list[float] | None = None):
+    """(calibration, KL threshold, traces): ``score.calibrate`` on the traces of normal episodes (filtered in
+    batches, ``batch.trace_runs``), their hours of operation from their clocks unless given, and the KL threshold
+    at the calibration's per-sample rate (after the same warm-up). progress: callable(runs done)."""
+    traces = trace_runs(model, [(ep.obs, ep.action) for ep in episodes], cfg, device, progress=progress)
+    if hours is None:
+        hours = run_hours(episodes, cfg.warmup)
+    cal = calibrate(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes], hours)
+    rate = cfg.false_alarm_rate if cfg.false_alarm_rate is not None else min(cal.achieved_rate, 0.5)
+    kl_threshold = threshold([t.kl for t in traces], rate, cfg.warmup)
     return cal, kl_threshold, traces
 
 

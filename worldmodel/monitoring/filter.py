@@ -39,6 +39,8 @@ from worldmodel.model.world_model import WorldModel
 SMOOTHING = ("ewma", "cusum", "none")
 TERMS = ("kl", "nll", "shift")
 COMBINE = ("max", "sum")
+DEFAULT_PER_DAY = 1.0
+"""The monitor's default target: one false alarm episode a day of normal operation."""
 
 
 @dataclass(frozen=True)
@@ -68,8 +70,16 @@ class MonitorConfig:
     """Principal directions of a wide field (a spectrum) in which the 'shift' term watches its residuals: those of
     the field's readings on normal runs, as the model predicts them (on the reactor, the concentrations and the
     baseline's offset)."""
-    false_alarm_rate: float = 0.01
-    """Target share of normal steps flagged; the threshold is the (1 - rate) quantile on the calibration runs."""
+    false_alarms_per_day: float | None = None
+    """Target alarm episodes (``episodes``) per day of normal operation: the threshold is the lowest above which
+    the calibration runs' episodes never occur more often. The default target (1 a day) where neither it nor
+    ``false_alarm_rate`` is given; None where ``false_alarm_rate`` is."""
+    false_alarm_rate: float | None = None
+    """The alternative, per-sample target: share of normal steps flagged; the threshold is the (1 - rate) quantile
+    on the calibration runs. None (the default) calibrates in false alarms per day."""
+    min_duration: int = 1
+    """Steps an alarm episode spans at least (first to last flagged step, after the merge); shorter stretches are
+    not alarms. An episode is raised this many steps minus one after its first flagged step."""
     warmup: int = 30
     """Steps after the start of a run that are never flagged (the filter forgets its initial state, the plant its
     initial transient)."""
@@ -95,10 +105,23 @@ class MonitorConfig:
             raise ValueError(f"shift_lambda must be within (0, 1], got {self.shift_lambda}")
         if self.shift_components < 1:
             raise ValueError(f"shift_components must be >= 1, got {self.shift_components}")
-        if not 0 < self.false_alarm_rate < 1:
+        if self.false_alarm_rate is None and self.false_alarms_per_day is None:
+            object.__setattr__(self, "false_alarms_per_day", DEFAULT_PER_DAY)
+        if self.false_alarm_rate is not None and self.false_alarms_per_day is not None:
+            raise ValueError("give a false-alarm rate per sample or false alarms per day, not both")
+        if self.false_alarm_rate is not None and not 0 < self.false_alarm_rate < 1:
             raise ValueError(f"the false-alarm rate must be within (0, 1), got {self.false_alarm_rate}")
+        if self.false_alarms_per_day is not None and not (0 < self.false_alarms_per_day < math.inf):
+            raise ValueError(f"false alarms per day must be a positive number, got {self.false_alarms_per_day}")
+        if self.min_duration < 1:
+            raise ValueError(f"min_duration must be >= 1 step, got {self.min_duration}")
         if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0:
             raise ValueError("warmup, merge_gap and cusum_k must be >= 0")
+
+    @property
+    def per_day(self) -> bool:
+        """Calibrated in false alarms per day (else per sample)."""
+        return self.false_alarms_per_day is not None
 
     def to_dict(self) -> dict:
         return {**asdict(self), "terms": list(self.terms)}

@@ -9,8 +9,12 @@ thresholds are the (1 - q) quantiles of their statistics on the calibration runs
 those runs' steps flagged by either is the target false-alarm rate. The score reported and plotted is the smoothed
 score, raised to g_t mapped onto its scale where that is higher: max(s_t, threshold + (g_t - g_threshold) k),
 k the ratio of their robust scales, so that one threshold line stands for both. An alarm is a stretch of flagged
-steps (gaps of up to ``merge_gap`` steps joined); the fields whose standardised surprise is highest over it are
-the channels that contribute most.
+steps (gaps of up to ``merge_gap`` steps joined) that spans at least ``min_duration`` steps: an alarm episode
+(``episodes``); the fields whose standardised surprise is highest over it are the channels that contribute most.
+
+Two targets: false alarms per day (the default), where the thresholds' common quantile level is the lowest at which
+the calibration runs' alarm episodes, per hour of their operation, never exceed the target
+(``episodes.calibrate_level``); or a per-sample false-alarm rate, where it is the share of steps flagged.
 
 Shapes: T steps, O observation columns, F fields, A actions.
 """
@@ -22,11 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import episodes as E
 from . import shift as S
 from .filter import MonitorConfig, Trace, fields_of
 from .threshold import threshold
 
-CALIBRATION_VERSION = 2
+CALIBRATION_VERSION = 3
 """Stored with every calibration; another version is not used (the monitor calibrates again)."""
 
 
@@ -59,6 +64,11 @@ class Calibration:
     """Threshold of g_t."""
     shift_gain: float = 1.0
     """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
+    false_alarms: dict = field(default_factory=dict)
+    """What the threshold rests on: {"episodes" alarm episodes on the calibration runs, "hours" of their normal
+    operation, "per_day" the achieved rate, "per_day_ci" its 95 % (Garwood) interval, "target_per_day" (None
+    for a per-sample target), "enough" whether the interval's upper bound is at most twice the target}; empty
+    where the runs' clock was not given."""
 
     def to_dict(self) -> dict:
         return {"version": CALIBRATION_VERSION, "config": self.config.to_dict(), "fields": list(self.fields),
@@ -69,19 +79,21 @@ class Calibration:
                 "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps,
                 "shift": None if self.shift is None else self.shift.to_dict(),
                 "shift_threshold": None if self.shift is None else self.shift_threshold,
-                "shift_gain": self.shift_gain}
+                "shift_gain": self.shift_gain, "false_alarms": dict(self.false_alarms)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
         """Inverse of ``to_dict``; ValueError for another calibration version."""
         if d.get("version") != CALIBRATION_VERSION:
-            raise ValueError(f"monitor calibration version {d.get('version')} (this build uses {CALIBRATION_VERSION})")
+            raise ValueError(f"its monitor calibration is of version {d.get('version')}, made by an older monitor "
+                             f"(this one makes version {CALIBRATION_VERSION}: false alarms per day)")
         return cls(MonitorConfig.from_dict(d["config"]), list(d["fields"]), np.asarray(d["floor"]),
                    np.asarray(d["gain"]).reshape(-1, len(d["floor"])), np.asarray(d["term_mean"]),
                    np.asarray(d["term_std"]), float(d["score_mean"]), float(d["score_std"]), float(d["threshold"]),
                    float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]),
                    None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
-                   math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]), float(d["shift_gain"]))
+                   math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]), float(d["shift_gain"]),
+                   dict(d.get("false_alarms") or {}))
 
 
 def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
@@ -223,21 +235,30 @@ def action_gain(innovation: np.ndarray, resid: np.ndarray, ridge: float = 1e-6) 
     return np.linalg.solve(gram + ridge * np.trace(gram) * np.eye(len(gram)), innovation.T @ resid)
 
 
-def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None) -> Calibration:
+def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None,
+              hours: list[float] | None = None) -> Calibration:
     """Fit floors, standardisation and threshold on the traces of normal runs (``trace_run`` of each).
 
     gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
     median spread_c) with sigma_c the robust scale of the corrected residual;
-    every term and the combined score are standardised by their median and robust scale; the threshold is the
-    (1 - rate) quantile (``threshold``) of the smoothed score over all steps after the warm-up. With the 'shift'
-    term, its model is fitted on the same steps' corrected residuals, and both thresholds are (1 - q) quantiles,
-    q from ``_joint_rate`` so that the steps over either are the target rate.
+    every term and the combined score are standardised by their median and robust scale. With the 'shift' term,
+    its model is fitted on the same steps' corrected residuals. The thresholds (of the smoothed score, and of the
+    shift statistic) are at one quantile level of their statistics over all steps after the warm-up: for a target
+    in false alarms per day the lowest level at which the runs' alarm episodes per hour of normal operation never
+    exceed it (``episodes.calibrate_level``); for a per-sample rate, the level at which the share of steps over
+    either is that rate (``_joint_rate``). hours: each run's hours of normal operation after the warm-up
+    (``episodes.operation_hours``); required for a per-day target.
     """
     fields = fields_of(columns)
     if not traces:
         raise ValueError("calibration needs at least one normal run")
+    if hours is not None and len(hours) != len(traces):
+        raise ValueError("hours: one value per calibration run")
+    if cfg.per_day and hours is None:
+        raise ValueError("a target in false alarms per day needs the calibration runs' hours of operation")
     w = cfg.warmup
-    body = [t for t in traces if len(t) > w]
+    keep = [i for i, t in enumerate(traces) if len(t) > w]
+    body = [traces[i] for i in keep]
     if not body:
         raise ValueError(f"calibration runs must be longer than the warm-up ({w} steps)")
     resid = np.concatenate([t.resid[w:] for t in body])
@@ -255,52 +276,73 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     x = np.concatenate([combine(terms(t, cal, fields), cfg.combine)[w:] for t in body])
     center, scale = robust_center_scale(x)
     cal.score_mean, cal.score_std = float(center), float(scale)
-    s = np.concatenate([smooth(standardised(t, cal, fields)[0], cfg)[w:] for t in body])
-    if "shift" not in cfg.terms:
-        cal.threshold = threshold([s], cfg.false_alarm_rate)
-        cal.achieved_rate = float(np.mean(s > cal.threshold))
-        return cal
-    resids = [corrected(t, gain) for t in body]
-    cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
-    g = np.concatenate([S.statistic(cal.shift, r, w)[w:] for r in resids])
-    both = _surprise_terms(cfg)
-    q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
-    cal.shift_threshold = threshold([g], q)
-    if both:
-        cal.threshold = threshold([s], q)
-        cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(g)[1])
-        cal.achieved_rate = float(np.mean((s > cal.threshold) | (g > cal.shift_threshold)))
+    s_runs = [smooth(standardised(t, cal, fields)[0], cfg) for t in body]
+    s = np.concatenate([r[w:] for r in s_runs])
+    both, g_runs = _surprise_terms(cfg), None
+    if "shift" in cfg.terms:
+        resids = [corrected(t, gain) for t in body]
+        cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
+        g_runs = [S.statistic(cal.shift, r, w) for r in resids]
+    stats = ([s_runs] if both or g_runs is None else []) + ([g_runs] if g_runs is not None else [])
+    total = None if hours is None else float(sum(hours[i] for i in keep))
+    if cfg.per_day:
+        got = E.calibrate_level(stats, total, cfg.false_alarms_per_day, w, cfg.merge_gap, cfg.min_duration)
+        thresholds = got["thresholds"]
+    elif g_runs is None:
+        thresholds = [threshold([s], cfg.false_alarm_rate)]
     else:
-        cal.threshold, cal.shift_gain = cal.shift_threshold, 1.0
-        cal.achieved_rate = float(np.mean(g > cal.shift_threshold))
+        g = np.concatenate([r[w:] for r in g_runs])
+        q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
+        thresholds = ([threshold([s], q)] if both else []) + [threshold([g], q)]
+    if g_runs is None:
+        cal.threshold = thresholds[0]
+    elif both:
+        cal.threshold, cal.shift_threshold = thresholds
+        cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(np.concatenate(
+            [r[w:] for r in g_runs]))[1])
+    else:
+        cal.threshold = cal.shift_threshold = thresholds[0]
+    flags = [E.flagged(r, t, w) for st, t in zip(stats, thresholds) for r in st]
+    flags = [np.logical_or.reduce(flags[i::len(body)]) for i in range(len(body))]
+    cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())
+    if total is not None:
+        count = sum(len(E.episodes(f, cfg.merge_gap, cfg.min_duration)) for f in flags)
+        target = cfg.false_alarms_per_day
+        cal.false_alarms = {**E.rate_summary(count, total), "target_per_day": target,
+                            "enough": None if target is None else E.enough_data(count, total, target)}
     return cal
 
 
-def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_min: np.ndarray,
-           merge_gap: int = 0, top: int = 3, open_end: bool = False, shift_z: np.ndarray | None = None) -> list[dict]:
-    """Alarms from per-step flags (T,): {"start_step", "end_step" (inclusive), "start_min", "end_min", "score"
-    (highest smoothed score), "channels" (the ``top`` fields by their mean over the alarm of the standardised
-    surprise, or of their part of the shift statistic where that is larger), "contributions" {field: mean
-    standardised surprise, "kl" too}, "shift_contributions" {field: mean part of the shift statistic} (with
-    ``shift_z``), "open" (still on at the last step)}.
+def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_s: np.ndarray,
+           merge_gap: int = 0, top: int = 3, open_end: bool = False, shift_z: np.ndarray | None = None,
+           min_duration: int = 1, minutes: bool = False) -> list[dict]:
+    """The alarm episodes (``episodes``) of per-step flags (T,): {"start_step", "end_step" (inclusive),
+    "raised_step" (start + min_duration - 1), "start_s", "end_s", "raised_s" (the recording's clock, seconds),
+    "score" (highest smoothed score), "channels" (the ``top`` fields by their mean over the alarm of the
+    standardised surprise, or of their part of the shift statistic where that is larger), "contributions" {field:
+    mean standardised surprise, "kl" too}, "shift_contributions" {field: mean part of the shift statistic} (with
+    ``shift_z``), "open" (still on at the last step)}; with ``minutes`` (a plant whose clock counts minutes, the
+    reactor) also "start_min", "end_min", "raised_min".
 
-    z: (T, F + 1) standardised terms; names: the F field names; t_min: (T,) step times, minutes; shift_z: (T, F)
-    each field's part of the shift statistic (``ShiftModel.field_scores``).
+    z: (T, F + 1) standardised terms; names: the F field names; t_s: (T,) step times, seconds; shift_z: (T, F)
+    each field's part of the shift statistic (``ShiftModel.field_scores``). A stretch shorter than
+    ``min_duration`` that is still going on at the end (``open_end``) is not an alarm yet.
     """
-    on = np.flatnonzero(flags)
-    if not len(on):
-        return []
-    breaks = np.flatnonzero(np.diff(on) > merge_gap + 1)
-    starts, ends = np.r_[on[0], on[breaks + 1]], np.r_[on[breaks], on[-1]]
+    pairs = E.episodes(flags, merge_gap, min_duration)
+    starts, ends = [a for a, _ in pairs], [b for _, b in pairs]
     out = []
-    for a, b in zip(starts.tolist(), ends.tolist()):
+    for a, b in zip(starts, ends):
         with np.errstate(invalid="ignore"):
             mean_z = np.nanmean(np.where(np.isfinite(z[a:b + 1]), z[a:b + 1], np.nan), 0) \
                 if np.isfinite(z[a:b + 1]).any() else np.full(z.shape[1], np.nan)
         contrib = {n: round(float(v), 3) for n, v in zip([*names, "kl"], mean_z) if np.isfinite(v)}
         by_field = {n: contrib[n] for n in names if n in contrib}
-        alarm = {"start_step": a, "end_step": b, "start_min": float(t_min[a]), "end_min": float(t_min[b]),
-                 "score": float(np.max(smoothed[a:b + 1])), "channels": [], "contributions": contrib}
+        r = a + min_duration - 1
+        alarm = {"start_step": a, "end_step": b, "raised_step": r, "start_s": float(t_s[a]), "end_s": float(t_s[b]),
+                 "raised_s": float(t_s[r])}
+        if minutes:
+            alarm.update(start_min=float(t_s[a]) / 60, end_min=float(t_s[b]) / 60, raised_min=float(t_s[r]) / 60)
+        alarm.update(score=float(np.max(smoothed[a:b + 1])), channels=[], contributions=contrib)
         if shift_z is not None:
             parts = {n: round(float(v), 3) for n, v in zip(names, shift_z[a:b + 1].mean(0)) if np.isfinite(v)}
             for n, v in parts.items():

@@ -27,6 +27,7 @@ from plants.recording.reader import matrix
 from worldmodel.errors import DataError
 from worldmodel.model.world_model import WorldModel
 from worldmodel.outputs import NoSpaceError, append, writing
+from . import clock
 from .align import Aligner
 from .filter import SurpriseFilter, fields_of
 from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
@@ -43,18 +44,20 @@ class OnlineMonitor:
         self.filter = SurpriseFilter(model, cal.config, device)
         self.smoother = Smoother(cal.config)
         self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
-        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_min", "kl", "score", "smoothed", "shift",
+        self.minutes = False  # the plant counts minutes (``clock``): alarms get minutes beside seconds
+        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_s", "kl", "score", "smoothed", "shift",
                                                                       "shift_z", "flag", "z", "pred")}
 
     @property
     def names(self) -> list[str]:
         return [n for n, _ in self.fields]
 
-    def extend(self, obs: np.ndarray, action: np.ndarray, t_min: np.ndarray,
+    def extend(self, obs: np.ndarray, action: np.ndarray, t_s: np.ndarray,
                present: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Score n more steps: obs (n, O), action (n, A), t_min (n,) minutes, present (n, O) bool.
+        """Score n more steps: obs (n, O), action (n, A), t_s (n,) the recording's times, seconds, present (n, O)
+        bool.
 
-        Returns {"t_min", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
+        Returns {"t_s", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
         ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
         parts of it, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
         observations (physical)}.
@@ -67,7 +70,7 @@ class OnlineMonitor:
         s = merged(self.smoother.update(x), g, self.cal)
         steps = t0 + np.arange(len(x))
         flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
-        out = {"t_min": np.asarray(t_min, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
+        out = {"t_s": np.asarray(t_s, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
                "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z, "flag": flag, "z": z,
                "pred": trace.pred}
         for k, v in out.items():
@@ -79,15 +82,18 @@ class OnlineMonitor:
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def alarms(self, open_end: bool = True, top: int = 3) -> list[dict]:
-        """The alarms so far (see :func:`alarms`); with ``open_end`` the last one may still be going on."""
+        """The alarm episodes so far (see :func:`alarms`); with ``open_end`` the last one may still be going on."""
         if not self.history["flag"]:
             return []
+        c = self.cal.config
         return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
-                      self.series("t_min"), self.cal.config.merge_gap, top, open_end,
-                      None if self.shift is None else self.series("shift_z"))
+                      self.series("t_s"), c.merge_gap, top, open_end,
+                      None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes)
 
 
-CSV_HEADER = "step,t_min,kl,score,smoothed,threshold,flag\n"
+def csv_header(minutes: bool) -> str:
+    """The scores CSV's first line: t_s the recording's time, seconds (and t_min where the plant counts minutes)."""
+    return "step,t_s," + ("t_min," if minutes else "") + "kl,score,smoothed,threshold,flag\n"
 
 
 def scores_path(scores_dir, recording) -> Path:
@@ -120,7 +126,7 @@ class RunMonitor:
         if csv_path is not None:
             with writing(csv_path):
                 try:
-                    Path(csv_path).write_text(CSV_HEADER)
+                    Path(csv_path).write_text("")  # the header comes with the first steps (the clock known)
                 except OSError:
                     Path(csv_path).unlink(missing_ok=True)
                     raise
@@ -132,7 +138,7 @@ class RunMonitor:
         for topic, spec in up.channels.items():
             self._check_channel(topic, spec)
         for e in up.events:
-            self.ground_truth.append({k: v for k, v in e.items() if k != "topic"} | {"t_min": e["t_s"] / 60})
+            self.ground_truth.append({k: v for k, v in e.items() if k != "topic"} | clock.stamp(e["t_s"], self.minutes))
         for line in up.problems:
             self._event("damaged", line, None)
         for topic, (t_ns, cols) in up.samples.items():
@@ -200,7 +206,7 @@ class RunMonitor:
         e = {"kind": kind, "message": message, "step": step}
         if step is not None and self.t_ns:
             t_all = np.concatenate(self.t_ns)
-            e["t_min"] = float(t_all[min(step, len(t_all) - 1)] / 60e9)
+            e.update(clock.stamp(t_all[min(step, len(t_all) - 1)] / 1e9, self.minutes))
         if channel:
             e["channel"] = channel
         self.events.append(e)
@@ -225,13 +231,16 @@ class RunMonitor:
         for i in range(n):  # a missing or non-finite action: the last one held
             action[i] = np.where(a_ok[i], action[i], self._last_action)
             self._last_action = action[i]
-        t_min = st.t_ns / 60e9
-        out = self.monitor.extend(obs, action, t_min, present)
+        t_s = st.t_ns / 1e9
+        self.monitor.minutes = self.minutes
+        out = self.monitor.extend(obs, action, t_s, present)
         if self.csv_path is not None:
-            thr = self.cal.threshold
-            append(self.csv_path, "".join(f"{t0 + i},{t_min[i]:.10g},{out['kl'][i]:.10g},{out['score'][i]:.10g},"
-                                          f"{out['smoothed'][i]:.10g},{thr:.10g},{int(out['flag'][i])}\n"
-                                          for i in range(n)))
+            thr, mins = self.cal.threshold, self.minutes
+            head = csv_header(mins) if t0 == 0 else ""
+            append(self.csv_path, head + "".join(
+                f"{t0 + i},{t_s[i]:.15g}," + (f"{t_s[i] / 60:.15g}," if mins else "") +
+                f"{out['kl'][i]:.10g},{out['score'][i]:.10g},{out['smoothed'][i]:.10g},{thr:.10g},"
+                f"{int(out['flag'][i])}\n" for i in range(n)))
         return n
 
     def _finite_events(self, obs, present, action, t0: int, t_ns) -> None:
@@ -243,9 +252,9 @@ class RunMonitor:
             changes = np.flatnonzero(np.diff(np.r_[prev, bad].astype(np.int8)))
             for i in changes.tolist():
                 now_bad = bool(bad[i])
-                t = t_ns[i] / 60e9
-                msg = (f"{name}: non-finite readings from t = {t:.2f} min (filled in from the model's prediction, "
-                       f"left out of the score)" if now_bad else f"{name}: finite readings again at t = {t:.2f} min")
+                t = clock.label(t_ns[i] / 1e9, self.minutes)
+                msg = (f"{name}: non-finite readings from t = {t} (filled in from the model's prediction, "
+                       f"left out of the score)" if now_bad else f"{name}: finite readings again at t = {t}")
                 self._event("nan" if now_bad else "finite_again", msg, t0 + i, name)
             self._bad[name] = bool(bad[-1]) if len(bad) else prev
 
@@ -255,6 +264,11 @@ class RunMonitor:
 
     def threshold_series(self) -> np.ndarray:
         return np.full(len(self), self.cal.threshold)
+
+    @property
+    def minutes(self) -> bool:
+        """The recording's plant counts minutes (``clock.in_minutes``): its times get minutes beside seconds."""
+        return clock.in_minutes(self.follower.metadata)
 
     @property
     def dt_s(self) -> float:

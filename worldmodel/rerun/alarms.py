@@ -38,7 +38,8 @@ def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str 
     separate lanes), ``/{run}/alarms/log`` (TextLog at each start), and optionally ``/{run}/alarms/threshold`` and
     ``/{run}/alarms/score`` (Scalars, one value per step from step 0).
 
-    An alarm is {"start_step", "end_step" (inclusive), "start_min", "end_min", "score", "channels": [str]}.
+    An alarm is {"start_step", "end_step" (inclusive), "start_s", "end_s" (the recording's clock, seconds),
+    "score", "channels": [str]} (and "start_min", "end_min" for a plant whose clock counts minutes).
     rec_or_path: an open RecordingStream (``run`` required) or a saved .rrd, rewritten atomically with earlier
     alarms of that run replaced (``run`` defaults to its first run; a run it does not hold gets a tab of its own).
     """
@@ -69,6 +70,18 @@ def log_alarms(rec_or_path, alarms: list[dict], threshold_series=None, run: str 
         _log_alarms(rec, run, alarms, threshold_series, score_series)
 
 
+def _t_ns(alarm: dict, end: str) -> int:
+    """An alarm's start or end, ns on the recording's clock (an older monitor's alarms give minutes only)."""
+    return round(alarm[f"{end}_s"] * 1e9) if f"{end}_s" in alarm else round(alarm[f"{end}_min"] * 60e9)
+
+
+def _span(alarm: dict) -> str:
+    """'1.00-2.00 min' for a plant that counts minutes, else '60-120 s'."""
+    if "start_min" in alarm:
+        return f"{alarm['start_min']:.2f}-{alarm['end_min']:.2f} min"
+    return f"{alarm['start_s']:.4g}-{alarm['end_s']:.4g} s"
+
+
 def _properties(stream) -> dict:
     """The recording property ``worldmodel`` as {name: first value}."""
     for chunk in stream.filter(content="/__properties/worldmodel"):
@@ -88,18 +101,17 @@ def _log_alarms(rec, run: str, alarms: list[dict], threshold_series, score_serie
         label = f"alarm, score {a['score']:.3g}" + (f": {', '.join(a['channels'])}" if a.get("channels") else "")
         s, t, state = rows.setdefault(lane, ([], [], []))
         s += [int(a["start_step"]), int(a["end_step"]) + 1]  # the lane resets after the last alarmed step
-        t += [round(a["start_min"] * 60e9), round(a["end_min"] * 60e9) + 1]
+        t += [_t_ns(a, "start"), _t_ns(a, "end") + 1]
         state += [label, ""]
     for lane, (s, t, state) in rows.items():
         rec.send_columns(entity(run, "alarms", f"lane{lane}"), timelines(s, t), rr.StateChange.columns(state=state))
     if alarms:
         a = sorted(alarms, key=lambda a: a["start_step"])
         rec.send_columns(entity(run, "alarms", "log"),
-                         timelines([x["start_step"] for x in a], [round(x["start_min"] * 60e9) for x in a]),
+                         timelines([x["start_step"] for x in a], [_t_ns(x, "start") for x in a]),
                          rr.TextLog.columns(text=[f"alarm from step {x['start_step']} to {x['end_step']} "
-                                                  f"({x['start_min']:.2f}-{x['end_min']:.2f} min), score "
-                                                  f"{x['score']:.3g}, channels {', '.join(x['channels'])}"
-                                                  for x in a], level=["WARN"] * len(a)))
+                                                  f"({_span(x)}), score {x['score']:.3g}, channels "
+                                                  f"{', '.join(x['channels'])}" for x in a], level=["WARN"] * len(a)))
     for name, values in (("threshold", threshold_series), ("score", score_series)):
         if values is None:
             continue

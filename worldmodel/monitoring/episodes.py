@@ -1,0 +1,214 @@
+"""Alarm episodes, what an operator sees as one alarm, and their rate per day of normal operation.
+
+Definition (the same for calibration, ``worldmodel monitor``'s alarms and the detection figures of merit):
+
+* a step t is *flagged* where the reported score (after the smoothing) is above the threshold, t is past the
+  run's warm-up and the score is finite;
+* flagged steps with at most ``merge_gap`` unflagged steps between them form one *stretch*, from its first
+  flagged step to its last;
+* a stretch that spans at least ``min_duration`` steps (last - first + 1) is an *alarm episode*. It starts at its
+  first flagged step and is *raised* (shown to the operator) ``min_duration - 1`` steps later.
+
+A run's normal operation is the time from its first step after the warm-up to the end of its last sample, on the
+recording's clock (``log_time`` stamps and the sample period: hours, not samples). The rate of false alarms is
+episodes per hour of that (x 24: per day), with an exact (Garwood) Poisson confidence interval.
+
+Calibration (``calibrate_level``) chooses the lowest threshold above which the episodes on the calibration runs
+never exceed the target rate: the episode count as a function of the threshold is computed for every candidate
+threshold (every value of the statistic) in one pass, adding the steps from the highest value down and joining
+their stretches (a union-find), so 200 hours of steps cost a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.stats import chi2
+
+LEVEL = 0.95
+"""Confidence level of the rate's interval."""
+ENOUGH = 2.0
+"""A calibration is enough where the upper bound of its achieved rate is at most ENOUGH x the target."""
+
+
+def stretches(flags: np.ndarray, merge_gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) (inclusive) of the stretches of flagged steps, gaps of up to ``merge_gap`` steps joined."""
+    on = np.flatnonzero(np.asarray(flags, bool))
+    if not len(on):
+        return np.zeros(0, int), np.zeros(0, int)
+    breaks = np.flatnonzero(np.diff(on) > merge_gap + 1)
+    return np.r_[on[0], on[breaks + 1]], np.r_[on[breaks], on[-1]]
+
+
+def episodes(flags: np.ndarray, merge_gap: int, min_duration: int = 1) -> list[tuple[int, int]]:
+    """The alarm episodes (start, end) (inclusive steps) of one run's flags (T,)."""
+    a, b = stretches(flags, merge_gap)
+    keep = b - a + 1 >= min_duration
+    return list(zip(a[keep].tolist(), b[keep].tolist()))
+
+
+def flagged(stat: np.ndarray, threshold: float, warmup: int) -> np.ndarray:
+    """(T,) bool: statistic above the threshold, never within the warm-up, never where it is not finite."""
+    s = np.asarray(stat, np.float64)
+    out = np.isfinite(s) & (s > threshold)
+    out[:warmup] = False
+    return out
+
+
+def operation_hours(steps: int, sample_period_s: float, warmup: int = 0, t_ns=None) -> float:
+    """Hours of normal operation a run of ``steps`` samples holds after its warm-up: from the stamp of its first
+    step after the warm-up to its last stamp plus one sample period (``t_ns`` (T,) int64; without it, steps on the
+    sample grid)."""
+    if steps <= warmup:
+        return 0.0
+    if t_ns is not None and len(t_ns) == steps:
+        return float((int(t_ns[-1]) - int(t_ns[warmup])) / 1e9 + sample_period_s) / 3600.0
+    return (steps - warmup) * float(sample_period_s) / 3600.0
+
+
+def poisson_interval(count: int, exposure: float, level: float = LEVEL) -> tuple[float, float]:
+    """Exact (Garwood) two-sided interval of a Poisson rate: ``count`` events in ``exposure`` (hours, say)."""
+    if exposure <= 0:
+        return 0.0, math.inf
+    a = 1 - level
+    lo = 0.0 if count == 0 else chi2.ppf(a / 2, 2 * count) / 2
+    hi = chi2.ppf(1 - a / 2, 2 * count + 2) / 2
+    return float(lo / exposure), float(hi / exposure)
+
+
+def rate_summary(count: int, hours: float, level: float = LEVEL) -> dict:
+    """{"episodes", "hours", "per_day", "per_day_ci" [lo, hi]} of ``count`` episodes in ``hours`` hours."""
+    lo, hi = poisson_interval(count, hours, level)
+    return {"episodes": int(count), "hours": float(hours),
+            "per_day": None if hours <= 0 else 24.0 * count / hours, "per_day_ci": [24.0 * lo, 24.0 * hi]}
+
+
+def hours_needed(per_day: float, level: float = LEVEL, enough: float = ENOUGH) -> float:
+    """The least hours of normal operation at which a threshold set to ``per_day`` episodes a day is enough
+    (``enough_data``): where even the most episodes it may rest on (the target's share of those hours) give an
+    upper bound of at most ``enough`` x the target."""
+    k = 0
+    while poisson_interval(k, 1.0, level)[1] > enough * max(k, 1e-12):
+        k += 1
+    hours = 24.0 * k / per_day
+    while not enough_data(math.floor(per_day * hours / 24.0 + 1e-9), hours, per_day, level, enough):
+        hours *= 1.01
+    return hours
+
+
+def enough_data(count: int, hours: float, per_day: float, level: float = LEVEL, enough: float = ENOUGH) -> bool:
+    """Whether ``count`` episodes in ``hours`` pin the rate down: its upper bound at most ``enough`` x per_day."""
+    return 24.0 * poisson_interval(count, hours, level)[1] <= enough * per_day
+
+
+def _rank_statistic(stats: Sequence[Sequence[np.ndarray]], warmup: int):
+    """Per run, the integer rank statistic r_t = max over statistics of the number of counted calibration
+    values of that statistic at or below its value at t (0 where none is counted: warm-up, not finite), and per
+    statistic its sorted counted values. A step is above every statistic's threshold at level L exactly where
+    r_t > L."""
+    sorted_vals = []
+    for runs in stats:
+        vals = np.concatenate([np.asarray(s, np.float64)[warmup:] for s in runs]) if runs else np.zeros(0)
+        sorted_vals.append(np.sort(vals[np.isfinite(vals)]))
+    out = []
+    for i in range(len(stats[0])):
+        r = np.zeros(len(stats[0][i]), np.int64)
+        for runs, sv in zip(stats, sorted_vals):
+            s = np.asarray(runs[i], np.float64)
+            ok = np.isfinite(s)
+            ok[:warmup] = False
+            r = np.maximum(r, np.where(ok, np.searchsorted(sv, np.where(ok, s, 0.0), side="right"), 0))
+        out.append(r)
+    return out, sorted_vals
+
+
+def count_curve(runs: Sequence[np.ndarray], merge_gap: int, min_duration: int = 1, stop_above: float = math.inf):
+    """The episodes of runs [(T_i,)] of a statistic, as a function of the threshold: (values, counts), values the
+    distinct finite values in decreasing order and counts[j] the episodes where the steps above values[j] are
+    flagged (counts[0] = 0). NaN steps are never flagged (set them NaN for the warm-up). Stops after the first
+    count above ``stop_above``."""
+    lens = [len(r) for r in runs]
+    offsets = np.cumsum([0] + [n + merge_gap + 2 for n in lens])[:-1]  # runs never join
+    x = np.concatenate([np.asarray(r, np.float64) for r in runs]) if runs else np.zeros(0)
+    pos = np.concatenate([o + np.arange(n) for o, n in zip(offsets, lens)]) if runs else np.zeros(0, int)
+    ok = np.isfinite(x)
+    x, pos = x[ok], pos[ok]
+    order = np.argsort(-x, kind="stable")
+    x, pos = x[order], pos[order]
+    size = int(offsets[-1] + lens[-1] + merge_gap + 2) if runs else 0
+    parent = np.full(size, -1, np.int64)  # -1: not flagged; else union-find parent
+    lo, hi = {}, {}  # root -> first, last flagged position of its stretch
+    on = np.zeros(size, bool)
+    values, counts, count = [], [0], 0
+    reach = merge_gap + 1
+
+    def find(p: int) -> int:
+        root = p
+        while parent[root] != root:
+            root = parent[root]
+        while parent[p] != root:
+            parent[p], p = root, parent[p]
+        return root
+
+    long = lambda r: hi[r] - lo[r] + 1 >= min_duration  # noqa: E731
+    n, i = len(x), 0
+    while i < n:
+        v = x[i]
+        values.append(float(v))
+        j = i
+        while j < n and x[j] == v:
+            j += 1
+        if counts[-1] > stop_above:
+            break
+        for p in pos[i:j].tolist():
+            parent[p], lo[p], hi[p] = p, p, p
+            on[p] = True
+            count += long(p)
+            left = np.flatnonzero(on[max(0, p - reach):p])
+            right = np.flatnonzero(on[p + 1:p + 1 + reach])
+            for q in ([max(0, p - reach) + int(left[-1])] if len(left) else []) + \
+                     ([p + 1 + int(right[0])] if len(right) else []):
+                a, b = find(p), find(q)
+                if a == b:
+                    continue
+                count -= long(a) + long(b)
+                parent[b] = a
+                lo[a], hi[a] = min(lo[a], lo[b]), max(hi[a], hi[b])
+                count += long(a)
+        counts.append(count)
+        i = j
+    return np.asarray(values), np.asarray(counts[:len(values)])
+
+
+def calibrate_level(stats: Sequence[Sequence[np.ndarray]], hours: float, per_day: float, warmup: int,
+                    merge_gap: int, min_duration: int = 1) -> dict:
+    """Thresholds for target ``per_day`` episodes a day of normal operation on calibration runs of ``hours``.
+
+    stats: per statistic (the monitor's smoothed score, its shift statistic), per run its values (T_i,); a step
+    is flagged where any statistic is above its threshold. Every statistic's threshold is at the same quantile
+    level of its calibration values (as the per-sample calibration), and the level is the lowest at which the
+    episodes, for that level and every higher one, are at most per_day x hours / 24. Returns {"thresholds" [one
+    per statistic, each one of its values, or -inf where all are flagged], "episodes", "hours", "per_day",
+    "per_day_ci", "target_per_day", "enough"}.
+    """
+    if hours <= 0:
+        raise ValueError("calibration needs normal operation after the warm-up (0 hours)")
+    ranks, sorted_vals = _rank_statistic(stats, warmup)
+    allowed = per_day * hours / 24.0
+    levels, counts = count_curve([np.where(r > 0, r, np.nan).astype(np.float64) for r in ranks], merge_gap,
+                                 min_duration, stop_above=allowed)
+    if not len(levels):
+        raise ValueError("no finite values of the statistic on the calibration runs")
+    over = np.flatnonzero(counts > allowed)
+    j = (over[0] - 1) if len(over) else len(levels) - 1  # the last level before the count first exceeds it
+    level = int(levels[j])
+    thresholds = []
+    for sv in sorted_vals:  # the largest value of each statistic with at most ``level`` values at or below it
+        k = np.searchsorted(sv, sv, side="right")
+        below = sv[k <= level]
+        thresholds.append(float(below[-1]) if len(below) else -math.inf)
+    count = int(counts[j])
+    return {"thresholds": thresholds, **rate_summary(count, hours), "target_per_day": float(per_day),
+            "enough": enough_data(count, hours, per_day)}
