@@ -11,7 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
-from .args import nonneg_int, positive_int
+from .args import nonneg_int, positive_float, positive_int
 
 
 def add_demo(sub) -> None:
@@ -29,6 +29,9 @@ def add_demo(sub) -> None:
     p.add_argument("--steps", type=positive_int, default=600, help="samples per run (0.1 min each)")
     p.add_argument("--rrd", type=Path, default=Path("recordings/demo.rrd"), help="Rerun recording (replaced)")
     p.add_argument("--train-steps", type=positive_int, default=2000, help="optimiser steps of the small model")
+    p.add_argument("--calibration-hours", type=positive_float, default=50.0,
+                   help="hours of fault-free operation simulated to calibrate the monitor on (a small budget: a "
+                        "threshold for one false alarm a day rests well on 200 h)")
     p.add_argument("--workers", type=positive_int, default=2, help="worker processes")
     p.add_argument("--seed", type=nonneg_int, default=0, help="campaign and training seed")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -78,10 +81,14 @@ def cmd_demo(args) -> int:
           *quiet])
     monitored = args.model_out / "monitor"
     print(f"[6/6] monitoring the {len(data.val)} held-out runs for faults (alarms into {monitored}/alarms.json and "
-          f"{args.rrd})")
+          f"{args.rrd}), calibrated to 1 false alarm a day on {args.calibration_hours:g} h of fresh fault-free runs "
+          f"simulated from the campaign's metadata" + (" (a small budget for the demo: the threshold's rate is "
+                                                       "known only roughly; 'worldmodel monitor' simulates 200 h)"
+                                                       if args.calibration_hours < 192 else ""))
     try:
-        _run(["monitor", str(ckpt), *(ep.name for ep in data.val), "--out", str(monitored), "--calibration-data",
-              str(args.out), "--rrd", str(args.rrd), "--seed", str(args.seed), *quiet])
+        _run(["monitor", str(ckpt), *(ep.name for ep in data.val), "--out", str(monitored), "--training-data",
+              str(args.out), "--calibration-hours", f"{args.calibration_hours:g}", "--allow-short-calibration",
+              "--rrd", str(args.rrd), "--seed", str(args.seed), *quiet])
     except DataError as exc:  # e.g. every held-out run has a fault: nothing to calibrate the alarms on
         print(f"skipped monitoring: {exc}")
     print(f"demo done in {time.perf_counter() - started:.0f} s. Next: 'rerun {args.rrd}' opens the rollout; "

@@ -43,7 +43,7 @@ def add_monitor(sub) -> None:
                     "recordings (--calibration-data) or else on fresh fault-free runs simulated from the metadata "
                     "of the model's plant (reactor recordings: --training-data, default the monitored ones; "
                     "--calibration-hours). It is stored in the checkpoint (key 'monitor') with the hours it rests "
-                    "on, the episodes counted and the achieved rate's 95 %% interval, made when missing or asked for "
+                    "on, the episodes counted and the achieved rate's 95 % interval, made when missing or asked for "
                     "(--calibrate); one resting on too little data is refused. Times are the recordings' own "
                     "(seconds; the reactor's also in minutes). Writes OUT/alarms.json, OUT/<run>.scores.csv and a "
                     "Rerun recording of the alarms; the outputs of an earlier monitoring in OUT are refused unless "
@@ -122,8 +122,10 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
     cal, why = C.stored_calibration(state, cfg, recalibrate=args.calibrate)
     if cal is not None:
         if cal.false_alarms.get("enough") is False:
-            print(f"worldmodel monitor: warning: {_short(cal, ckpt)}", file=sys.stderr)
+            print(f"worldmodel monitor: warning: {_short(cal, ckpt, used=True)}", file=sys.stderr)
         return cal
+    if C.stored_entry(state) and not args.calibrate:
+        print(f"worldmodel monitor: note: {ckpt}: {why}: calibrating again", file=sys.stderr)
     if args.calibration_data is not None:
         episodes, warnings = C.normal_runs(args.calibration_data, state)
         source = f"{len(episodes)} held-out normal runs"
@@ -137,7 +139,7 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
     if cal.false_alarms.get("enough") is False:
         if not args.allow_short_calibration:
             raise DataError(f"{_short(cal, ckpt)}; the calibration was not stored")
-        print(f"worldmodel monitor: warning: {_short(cal, ckpt)}", file=sys.stderr)
+        print(f"worldmodel monitor: warning: {_short(cal, ckpt, used=True)}", file=sys.stderr)
     C.store_calibration(ckpt, state, cal, versions(*C.VERSIONS), {"kl_threshold": kl_threshold})
     fa = cal.false_alarms
     lo, hi = fa["per_day_ci"]
@@ -149,8 +151,9 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
     return cal
 
 
-def _short(cal, ckpt: Path) -> str:
-    """The line about a threshold that rests on too little normal operation, with what to do."""
+def _short(cal, ckpt: Path, used: bool = False) -> str:
+    """The line about a threshold that rests on too little normal operation, with what to do (``used``: that it
+    is used all the same)."""
     from worldmodel.monitoring import episodes as E
 
     fa = cal.false_alarms
@@ -158,7 +161,8 @@ def _short(cal, ckpt: Path) -> str:
     return (f"{ckpt}: the monitor's threshold rests on {fa['hours']:.3g} h of normal operation ({fa['episodes']} "
             f"alarm episodes): the rate's upper 95 % bound, {fa['per_day_ci'][1]:.3g} a day, is above twice the "
             f"target {fa['target_per_day']:g} a day; pass --calibration-hours {math.ceil(need)} or more (or "
-            f"--calibration-data with more normal recordings), or --allow-short-calibration to use it anyway")
+            f"--calibration-data with more normal recordings)" + ("; used all the same" if used else
+                                                                    ", or --allow-short-calibration to use it anyway"))
 
 
 def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
@@ -166,6 +170,8 @@ def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
     --training-data (else of the monitored ones)."""
     from plants.recording import RecordingError, find
     from plants.recording.peek import peek
+
+    from worldmodel.errors import DataError
 
     from worldmodel.monitoring import calibration as C, normal_runs as N
 
@@ -185,9 +191,12 @@ def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
     if not_here:
         raise _usage(f"{path}: {not_here}: pass --calibration-data with held-out normal recordings to calibrate on")
     hours = args.calibration_hours or (200.0 / cfg.false_alarms_per_day if cfg.per_day else 20.0)
-    runs = N.runs_for(meta, hours)
+    try:
+        runs = N.runs_for(meta, hours, cfg.warmup)
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
     bar = progress.bar(total=runs, desc="simulate", unit="run", quiet=args.quiet)
-    episodes = C.simulated_runs(meta, hours, state, progress=bar.update)
+    episodes = C.simulated_runs(meta, hours, state, cfg.warmup, progress=bar.update)
     bar.close()
     return episodes, [], f"{len(episodes)} fresh fault-free runs simulated from {path}'s metadata"
 

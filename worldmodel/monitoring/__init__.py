@@ -4,6 +4,10 @@
 - ``score``: scores and alarms
 - ``shift``: the residuals' mean-shift term
 - ``threshold``: alarm thresholds from normal runs
+- ``episodes``: alarm episodes, their rate per day of normal operation, calibration to a target rate
+- ``batch``: the filter's traces of many runs at once (calibration)
+- ``normal_runs``: fresh fault-free runs simulated from a recording's metadata (calibration)
+- ``clock``: the recording's own clock (seconds; the reactor's minutes beside)
 - ``calibration``: the monitor's calibration, kept in the checkpoint
 - ``stream``: one run through the online monitor
 - ``align``: a followed recording's channels aligned into time steps

@@ -98,7 +98,7 @@ class Aligner:
                     more = f" ({dropped} late samples dropped)" if here and dropped else ""
                     events.append({"kind": kind, "topic": topic, "t_s": tau / 1e9,
                                    "message": f"{topic} {'resumed' if here else 'stopped'} at "
-                                              f"t = {tau / 60e9:.2f} min{more}"})
+                                              f"t = {tau / 1e9:.6g} s{more}"})
                     self._absent[topic] = not here
                 present[topic].append(here)
             times.append(tau)

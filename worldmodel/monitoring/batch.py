@@ -21,25 +21,26 @@ STEPS = 128
 """Steps whose prior samples are decoded in one call (bounds the memory: K x BATCH x STEPS decoder inputs)."""
 
 
-def _samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int) -> torch.Tensor:
-    """K samples z (K, B, n, Z) from prior parameters (B, n, P) of steps t0 .. t0+n-1 of B runs, step t's random
-    numbers from (seed, t), the same for every run (as ``filter.prior_samples`` draws them for one run)."""
+def _samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int):
+    """(z, rows): K samples z (K, B, n, Z) from prior parameters (B, n, P) of steps t0 .. t0+n-1 of B runs, step
+    t's random numbers from (seed, t), the same for every run (as ``filter.prior_samples`` draws them for one run);
+    rows (K, B, n, S) the hot rows of a categorical z (None for other latents)."""
     cfg, dev = model.cfg, prior.device
     B, n, K = prior.shape[0], prior.shape[1], samples
     if cfg.stochastic == "none":
-        return torch.tanh(prior).expand(K, B, n, -1)
+        return torch.tanh(prior).expand(K, B, n, -1), None
     if cfg.stochastic == "gaussian":
         mean, std = latent.gaussian(prior)
         eps = torch.stack([torch.randn(K, mean.shape[-1], generator=_step_generator(seed, t0 + i, dev.type),
                                        device=dev) for i in range(n)], 1)  # (K, n, Z)
-        return mean + std * eps[:, None]
+        return mean + std * eps[:, None], None
     probs = latent.categorical_probs(prior, cfg.stoch, cfg.classes, cfg.unimix)[1]  # (B, n, S, C)
     S, C = probs.shape[-2:]
     u = torch.stack([latent.uniforms((K, S), probs, _step_generator(seed, t0 + i, dev.type))
                      for i in range(n)], 1)  # (K, n, S, 1)
     rows = latent.sample_index(probs.expand(K, B, n, S, C), u[:, None].expand(K, B, n, S, 1).contiguous()) + \
         latent.class_offsets(S, C, dev)
-    return latent.one_hot(rows, S * C, probs)
+    return latent.one_hot(rows, S * C, probs), rows
 
 
 @torch.no_grad()
@@ -57,12 +58,16 @@ def _trace_batch(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: Mo
     means, variances = [], []
     for t0 in range(0, T, STEPS):
         sl = slice(t0, min(T, t0 + STEPS))
-        z = _samples(m, prior[:, sl], K, cfg.seed, t0)
+        z, rows = _samples(m, prior[:, sl], K, cfg.seed, t0)
         hk = h[:, sl].expand(K, -1, -1, -1)
         ak = None if a_prev is None else a_prev[:, sl].expand(K, -1, -1, -1)
-        pred = m.norm_obs(m.to_physical(m.decode(m.features(hk, z, ak))))  # (K, B, n, O)
-        means.append(pred.mean(0))
-        variances.append(pred.var(0, unbiased=False))
+        if rows is not None and m.cfg.decoder_layers >= 1 and m.matmul_dtype == torch.float32:
+            raw = m._decode_latent(hk, z, rows, ak)  # a one-hot z: sums of weight rows, no dense matmul
+        else:
+            raw = m.decode(m.features(hk, z, ak))
+        var, mean = torch.var_mean(m.norm_obs(m.to_physical(raw)), 0, unbiased=False)  # over (K, B, n, O)
+        means.append(mean)
+        variances.append(var)
     mean, var = torch.cat(means, 1), torch.cat(variances, 1)
     a_norm = m.norm_action(a)
     innovation = (a_norm - torch.cat([a_norm[:, :1], a_norm[:, :-1]], 1)).double().cpu().numpy()

@@ -106,9 +106,10 @@ def normal_runs(paths, state: dict):
     return normal, warnings
 
 
-def simulated_runs(metadata: dict, hours: float, state: dict, workers: int = 1, progress=None):
+def simulated_runs(metadata: dict, hours: float, state: dict, warmup: int = 0, workers: int = 1, progress=None):
     """Episodes of fresh fault-free runs of the plant of a recording's ``metadata`` (``normal_runs``), at least
-    ``hours`` hours, read as the checkpoint's channels; simulated into a temporary folder that is removed."""
+    ``hours`` hours after their warm-ups, read as the checkpoint's channels; simulated into a temporary folder
+    that is removed."""
     import tempfile
 
     from worldmodel.config import run_config_from_dict
@@ -118,7 +119,7 @@ def simulated_runs(metadata: dict, hours: float, state: dict, workers: int = 1, 
 
     run_cfg = run_config_from_dict(state["config"])
     with tempfile.TemporaryDirectory(prefix="worldmodel-calibration-") as tmp:
-        paths = N.simulate_normal(metadata, hours, Path(tmp) / "runs", workers, progress)
+        paths = N.simulate_normal(metadata, hours, Path(tmp) / "runs", workers, progress, warmup)
         ds = load(paths, run_cfg.data, 1, cache=False)
     if ds.describe() != state["data"]:
         raise CheckpointError("the simulated calibration runs' channels differ from the checkpoint's (the "

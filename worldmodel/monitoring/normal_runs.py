@@ -37,17 +37,22 @@ def campaign(metadata: dict):
     return dataclasses.replace(config_from_dict(metadata["config"]), faults=(), fault_probability=0.0)
 
 
-def runs_for(metadata: dict, hours: float) -> int:
-    """Runs of the recording's length that hold at least ``hours`` hours."""
-    return max(1, math.ceil(hours * 60.0 / campaign(metadata).duration_min - 1e-9))
+def runs_for(metadata: dict, hours: float, warmup: int = 0) -> int:
+    """Runs of the recording's length that hold at least ``hours`` hours of operation after their warm-up."""
+    cfg = campaign(metadata)
+    per_run = max(cfg.steps - warmup, 0) * cfg.sample_period_min / 60.0
+    if per_run <= 0:
+        raise ValueError(f"the recording's runs ({cfg.steps} steps) are no longer than the warm-up ({warmup})")
+    return max(1, math.ceil(hours / per_run - 1e-9))
 
 
-def simulate_normal(metadata: dict, hours: float, out_dir: Path, workers: int = 1, progress=None) -> list[Path]:
-    """Simulate ``runs_for(metadata, hours)`` fault-free runs of the recording's campaign into ``out_dir`` (a
-    new or empty folder); returns their paths."""
+def simulate_normal(metadata: dict, hours: float, out_dir: Path, workers: int = 1, progress=None,
+                    warmup: int = 0) -> list[Path]:
+    """Simulate ``runs_for(metadata, hours, warmup)`` fault-free runs of the recording's campaign into
+    ``out_dir`` (a new or empty folder); returns their paths."""
     from plants.reactor.campaign import run_campaign
 
-    cfg, runs = campaign(metadata), runs_for(metadata, hours)
+    cfg, runs = campaign(metadata), runs_for(metadata, hours, warmup)
     seed = int(metadata.get("seed", 0)) + SEED_OFFSET
     run_campaign(cfg, out_dir, runs, seed, workers=workers, progress=progress)
     return sorted(Path(out_dir).glob("run-*.mcap"))
