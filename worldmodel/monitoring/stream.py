@@ -278,6 +278,7 @@ class RunMonitor:
 
     def summary(self) -> dict:
         return {"path": str(self.path), "name": self.name, "steps": len(self), "finished": bool(self.done),
+                "clock": {"sample_period_s": self.dt_s, "minutes": self.minutes},
                 "alarms": self.monitor.alarms(open_end=not self.done),
                 "events": sorted(self.events, key=lambda e: (e["step"] is None, e["step"] or 0)),
                 "ground_truth": list(self.ground_truth)}
