@@ -27,7 +27,7 @@ def setup(tmp_path_factory):
     res = worldmodel("train", root / "data", "--out", root / "model", "--steps", 4, *TINY)
     assert res.returncode == 0, res.stderr
     res = worldmodel("monitor", root / "model", root / "data" / "run-00000.mcap", "--out", root / "calibrated",
-                     "--calibration-data", root / "data", "--quiet")
+                     "--calibration-data", root / "data", "--false-alarm-rate", "0.01", "--quiet")
     assert res.returncode == 0, res.stderr
     return root
 

@@ -211,7 +211,7 @@ def test_monitor_refuses_a_damaged_file_and_follow_reports_it(runs, tmp_path):
     bad = tmp_path / "bad.mcap"
     _flip_in_chunk(runs / "run-00000.mcap", bad)
     res = worldmodel("monitor", run, bad, "--out", tmp_path / "mon", "--calibration-data", runs, "--samples", 2,
-                     "--quiet")
+                     "--false-alarm-rate", "0.01", "--quiet")
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert [line for line in res.stderr.splitlines() if "damaged" in line][0].count(f"chunk {DAMAGED}") == 1
     assert f"damaged chunk {DAMAGED}" in res.stderr.strip().splitlines()[-1]

@@ -204,7 +204,7 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
         rows = _rows(out / f"{run['name']}.scores.csv")
         assert run["clock"] == {"sample_period_s": 6.0, "minutes": True}
         assert [float(r["t_s"]) for r in rows] == pytest.approx(np.arange(150) * 6.0)
-        assert [float(r["t_min"]) for r in rows] == pytest.approx(np.arange(150) * 0.1)
+        assert list(rows[0]) == ["step", "t_s", "kl", "score", "smoothed", "threshold", "flag"]
         assert all(a["start_min"] == pytest.approx(a["start_s"] / 60) for a in run["alarms"])
     cf = report["scoring"]["faults"]["cooling_failure"]
     assert cf["runs"] == 2 and cf["deadline_s"] == 120.0
@@ -247,7 +247,7 @@ def test_dm_control_recording_is_monitored_on_its_own_clock(tmp_path):
         rec = read(tmp_path / "watch" / f"{run['name']}.mcap")
         t_s = rec.channel("/obs").t_ns / 1e9
         rows = _rows(out / f"{run['name']}.scores.csv")
-        assert "t_min" not in rows[0] and run["clock"] == {"sample_period_s": 0.01, "minutes": False}
+        assert list(rows[0])[:2] == ["step", "t_s"] and run["clock"] == {"sample_period_s": 0.01, "minutes": False}
         np.testing.assert_allclose([float(r["t_s"]) for r in rows], t_s, rtol=0, atol=1e-12)
         for a in run["alarms"]:
             assert a["start_s"] == t_s[a["start_step"]] and a["end_s"] == t_s[a["end_step"]]

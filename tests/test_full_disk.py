@@ -43,7 +43,7 @@ def setup(tmp_path_factory):
     env = _env(root)
     for cmd in (_cli("train", root / "data", "--out", root / "model", "--steps", 4, *TINY),
                 _cli("monitor", root / "model", root / "data" / "run-00000.mcap", "--out", root / "calibrated",
-                     "--calibration-data", root / "data", "--quiet")):
+                     "--calibration-data", root / "data", "--false-alarm-rate", "0.01", "--quiet")):
         res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
         assert res.returncode == 0, res.stderr
     return root

@@ -263,9 +263,9 @@ def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_p
     # onset on: a chance false alarm just before it would join the alarm), and the run before it is quiet
     after = [a for a in fault["alarms"] if a["end_min"] >= 8.0]
     fault_rows = _rows(out / f"{fault['name']}.scores.csv")
-    first = next((float(r["t_min"]) for r in fault_rows if float(r["t_min"]) >= 8.0 and r["flag"] == "1"), None)
+    first = next((float(r["t_s"]) / 60 for r in fault_rows if float(r["t_s"]) >= 480.0 and r["flag"] == "1"), None)
     assert after and first is not None and first <= 9.0, fault
-    assert np.mean([r["flag"] == "1" for r in fault_rows if float(r["t_min"]) < 8.0]) <= 0.05
+    assert np.mean([r["flag"] == "1" for r in fault_rows if float(r["t_s"]) < 480.0]) <= 0.05
     truth = [(g["name"], g["t_min"]) for g in fault["ground_truth"] if g["kind"] == "fault"]
     assert truth == [("cooling_failure", 8.0)]
     assert all(set(a) >= {"start_step", "end_step", "start_min", "end_min", "score", "channels"} for a in after)

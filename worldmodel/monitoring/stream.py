@@ -91,9 +91,8 @@ class OnlineMonitor:
                       None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes)
 
 
-def csv_header(minutes: bool) -> str:
-    """The scores CSV's first line: t_s the recording's time, seconds (and t_min where the plant counts minutes)."""
-    return "step,t_s," + ("t_min," if minutes else "") + "kl,score,smoothed,threshold,flag\n"
+CSV_HEADER = "step,t_s,kl,score,smoothed,threshold,flag\n"
+"""The scores CSV's columns, the same for every plant: t_s is the recording's time (log_time), seconds."""
 
 
 def scores_path(scores_dir, recording) -> Path:
@@ -126,7 +125,7 @@ class RunMonitor:
         if csv_path is not None:
             with writing(csv_path):
                 try:
-                    Path(csv_path).write_text("")  # the header comes with the first steps (the clock known)
+                    Path(csv_path).write_text(CSV_HEADER)
                 except OSError:
                     Path(csv_path).unlink(missing_ok=True)
                     raise
@@ -235,12 +234,10 @@ class RunMonitor:
         self.monitor.minutes = self.minutes
         out = self.monitor.extend(obs, action, t_s, present)
         if self.csv_path is not None:
-            thr, mins = self.cal.threshold, self.minutes
-            head = csv_header(mins) if t0 == 0 else ""
-            append(self.csv_path, head + "".join(
-                f"{t0 + i},{t_s[i]:.15g}," + (f"{t_s[i] / 60:.15g}," if mins else "") +
-                f"{out['kl'][i]:.10g},{out['score'][i]:.10g},{out['smoothed'][i]:.10g},{thr:.10g},"
-                f"{int(out['flag'][i])}\n" for i in range(n)))
+            thr = self.cal.threshold
+            append(self.csv_path, "".join(f"{t0 + i},{t_s[i]:.15g},{out['kl'][i]:.10g},{out['score'][i]:.10g},"
+                                          f"{out['smoothed'][i]:.10g},{thr:.10g},{int(out['flag'][i])}\n"
+                                          for i in range(n)))
         return n
 
     def _finite_events(self, obs, present, action, t0: int, t_ns) -> None:
