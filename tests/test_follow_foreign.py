@@ -234,7 +234,7 @@ def trained(tmp_path_factory):
     write_growing(root / "whole.mcap", messages(7))
     write_growing(root / "gapped.mcap", messages(8, skip=(2.0, 2.5)))
     res = worldmodel("monitor", root / "run", root / "whole.mcap", root / "gapped.mcap", "--out", root / "file",
-                     "--calibration-data", root / "bags", "--quiet", env=env)
+                     "--calibration-data", root / "bags", "--false-alarm-rate", "0.01", "--quiet", env=env)
     assert res.returncode == 0, res.stderr
     return root, env
 
@@ -277,7 +277,7 @@ def assert_same_scores(followed: Path, whole: Path) -> None:
     assert len(a) == len(b) > 50
     for key in ("step", "flag"):
         assert [r[key] for r in a] == [r[key] for r in b]
-    for key in ("t_min", "threshold"):
+    for key in ("t_s", "threshold"):
         assert [r[key] for r in a] == [r[key] for r in b], key
     for key in ("kl", "score", "smoothed"):  # equal up to float32 rounding: other batches, the same filter
         np.testing.assert_allclose([float(r[key]) for r in a], [float(r[key]) for r in b], rtol=1e-4, atol=1e-4,

@@ -142,7 +142,7 @@ def test_evaluate_rollout_whatif_monitor_without_the_flags(trained, tmp_path):
                      "--horizon", "5", "--samples", "2", "--quiet", env=env)
     assert res.returncode == 0, res.stderr
     res = worldmodel("monitor", ckpt, data / "episode-2.mcap", data / "episode-3.mcap", "--out", tmp_path / "mon",
-                     "--calibration-data", data, "--quiet", env=env)
+                     "--calibration-data", data, "--false-alarm-rate", "0.01", "--quiet", env=env)  # tiny data
     assert res.returncode == 0, res.stderr
     alarms = json.loads((tmp_path / "mon" / "alarms.json").read_text())
     aligned = [read_foreign(data / f"episode-{i}.mcap", OBS, ["/cmd.data"], 50)[0] for i in (2, 3)]
