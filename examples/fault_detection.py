@@ -29,12 +29,20 @@ excursions. What each of these choices measured, and the detection tables (``--r
    writes OUT/fault_detection.json and OUT/fault_detection.png. The table's last column is the detectability
    bound (``detection.detectability``): from each fault run and its twin, the share of post-onset samples that
    even a detector knowing the fault-free readings could flag at the same false-alarm rate.
+4. The trade-off (``monitoring.tradeoff``, the ARL curve; ``--no-curve`` skips it): the world model's monitor,
+   PCA T^2 / SPE and dynamic PCA T^2 / SPE, each calibrated in alarm episodes per day (the monitor's episodes:
+   merge gap, minimum duration, hours on the recordings' clock) to every budget of ``--budgets`` on the
+   calibration runs and enough more fault-free runs (OUT/normal-curve) for ``--curve-hours`` of normal operation,
+   then judged honestly on the fault runs (share detected within 2 min, abrupt, or 20 min, slow; median delay)
+   and on held-out normal operation (the normal test runs, the fault runs before onset, and OUT/normal-heldout up
+   to ``--heldout-hours``): OUT/fault_curve.png, OUT/fault_curve.csv and OUT/fault_curve.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
@@ -50,10 +58,11 @@ from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCH
                                RunConfig, TrainConfig)
 from worldmodel.training.data import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitoring import detection, detectors as B
-from worldmodel.monitoring.calibration import VERSIONS, calibrate_model, store_calibration
+from worldmodel.monitoring import detection, detectors as B, episodes as E, shift as S, tradeoff
+from worldmodel.monitoring.calibration import VERSIONS, calibrate_model, run_hours, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
-from worldmodel.monitoring.score import corrected, score_run
+from worldmodel.monitoring.batch import trace_runs
+from worldmodel.monitoring.score import corrected, score_run, smooth, standardised
 from worldmodel.monitoring.threshold import threshold
 from worldmodel.training.trainer import load_model, train
 
@@ -135,6 +144,95 @@ def arrays(rec, describe: dict) -> tuple[np.ndarray, np.ndarray]:
     return obs[:n], act[:n]
 
 
+CURVE = ("wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
+"""The detectors of the trade-off curve."""
+
+
+def wm_statistics(trace, cal, fields) -> list[np.ndarray]:
+    """The monitor's statistics, each with its own threshold: the smoothed score (with the surprise terms) and
+    the shift statistic (with that term); the monitor flags a step where either is over its threshold."""
+    out = []
+    if {"kl", "nll"} & set(cal.config.terms):
+        out.append(smooth(standardised(trace, cal, fields)[0], cal.config))
+    if cal.shift is not None:
+        out.append(S.statistic(cal.shift, corrected(trace, cal.gain), cal.config.warmup))
+    return out
+
+
+def more_normal(args, out: Path, name: str, seed: int, runs: int) -> list[Path]:
+    """``runs`` more fault-free runs of the campaign in OUT/name (kept with --reuse where that many are there)."""
+    folder = out / name
+    if runs <= 0:
+        return []
+    if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
+        campaign.run_campaign(campaign_config(args), folder, runs, seed, workers=args.workers, overwrite=True)
+    return sorted(folder.glob("run-*.mcap"))
+
+
+def curve_run(path: Path, rec, describe: dict, stats: dict[str, list[np.ndarray]]) -> tradeoff.Run:
+    """A judged run of the curve: its fault, its clock (the recording's stamps, seconds) and its statistics."""
+    sc = detection.scenario_of(rec)
+    n = len(next(iter(stats.values()))[0])
+    t_s = rec.channel(describe["obs_topics"][0]).t_ns[:n] / 1e9
+    return tradeoff.Run(path.name, sc.kind, sc.magnitude, None if sc.normal else sc.onset_min * 60, t_s,
+                        rec.sample_period_s, stats)
+
+
+def normal_hours(run: tradeoff.Run, warmup: int) -> float:
+    """Hours of normal operation of a judged run: after the warm-up, up to its onset."""
+    end = run.t_s[-1] + run.sample_period_s if run.onset_s is None else run.onset_s
+    return max(0.0, end - run.t_s[min(warmup, len(run.t_s) - 1)]) / 3600.0
+
+
+def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, statistics, stats_of) -> dict:
+    """The curve: calibration runs (``val``, their curve statistics ``cal_stats``) topped up with fresh fault-free
+    runs to --curve-hours, held-out normal operation (``judged``: the test runs) to --heldout-hours; every
+    detector of CURVE calibrated to every budget and judged. Writes OUT/fault_curve.{csv,json,png}; returns
+    {"rows", "hours", "heldout_hours", "text"}."""
+    w = args.warmup
+    hours = float(sum(run_hours(val, w)))
+    per_run = hours / max(1, len(val))
+    topped = [("normal-curve", args.seed + 4, args.curve_hours - hours),
+              ("normal-heldout", args.seed + 5, args.heldout_hours - sum(normal_hours(r, w) for r in judged))]
+    for name, seed, missing in topped:
+        paths = more_normal(args, out, name, seed, math.ceil(missing / per_run - 1e-9) if missing > 0 else 0)
+        for k in progress.bar(range(0, len(paths), 32), desc=name):  # 32 at a time: the traces are large
+            recs = [read(p) for p in paths[k:k + 32]]
+            runs = [arrays(r, describe) for r in recs]
+            for p, r, (obs, act), trace in zip(paths[k:k + 32], recs, runs, trace_runs(model, runs, mcfg)):
+                st = stats_of(statistics(obs, act, trace), trace)
+                if name == "normal-curve":
+                    cal_stats.append(st)
+                    t_ns = r.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
+                    hours += E.operation_hours(len(obs), r.sample_period_s, w, t_ns)
+                else:
+                    judged.append(curve_run(p, r, describe, st))
+    stats = {d: [[s[d][k] for s in cal_stats] for k in range(len(cal_stats[0][d]))] for d in CURVE}
+    cals = tradeoff.calibrate(stats, hours, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
+    rows = tradeoff.judge(judged, cals, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
+    held = sum(normal_hours(r, w) for r in judged)
+    faults = sum(r.onset_s is not None for r in judged)
+    text = [f"trade-off: thresholds calibrated on {len(cal_stats)} normal runs ({hours:.0f} h after the warm-ups), "
+            f"false alarms counted on {held:.0f} h of held-out normal operation ({len(judged) - faults} normal runs "
+            f"and {faults} fault runs before onset); episodes: flags {mcfg.merge_gap} steps apart merged, at least "
+            f"{mcfg.min_duration} step(s) long; * marks a rate whose 95 % upper bound is over twice the budget",
+            "share detected within the deadline, % / median delay, min (- where more than half are missed):",
+            tradeoff.markdown(rows)]
+    at = min(args.budgets, key=lambda b: abs(math.log(b)))
+    text.append(f"at {at:g} false alarm(s) per day: wm_surprise against the best of {', '.join(CURVE[1:])}")
+    for kind in tradeoff.kinds_of(rows):
+        ours, ref = tradeoff.best(rows, at, kind, ["wm_surprise"]), tradeoff.best(rows, at, kind, list(CURVE[1:]))
+        text.append(f"  {kind:<16} {tradeoff._cell(ours):>12}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
+    tradeoff.write_csv(out / "fault_curve.csv", rows)
+    write_json(out / "fault_curve.json", {"rows": rows, "calibration_runs": len(cal_stats), "calibration_hours": hours,
+                                          "heldout_hours": held, "budgets": list(args.budgets),
+                                          "merge_gap": mcfg.merge_gap, "min_duration": mcfg.min_duration})
+    tradeoff.write_png(out / "fault_curve.png", rows,
+                       f"reactor: detection against false alarms per day (calibrated on {hours:.0f} normal hours, "
+                       f"false alarms counted on {held:.0f} held-out hours; {faults} fault runs)")
+    return {"rows": rows, "hours": hours, "heldout_hours": held, "text": text}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("recordings/fault-detection"))
@@ -178,12 +276,22 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
     ap.add_argument("--lags", type=int, default=2, help="DPCA lags (2)")
     ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
+    ap.add_argument("--no-curve", action="store_true", help="skip the trade-off curve")
+    ap.add_argument("--budgets", nargs="+", type=float, default=list(tradeoff.BUDGETS),
+                    help="the curve's false alarm budgets, episodes per day (0.1 ... 100)")
+    ap.add_argument("--curve-hours", type=float, default=200.0,
+                    help="normal operation the curve's thresholds are calibrated on, hours (200: enough for 1 a day;"
+                         " more fault-free runs are simulated to reach it)")
+    ap.add_argument("--heldout-hours", type=float, default=100.0,
+                    help="held-out normal operation that measures the curve's false alarms, hours (100)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     from worldmodel.results import add_flag, code, write_section
 
     add_flag(ap)
     args = ap.parse_args()
+    if any(not 0 < b < float("inf") for b in args.budgets):
+        ap.error("--budgets must be positive numbers of alarm episodes per day")
     if args.calibration_runs == 1:
         ap.error("--calibration-runs must be 0 or at least 2")
     if args.checkpoint is not None and not args.checkpoint.is_file():
@@ -233,14 +341,19 @@ def main() -> None:
         stats.update({f"dpca_{k}": v for k, v in dpca.statistics(obs, act).items()})
         return stats
 
+    def stats_of(stats: dict, trace) -> dict[str, list[np.ndarray]]:
+        return {"wm_surprise": wm_statistics(trace, cal, fields), **{d: [stats[d]] for d in CURVE[1:]}}
+
     val_stats = [statistics(e.obs, e.action, t) for e, t in zip(val, val_traces)]
+    cal_stats = [] if args.no_curve else [stats_of(s, t) for s, t in zip(val_stats, val_traces)]
+    del val_traces
     thresholds = {d: threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
                   for d in val_stats[0]}
     thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
     results: dict[str, list[dict]] = {d: [] for d in thresholds}
     test = paths["normal-test"] + paths["faults"]
     twin_of = dict(zip(paths["faults"], paths["fault-free"]))
-    sensors, bound = campaign_config(args).sensors, []
+    sensors, bound, judged = campaign_config(args).sensors, [], []
     for path in progress.bar(test, desc="score"):
         rec = read(path)
         sc = detection.scenario_of(rec)
@@ -249,9 +362,12 @@ def main() -> None:
             bound.append(detection.detectability(fault_effect(obs, read(twin_of[path]), describe, sensors), sc,
                                                  args.warmup, args.false_alarm_rate))
         trace = trace_run(model, obs, act, mcfg)
-        for d, stat in statistics(obs, act, trace).items():
+        stats = statistics(obs, act, trace)
+        for d, stat in stats.items():
             results[d].append(detection.run_metrics(detection.flags(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
+        if not args.no_curve:
+            judged.append(curve_run(path, rec, describe, stats_of(stats, trace)))
     tab = detection.table(results, args.false_alarm_rate, bound)
     tab["targets"] = detection.targets(tab, "wm_surprise")
     tab["thresholds"] = thresholds
@@ -274,6 +390,10 @@ def main() -> None:
         beside = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
         lines.append(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
     print("\n".join(lines))
+    curve = None if args.no_curve else trade_off(args, out, model, mcfg, describe, val, cal_stats, judged,
+                                                 statistics, stats_of)
+    if curve:
+        print("\n".join(curve["text"]))
     if args.results:
         setup = tab["setup"]
         body = (f"Seed {args.seed}: {setup['fault_runs']} fault runs and {setup['test_normal_runs']} normal test runs; "
@@ -283,7 +403,16 @@ def main() -> None:
                 f"false-alarm rate.\n\n" + code("\n".join(lines)))
         name = f"fault-detection-seed-{args.seed}"
         print(f"wrote section {name} of {write_section(name, body, args.results)}")
-    print(f"wrote {out / 'fault_detection.json'} and {out / 'fault_detection.png'} in "
+        if curve:
+            name = f"fault-detection-curve-seed-{args.seed}"
+            body = (f"Seed {args.seed}, the same model and runs: {curve['text'][0][len('trade-off: '):]}. Per "
+                    f"budget (false alarm episodes per day) and detector, the share of fault runs detected within "
+                    f"the deadline, % / the median delay, min (- where more than half are missed); "
+                    f"`examples/fault_detection.py` draws it as OUT/fault_curve.png.\n\n"
+                    + curve["text"][2] + "\n\n" + code("\n".join(curve["text"][3:])))
+            print(f"wrote section {name} of {write_section(name, body, args.results)}")
+    print(f"wrote {out / 'fault_detection.json'}, {out / 'fault_detection.png'}"
+          f"{'' if args.no_curve else ', ' + str(out / 'fault_curve.png') + ' (.csv, .json)'} in "
           f"{time.perf_counter() - started:.0f} s")
 
 
