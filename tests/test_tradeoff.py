@@ -1,0 +1,40 @@
+"""The trade-off curve's calibration per budget and its honest judgement, on statistics with known episodes."""
+
+import numpy as np
+
+from worldmodel.monitoring import tradeoff
+
+DT = 6.0  # seconds per sample, the reactor's clock
+
+
+def _run(name, stat, onset_s=None, kind="normal"):
+    t = np.arange(len(stat)) * DT
+    return tradeoff.Run(name, kind, None, onset_s, t, DT, {"d": [np.asarray(stat, float)]})
+
+
+def test_budgets_calibrate_on_the_normal_runs_and_a_pre_onset_episode_is_no_detection():
+    rng = np.random.default_rng(0)
+    normal = [rng.normal(size=600) for _ in range(40)]  # 40 runs of an hour
+    hours = sum((len(s) - 10) * DT / 3600 for s in normal)
+    cals = tradeoff.calibrate({"d": [normal]}, hours, (1.0, 100.0), 10, merge_gap=2)
+    low, high = cals["d"]
+    assert low["per_day"] <= 1.0 and high["per_day"] <= 100.0 and high["per_day"] > 10
+    assert high["thresholds"][0] < low["thresholds"][0]
+    assert not low["enough"]  # 40 hours cannot pin down one a day
+    fault = np.zeros(600)
+    fault[300:] = 50.0  # far over every threshold from the onset on
+    early = fault.copy()
+    early[297:300] = 50.0  # the same, but its alarm starts 3 samples before the onset
+    runs = [_run("hit", fault, 300 * DT, "sensor_bias"), _run("early", early, 300 * DT, "sensor_bias"),
+            _run("quiet", np.zeros(600))]
+    rows = tradeoff.judge(runs, cals, (1.0, 100.0), 10, merge_gap=2)
+    assert [(r["budget_per_day"], r["kind"]) for r in rows] == [(1.0, "sensor_bias"), (100.0, "sensor_bias")]
+    for r in rows:
+        assert r["runs"] == 2 and r["detected"] == 1 and r["within_deadline"] == 0.5
+        assert r["median_delay_s"] == 0.0  # the lower of the two: the hit, raised at the onset
+        assert r["heldout_episodes"] == 1  # the early alarm, counted false
+        hours_held = (600 - 10) * DT / 3600 + 2 * (300 - 10) * DT / 3600
+        assert abs(r["heldout_hours"] - hours_held) < 1e-9
+    text = tradeoff.markdown(rows)
+    assert text.count("\n") == 3 and "| d | 1 | 39* |" in text
+    assert tradeoff.to_csv(rows).splitlines()[0].split(",") == list(tradeoff.COLUMNS)
