@@ -1,5 +1,6 @@
 """The fault-detection example end to end at toy sizes: it simulates, trains, calibrates, scores and reports."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -15,8 +16,9 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     args = [sys.executable, str(EXAMPLES / "fault_detection.py"), "--out", str(out), "--train-runs", "8",
             "--calibration-runs", "2", "--test-normal-runs", "2", "--onsets", "1", "--steps", "150",
             "--kinds", "cooling_failure", "sensor_bias", "--train-steps", "20", "--deter", "16", "--stoch", "4",
-            "--classes", "4", "--warmup", "10"]
-    res = subprocess.run(args, capture_output=True, text=True, timeout=600)
+            "--classes", "4", "--warmup", "10", "--curve-hours", "3", "--heldout-hours", "2"]
+    res = subprocess.run(args + ["--results", str(tmp_path / "results.md")], capture_output=True, text=True,
+                         timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert len(list((out / "normal-calibration").glob("run-*.mcap"))) == 2
     report = json.loads((out / "fault_detection.json").read_text())
@@ -26,6 +28,28 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift"]
     assert (out / "fault_detection.png").stat().st_size > 10_000
     assert "targets (wm_surprise):" in res.stdout
+    # the trade-off curve: one row per detector, budget and fault kind; every detector calibrated to every budget
+    # on the same >= 3 normal hours, within its budget there, its thresholds falling as the budget grows
+    assert (out / "fault_curve.png").stat().st_size > 10_000
+    with open(out / "fault_curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    dets, budgets = ["wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"], [0.1, 0.3, 1, 3, 10, 30, 100]
+    assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
+        (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
+    curve = json.loads((out / "fault_curve.json").read_text())
+    assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
+    assert len(list((out / "normal-curve").glob("run-*.mcap"))) > 0
+    for d in dets:
+        these = sorted((r for r in curve["rows"] if r["detector"] == d and r["kind"] == "sensor_bias"),
+                       key=lambda r: r["budget_per_day"])
+        assert [r["budget_per_day"] for r in these] == budgets
+        assert all(r["cal_hours"] == curve["calibration_hours"] for r in these)
+        assert all(r["cal_per_day"] <= r["budget_per_day"] + 1e-9 for r in these), these
+        for a, b in zip(these, these[1:]):
+            assert all(tb <= ta for ta, tb in zip(a["thresholds"], b["thresholds"])), (a, b)
+        assert not these[0]["cal_enough"]  # 0.1 a day on 3 hours: marked as resting on too little
+    section = (tmp_path / "results.md").read_text()
+    assert "<!-- results:fault-detection-curve-seed-0 -->" in section and "| wm_surprise | 1 |" in section
     # every fault run has its fault-free twin; a 1-5 K bias or a 5-20 K coolant step is far beyond the noise
     assert len(list((out / "fault-free").glob("*.mcap"))) == len(list((out / "faults").glob("*.mcap"))) == 4
     assert all(b["fdr"] > 0.9 for b in report["bound"]["faults"].values()), report["bound"]["faults"]
