@@ -28,6 +28,10 @@ def test_budgets_calibrate_on_the_normal_runs_and_a_pre_onset_episode_is_no_dete
     runs = [_run("hit", fault, 300 * DT, "sensor_bias"), _run("early", early, 300 * DT, "sensor_bias"),
             _run("quiet", np.zeros(600))]
     rows = tradeoff.judge(runs, cals, (1.0, 100.0), 10, merge_gap=2)
+    assert not any(r["saturated"] for r in rows)
+    flat = [np.r_[np.zeros(10), np.full(590, 5.0)] for _ in range(40)]  # one value: one alarm a run, 24 a day
+    always = tradeoff.calibrate({"d": [flat]}, hours, (100.0,), 10, merge_gap=2)
+    assert tradeoff.judge(runs, always, (100.0,), 10, merge_gap=2)[0]["saturated"]
     assert [(r["budget_per_day"], r["kind"]) for r in rows] == [(1.0, "sensor_bias"), (100.0, "sensor_bias")]
     for r in rows:
         assert r["runs"] == 2 and r["detected"] == 1 and r["within_deadline"] == 0.5

@@ -12,7 +12,10 @@ infinitely late), and per day of held-out normal operation (fault-free runs, and
 the false alarm episodes with their 95 % interval.
 
 A point rests on too little normal operation ("enough" false) where the upper bound of its rate's interval is
-over twice the budget (``episodes.enough_data``), on the calibration runs or on the held-out ones.
+over twice the budget (``episodes.enough_data``), on the calibration runs or on the held-out ones. A detector is
+*saturated* at a budget where its calibration runs' episodes stay under half of it at every threshold: lower
+thresholds merge its alarms into fewer, longer episodes (at the lowest, one per run), so it cannot alarm that often
+as separate episodes; such points are marked and left out of the picture.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from . import episodes as E
 BUDGETS = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 """False alarm episodes per day, log-spaced."""
 
-COLUMNS = ("detector", "budget_per_day", "cal_hours", "cal_episodes", "cal_per_day", "cal_enough", "thresholds",
+COLUMNS = ("detector", "budget_per_day", "cal_hours", "cal_episodes", "cal_per_day", "cal_enough", "saturated",
+           "thresholds",
            "heldout_hours", "heldout_episodes", "heldout_per_day", "heldout_ci_low", "heldout_ci_high",
            "heldout_enough", "kind", "runs", "detected", "deadline_s", "within_deadline", "median_delay_s",
            "p90_delay_s")
@@ -88,6 +92,7 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
             fa = summary["false_alarms"]
             head = {"detector": det, "budget_per_day": float(r), "cal_hours": cal["hours"],
                     "cal_episodes": cal["episodes"], "cal_per_day": cal["per_day"], "cal_enough": cal["enough"],
+                    "saturated": cal["per_day"] < 0.5 * r,
                     "thresholds": [float(t) for t in cal["thresholds"]],
                     "heldout_hours": fa["hours"], "heldout_episodes": fa["episodes"], "heldout_per_day": fa["per_day"],
                     "heldout_ci_low": fa["per_day_ci"][0], "heldout_ci_high": fa["per_day_ci"][1],
@@ -110,7 +115,8 @@ def kinds_of(rows: list[dict]) -> list[str]:
 def best(rows: list[dict], budget: float, kind: str, among: list[str]) -> dict | None:
     """The row of the detector among ``among`` that does best on ``kind`` at ``budget``: the highest share within
     the deadline, then the shortest median delay (a miss: infinitely late)."""
-    cands = [r for r in rows if r["detector"] in among and r["kind"] == kind and r["budget_per_day"] == budget]
+    cands = [r for r in rows if r["detector"] in among and r["kind"] == kind and r["budget_per_day"] == budget
+             and not r["saturated"]]
     key = lambda r: (-r["within_deadline"], math.inf if r["median_delay_s"] is None else r["median_delay_s"])  # noqa
     return min(cands, key=key) if cands else None
 
@@ -138,7 +144,8 @@ def _cell(r: dict) -> str:
 def markdown(rows: list[dict]) -> str:
     """One line per detector and budget: the held-out false alarms per day [95 % interval] and hours, then per
     fault kind the share detected within the deadline, % / median delay, min; '*' marks a rate whose interval's
-    upper bound is over twice the budget (calibration or held-out)."""
+    upper bound is over twice the budget (calibration or held-out); "saturated": the detector cannot reach the
+    budget."""
     kinds = kinds_of(rows)
     head = ["detector", "budget /day", "calibration h", "held-out /day [95 %]"] + [
         f"{k} ({_deadline(rows, k)})" for k in kinds]
@@ -149,7 +156,7 @@ def markdown(rows: list[dict]) -> str:
         r0 = next(iter(these.values()))
         held = "-" if r0["heldout_per_day"] is None else \
             f"{r0['heldout_per_day']:.2g} [{r0['heldout_ci_low']:.2g}, {r0['heldout_ci_high']:.2g}]"
-        cal = f"{r0['cal_hours']:.0f}{'' if r0['cal_enough'] else '*'}"
+        cal = f"{r0['cal_hours']:.0f}{'' if r0['cal_enough'] else '*'}" + (" (saturated)" if r0["saturated"] else "")
         held += "" if r0["heldout_enough"] else "*"
         out.append("| " + " | ".join([det, f"{b:g}", cal, held] + [_cell(these[k]) if k in these else "-"
                                                                     for k in kinds]) + " |")
@@ -182,7 +189,8 @@ def write_png(path: Path, rows: list[dict], title: str = "") -> None:
     for i, det in enumerate(dets):
         mine = [r for r in rows if r["detector"] == det]
         for j, kind in enumerate(kinds):
-            these = sorted((r for r in mine if r["kind"] == kind), key=lambda r: r["budget_per_day"])
+            these = sorted((r for r in mine if r["kind"] == kind and not r["saturated"]),
+                           key=lambda r: r["budget_per_day"])
             x = np.array([r["budget_per_day"] for r in these])
             ok = np.array([bool(r["cal_enough"] and r["heldout_enough"]) for r in these], bool)
             delay = np.array([np.nan if r["median_delay_s"] is None else max(r["median_delay_s"], 1.0) / 60
@@ -192,7 +200,8 @@ def write_png(path: Path, rows: list[dict], title: str = "") -> None:
                 ax.plot(x, y, "-", color=colors[i], lw=1.5, label=det if j == 0 and ax is axes[0, 0] else None)
                 ax.plot(x[ok], y[ok], "o", color=colors[i], ms=5)
                 ax.plot(x[~ok], y[~ok], "o", mfc="none", color=colors[i], ms=5)
-        per_budget = sorted({r["budget_per_day"]: r for r in mine}.values(), key=lambda r: r["budget_per_day"])
+        per_budget = sorted({r["budget_per_day"]: r for r in mine if not r["saturated"]}.values(),
+                            key=lambda r: r["budget_per_day"])
         x = np.array([r["budget_per_day"] for r in per_budget])
         y = np.array([np.nan if r["heldout_per_day"] is None else r["heldout_per_day"] for r in per_budget])
         lo = np.array([r["heldout_ci_low"] for r in per_budget])
