@@ -28,7 +28,7 @@ def test_budgets_calibrate_on_the_normal_runs_and_a_pre_onset_episode_is_no_dete
     runs = [_run("hit", fault, 300 * DT, "sensor_bias"), _run("early", early, 300 * DT, "sensor_bias"),
             _run("quiet", np.zeros(600))]
     rows = tradeoff.judge(runs, cals, (1.0, 100.0), 10, merge_gap=2)
-    assert not any(r["saturated"] for r in rows)
+    assert not any(r["saturated"] for r in rows)  # not at 1 a day either, where 40 hours allow one episode
     flat = [np.r_[np.zeros(10), np.full(590, 5.0)] for _ in range(40)]  # one value: one alarm a run, 24 a day
     always = tradeoff.calibrate({"d": [flat]}, hours, (100.0,), 10, merge_gap=2)
     assert tradeoff.judge(runs, always, (100.0,), 10, merge_gap=2)[0]["saturated"]

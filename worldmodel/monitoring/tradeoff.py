@@ -13,7 +13,7 @@ the false alarm episodes with their 95 % interval.
 
 A point rests on too little normal operation ("enough" false) where the upper bound of its rate's interval is
 over twice the budget (``episodes.enough_data``), on the calibration runs or on the held-out ones. A detector is
-*saturated* at a budget where its calibration runs' episodes stay under half of it at every threshold: lower
+*saturated* at a budget where its calibration runs' episodes (plus one) stay under half of it at every threshold: lower
 thresholds merge its alarms into fewer, longer episodes (at the lowest, one per run), so it cannot alarm that often
 as separate episodes; such points are marked and left out of the picture.
 """
@@ -92,7 +92,7 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
             fa = summary["false_alarms"]
             head = {"detector": det, "budget_per_day": float(r), "cal_hours": cal["hours"],
                     "cal_episodes": cal["episodes"], "cal_per_day": cal["per_day"], "cal_enough": cal["enough"],
-                    "saturated": cal["per_day"] < 0.5 * r,
+                    "saturated": cal["episodes"] + 1 <= 0.5 * r * cal["hours"] / 24,
                     "thresholds": [float(t) for t in cal["thresholds"]],
                     "heldout_hours": fa["hours"], "heldout_episodes": fa["episodes"], "heldout_per_day": fa["per_day"],
                     "heldout_ci_low": fa["per_day_ci"][0], "heldout_ci_high": fa["per_day_ci"][1],
