@@ -19,6 +19,7 @@ from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.msg import normalize_msgtype
 
+from .codec import same_length_blocks
 from .fieldtree import FieldPathError, Leaf, Tree, Unreadable
 
 MAX_LAYOUTS = 32
@@ -148,12 +149,8 @@ class RosSchema:
             got = {path: np.zeros((n, first[path][1])) for path in want}
         except Unreadable:
             pass
-        lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
         slow: list[int] = []
-        for size in np.unique(lengths).tolist():
-            rows = np.flatnonzero(lengths == size)
-            joined = b"".join(datas) if len(rows) == n else b"".join([datas[i] for i in rows.tolist()])
-            raw = np.frombuffer(joined, dtype=np.uint8).reshape(len(rows), size)
+        for rows, joined, raw in same_length_blocks(datas):
             for _ in range(MAX_LAYOUTS):
                 if not len(rows):
                     break
@@ -169,7 +166,7 @@ class RosSchema:
                 for path in want:
                     off, k = offsets[path]
                     dtype = np.dtype(order + _DTYPES[self._type(path)])
-                    view = np.ndarray((len(hit), k), dtype, block, off, (size, dtype.itemsize))
+                    view = np.ndarray((len(hit), k), dtype, block, off, (raw.shape[1], dtype.itemsize))
                     self._store_rows(got, bad, path, rows[hit], n, k, view)
                 rows, raw = rows[~match], raw[~match]
                 joined = raw.tobytes()

@@ -122,6 +122,17 @@ def _walk(spec: ChannelSpec, data: bytes) -> list[tuple[str, int, int, int]] | N
     return out
 
 
+def same_length_blocks(datas: list[bytes]):
+    """The messages grouped by byte length, for decoding a group at once: yields (rows (m,) int64 indices into
+    ``datas``, their bytes joined, the same bytes as (m, length) uint8), one group per distinct length."""
+    n = len(datas)
+    lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+    for size in np.unique(lengths).tolist():
+        rows = np.flatnonzero(lengths == size)
+        joined = b"".join(datas) if len(rows) == n else b"".join([datas[i] for i in rows.tolist()])
+        yield rows, joined, np.frombuffer(joined, dtype=np.uint8).reshape(len(rows), size)
+
+
 def decode(spec: ChannelSpec, datas: list[bytes], message_class=None) -> dict[str, np.ndarray]:
     """Decode n messages of a numeric channel into columns (n, *field.shape), float64 or float32. A scalar the
     message leaves out is 0 (protobuf's default); an array it leaves out is an error."""
@@ -129,12 +140,8 @@ def decode(spec: ChannelSpec, datas: list[bytes], message_class=None) -> dict[st
     fields = {f.name: f for f in spec.fields}
     out = {f.name: np.zeros((n,) + f.shape, dtype=f.dtype) for f in spec.fields}
     arrays = {f.name for f in spec.fields if f.shape}
-    lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
     slow: list[int] = []
-    for size in np.unique(lengths).tolist():
-        rows = np.flatnonzero(lengths == size)
-        joined = b"".join(datas) if len(rows) == n else b"".join([datas[i] for i in rows.tolist()])
-        raw = np.frombuffer(joined, dtype=np.uint8).reshape(len(rows), size)
+    for rows, _, raw in same_length_blocks(datas):
         for _ in range(_MAX_LAYOUTS):
             lay = _walk(spec, datas[rows[0]])
             if lay is None or not arrays <= {name for name, *_ in lay}:
