@@ -322,3 +322,16 @@ def test_follow_waits_for_every_chosen_topic(trained, tmp_path):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr
     assert "no message of /cmd arrived" in lines[0] and "not one step could be scored" in lines[0]
+
+
+def test_a_segments_scores_are_not_replaced_without_overwrite(trained, tmp_path):
+    """An earlier monitoring of a file with a gap left only <run>-segment-K.scores.csv (no <run>.scores.csv):
+    monitoring it again into the same folder must refuse, not replace them."""
+    root, env = trained
+    out = tmp_path / "mon"
+    out.mkdir()
+    earlier = out / "gapped-segment-2.scores.csv"
+    earlier.write_text("step,t_s\n")
+    res = worldmodel("monitor", root / "run", root / "gapped.mcap", "--out", out, "--quiet", env=env)
+    assert res.returncode == 1 and "gapped-segment-2.scores.csv exists" in res.stderr, res.stderr
+    assert earlier.read_text() == "step,t_s\n" and not (out / "alarms.json").exists()

@@ -210,7 +210,10 @@ def _check_outputs(args, files) -> None:
     rrd = outputs.file(args.rrd, "--rrd") if args.rrd is not None else args.out / "monitor.rrd"
     if args.overwrite:
         return
-    earlier = [args.out / "alarms.json", *(scores_path(args.out, f) for f in files)]
+    earlier = [args.out / "alarms.json"]
+    for f in files:  # a file's scores, or its segments' (<run>-segment-K.scores.csv) where it held several runs
+        one = scores_path(args.out, f)
+        earlier += [one, *sorted(one.parent.glob(one.name.removesuffix(".scores.csv") + "-segment-*.scores.csv"))]
     if args.rrd is None:  # an --rrd that exists gets the alarms added
         earlier.append(rrd)
     there = [p for p in earlier if p.exists()]
