@@ -186,7 +186,7 @@ def shift_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np
 
 def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
     """One whole run's {"score" x (T,), "z" (T, F + 1), "smoothed" (T,) the reported score, "shift" g (T,) (NaN
-    without that term), "shift_z" (T, F) the fields' parts of it}: what ``monitor_stream.OnlineMonitor``
+    without that term), "shift_z" (T, F) the fields' parts of it}: what ``online.OnlineMonitor``
     gives step by step."""
     x, z = standardised(trace, cal, fields)
     states = None if cal.shift is None else \

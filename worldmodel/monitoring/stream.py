@@ -1,15 +1,13 @@
 """One run through the online monitor, from the bytes of its recording to scored steps and events.
 
-:class:`OnlineMonitor` scores steps as they come (filter, standardised terms, smoother, the shift term's EWMA
-state, threshold) and keeps the history for the alarms. :class:`RunMonitor` reads what arrived
-(:class:`plants.recording.follow.Follower`, also for a finished file), checks the channels against the model's,
-aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps as events (a channel that stops
-or comes back, NaN readings, a file that ends mid-record, damage), holds the last action where one is missing,
-scores the steps (:class:`OnlineMonitor`, which fills missing readings from the prior's prediction) and appends one
-line per step to a CSV file (whole lines only, also on a full disk: ``outputs.append``). :func:`monitor_runs` takes
-a list of recordings through it one after the other (or follows one growing file, :func:`follow`; a foreign one read
-by field path segment by segment, :mod:`.follow_segments`); a run of which not one step could be scored (nothing
-decodes) is a DataError.
+:class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also for a finished file), checks
+the channels against the model's, aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps
+as events (a channel that stops or comes back, NaN readings, a file that ends mid-record, damage), holds the last
+action where one is missing, scores the steps (:class:`.online.OnlineMonitor`, which fills missing readings from the
+prior's prediction) and appends one line per step to a CSV file (whole lines only, also on a full disk:
+``outputs.append``). :func:`monitor_runs` takes a list of recordings through it one after the other (or follows one
+growing file, :func:`follow`; a foreign one read by field path segment by segment, :mod:`.follow_segments`); a run
+of which not one step could be scored (nothing decodes) is a DataError.
 """
 
 from __future__ import annotations
@@ -28,70 +26,11 @@ from plants.recording.reader import matrix
 from plants.recording.resample import split_segment
 
 from worldmodel.errors import DataError
-from worldmodel.model.world_model import WorldModel
 from worldmodel.outputs import NoSpaceError, append, writing
 from . import clock
 from .align import Aligner
-from .filter import SurpriseFilter, fields_of
-from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
-from .shift import ShiftTracker
-
-
-class OnlineMonitor:
-    """Monitor one run as it arrives: ``extend`` with each new stretch of steps; the history stays for alarms."""
-
-    def __init__(self, model: WorldModel, cal: Calibration, columns, device: str = "cpu"):
-        self.cal, self.fields = cal, fields_of(columns)
-        if [n for n, _ in self.fields] != list(cal.fields):
-            raise ValueError("the calibration was made for other observation fields than this model's")
-        self.filter = SurpriseFilter(model, cal.config, device)
-        self.smoother = Smoother(cal.config)
-        self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
-        self.minutes = False  # the plant counts minutes (``clock``): alarms get minutes beside seconds
-        self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_s", "kl", "score", "smoothed", "shift",
-                                                                      "shift_z", "flag", "z", "pred")}
-
-    @property
-    def names(self) -> list[str]:
-        return [n for n, _ in self.fields]
-
-    def extend(self, obs: np.ndarray, action: np.ndarray, t_s: np.ndarray,
-               present: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Score n more steps: obs (n, O), action (n, A), t_s (n,) the recording's times, seconds, present (n, O)
-        bool.
-
-        Returns {"t_s", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
-        ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
-        parts of it, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
-        observations (physical)}.
-        """
-        t0 = self.filter.t
-        trace = self.filter.extend(obs, action, present)
-        x, z = standardised(trace, self.cal, self.fields)
-        states = None if self.shift is None else self.shift.states(corrected(trace, self.cal.gain))
-        g, shift_z = shift_terms(states, self.cal, len(x))
-        s = merged(self.smoother.update(x), g, self.cal)
-        steps = t0 + np.arange(len(x))
-        flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
-        out = {"t_s": np.asarray(t_s, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
-               "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z, "flag": flag, "z": z,
-               "pred": trace.pred}
-        for k, v in out.items():
-            self.history[k].append(v)
-        return out
-
-    def series(self, key: str) -> np.ndarray:
-        parts = self.history[key]
-        return np.concatenate(parts) if parts else np.zeros(0)
-
-    def alarms(self, open_end: bool = True, top: int = 3) -> list[dict]:
-        """The alarm episodes so far (see :func:`alarms`); with ``open_end`` the last one may still be going on."""
-        if not self.history["flag"]:
-            return []
-        c = self.cal.config
-        return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
-                      self.series("t_s"), c.merge_gap, top, open_end,
-                      None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes)
+from .online import OnlineMonitor
+from .score import Calibration
 
 
 CSV_HEADER = "step,t_s,kl,score,smoothed,threshold,flag\n"
