@@ -36,6 +36,12 @@ excursions. What each of these choices measured, and the detection tables (``--r
    then judged honestly on the fault runs (share detected within 2 min, abrupt, or 20 min, slow; median delay)
    and on held-out normal operation (the normal test runs, the fault runs before onset, and OUT/normal-heldout up
    to ``--heldout-hours``): OUT/fault_curve.png, OUT/fault_curve.csv and OUT/fault_curve.json.
+5. The targets at 1 false alarm a day (``tradeoff.targets``): on >= 200 h of held-out normal operation at most 1
+   episode a day (upper 95 % bound <= 2); abrupt faults detected in >= 95 % of runs within 2 min, slow ones in
+   >= 80 % within 20 min, the stuck valve in its runs whose bound flags at least half their post-onset samples;
+   median delays <= half the best classical detector's. Beside each share, the bound's: the share of runs in which
+   a detector knowing the fault-free readings (``detection.detectability`` at 1 flagged sample a day) reaches 1/2
+   within the deadline. The runs are made by ``fault_runs.py``.
 """
 
 from __future__ import annotations
@@ -49,10 +55,10 @@ from pathlib import Path
 
 import numpy as np
 
-from plants.reactor import campaign, faults, policies, recording, simulate
+from plants.reactor import faults, policies
 from plants.files import write_json
 from plants.provenance import versions
-from plants.recording import Columns, RecordingError, read
+from plants.recording import RecordingError, read
 from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
@@ -66,62 +72,7 @@ from worldmodel.monitoring.score import corrected, score_run, smooth, standardis
 from worldmodel.monitoring.threshold import threshold
 from worldmodel.training.trainer import load_model, train
 
-
-def scenarios(kinds, onsets: int, duration_min: float, seed: int) -> list[tuple[str, float | None, float]]:
-    """(kind, magnitude or None, onset_min) of every fault run: two magnitudes per kind, random onsets."""
-    rng = np.random.default_rng([seed, 7])
-    out = []
-    for kind in kinds:
-        lo, hi = faults.KINDS[kind][1]
-        mags = [None, None] if lo == hi else [lo, hi]
-        for m in mags:
-            for _ in range(onsets):
-                out.append((kind, m, float(np.round(rng.uniform(0.2, 0.7) * duration_min, 2))))
-    return out
-
-
-def campaign_config(args) -> simulate.ReactorCampaign:
-    """Every run's campaign, without faults."""
-    policy = policies.PolicyConfig(args.policy, setpoint_low_K=args.setpoint_low, setpoint_high_K=args.setpoint_high)
-    return simulate.ReactorCampaign(steps=args.steps, policy=policy)
-
-
-def simulate_all(args, out: Path) -> dict[str, list[Path]]:
-    """Record the normal and fault campaigns, and each fault run's fault-free twin (the same run index and seed:
-    the same disturbances and sensor noise) for the detectability bound; skipped where they exist with --reuse."""
-    base = campaign_config(args)
-    plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1),
-            "normal-calibration": (args.calibration_runs, args.seed + 3)}
-    paths: dict[str, list[Path]] = {}
-    for name, (runs, seed) in plan.items():
-        if runs == 0:
-            paths[name] = []
-            continue
-        folder = out / name
-        if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
-            campaign.run_campaign(base, folder, runs, seed, workers=args.workers, overwrite=True)
-        paths[name] = sorted(folder.glob("run-*.mcap"))
-    specs = scenarios(args.kinds, args.onsets, base.duration_min, args.seed)
-    paths["faults"], paths["fault-free"] = [], []
-    for j, (kind, mag, onset) in enumerate(progress.bar(specs, desc="fault runs")):
-        spec = f"{kind}{'' if mag is None else f':{mag:g}'}@{onset:g}"
-        name = f"{kind}-{'x' if mag is None else f'{mag:g}'}-{j:03d}.mcap"
-        for folder, cfg in (("faults", dataclasses.replace(base, faults=(spec,))), ("fault-free", base)):
-            path = out / folder / name
-            if not (args.reuse and path.is_file()):
-                run = simulate.simulate(cfg, args.seed + 2, [j])[0]
-                recording.write_run(cfg, run, path, args.seed + 2, len(specs))
-            paths[folder].append(path)
-    return paths
-
-
-def fault_effect(obs: np.ndarray, twin, describe: dict, sensors) -> np.ndarray:
-    """(T, O) what the fault changed in every reading, in units of the reading's noise sigma: the fault run's
-    readings obs (T, O) minus those of its fault-free twin (a recording)."""
-    sigma = np.concatenate([np.full(c.size, sensors.sigma(c.field)) for c in Columns.of(describe["columns"])])
-    other = arrays(twin, describe)[0]
-    n = min(len(obs), len(other))
-    return (obs[:n] - other[:n]) / sigma
+from fault_runs import arrays, campaign_config, fault_effect, more_normal, simulate_all
 
 
 def model_config(args) -> RunConfig:
@@ -134,14 +85,6 @@ def model_config(args) -> RunConfig:
                      TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
                                  lr_schedule=args.lr_schedule,
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
-
-
-def arrays(rec, describe: dict) -> tuple[np.ndarray, np.ndarray]:
-    """obs (T, O), action (T, A) of a recording in the checkpoint's column order."""
-    obs = np.concatenate([rec.channel(t).matrix() for t in describe["obs_topics"]], 1)
-    act = np.concatenate([rec.channel(t).matrix() for t in describe["action_topics"]], 1)
-    n = min(len(obs), len(act))
-    return obs[:n], act[:n]
 
 
 CURVE = ("wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
@@ -159,16 +102,6 @@ def wm_statistics(trace, cal, fields) -> list[np.ndarray]:
     return out
 
 
-def more_normal(args, out: Path, name: str, seed: int, runs: int) -> list[Path]:
-    """``runs`` more fault-free runs of the campaign in OUT/name (kept with --reuse where that many are there)."""
-    folder = out / name
-    if runs <= 0:
-        return []
-    if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
-        campaign.run_campaign(campaign_config(args), folder, runs, seed, workers=args.workers, overwrite=True)
-    return sorted(folder.glob("run-*.mcap"))
-
-
 def curve_run(path: Path, rec, describe: dict, stats: dict[str, list[np.ndarray]]) -> tradeoff.Run:
     """A judged run of the curve: its fault, its clock (the recording's stamps, seconds) and its statistics."""
     sc = detection.scenario_of(rec)
@@ -184,11 +117,31 @@ def normal_hours(run: tradeoff.Run, warmup: int) -> float:
     return max(0.0, end - run.t_s[min(warmup, len(run.t_s) - 1)]) / 3600.0
 
 
-def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, statistics, stats_of) -> dict:
+def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], warmup: int, mcfg) -> list[dict]:
+    """``tradeoff.targets`` of wm_surprise at budget ``at``: the stuck valve judged on its runs whose bound at that
+    budget flags at least half their post-onset samples; per kind the share of runs whose bound reaches 1/2 within
+    the deadline."""
+    b = day_bound
+    sv = [r for r in judged if r.name in b and r.kind == "stuck_valve"
+          and b[r.name]["post_flagged"] >= 0.5 * max(1, b[r.name]["post_samples"])]
+    k = list(args.budgets).index(at)
+    detectable = tradeoff.judge(sv, {"wm_surprise": [cals["wm_surprise"][k]]}, [at], warmup, mcfg.merge_gap,
+                                mcfg.min_duration) if sv else []
+    reachable = {}
+    for kind in {d["kind"] for d in b.values()}:
+        these = [d for d in b.values() if d["kind"] == kind]
+        reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
+                                         <= detection.DEADLINE_S.get(kind, math.inf) for d in these]))
+    return tradeoff.targets(rows, at, "wm_surprise", list(CURVE[1:]), 200.0, detectable, reachable)
+
+
+def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
+              day_bound: dict[str, dict]) -> dict:
     """The curve: calibration runs (``val``, their curve statistics ``cal_stats``) topped up with fresh fault-free
     runs to --curve-hours, held-out normal operation (``judged``: the test runs) to --heldout-hours; every
-    detector of CURVE calibrated to every budget and judged. Writes OUT/fault_curve.{csv,json,png}; returns
-    {"rows", "hours", "heldout_hours", "text"}."""
+    detector of CURVE calibrated to every budget and judged; then the targets at the budget nearest 1 a day, beside
+    the detectability bound of every fault run at that budget (``day_bound``, by run name). Writes
+    OUT/fault_curve.{csv,json,png}; returns {"rows", "targets", "hours", "heldout_hours", "text"}."""
     w = args.warmup
     hours = float(sum(run_hours(val, w)))
     per_run = hours / max(1, len(val))
@@ -223,14 +176,18 @@ def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, st
     for kind in tradeoff.kinds_of(rows):
         ours, ref = tradeoff.best(rows, at, kind, ["wm_surprise"]), tradeoff.best(rows, at, kind, list(CURVE[1:]))
         text.append(f"  {kind:<16} {tradeoff._cell(ours):>12}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
+    goals = targets_at(args, at, rows, cals, judged, day_bound, w, mcfg)
+    text += [f"targets at {at:g} false alarm(s) per day (wm_surprise); bound: the share of runs in which a detector "
+             f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a day",
+             *tradeoff.format_targets(goals)]
     tradeoff.write_csv(out / "fault_curve.csv", rows)
-    write_json(out / "fault_curve.json", {"rows": rows, "calibration_runs": len(cal_stats), "calibration_hours": hours,
+    write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "calibration_runs": len(cal_stats), "calibration_hours": hours,
                                           "heldout_hours": held, "budgets": list(args.budgets),
                                           "merge_gap": mcfg.merge_gap, "min_duration": mcfg.min_duration})
     tradeoff.write_png(out / "fault_curve.png", rows,
                        f"reactor: detection against false alarms per day (calibrated on {hours:.0f} normal hours, "
                        f"false alarms counted on {held:.0f} held-out hours; {faults} fault runs)")
-    return {"rows": rows, "hours": hours, "heldout_hours": held, "text": text}
+    return {"rows": rows, "targets": goals, "hours": hours, "heldout_hours": held, "text": text}
 
 
 def main() -> None:
@@ -282,8 +239,9 @@ def main() -> None:
     ap.add_argument("--curve-hours", type=float, default=200.0,
                     help="normal operation the curve's thresholds are calibrated on, hours (200: enough for 1 a day;"
                          " more fault-free runs are simulated to reach it)")
-    ap.add_argument("--heldout-hours", type=float, default=100.0,
-                    help="held-out normal operation that measures the curve's false alarms, hours (100)")
+    ap.add_argument("--heldout-hours", type=float, default=200.0,
+                    help="held-out normal operation that measures the curve's false alarms, hours (200: the targets' "
+                         "least)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     from worldmodel.results import add_flag, code, write_section
@@ -353,14 +311,17 @@ def main() -> None:
     results: dict[str, list[dict]] = {d: [] for d in thresholds}
     test = paths["normal-test"] + paths["faults"]
     twin_of = dict(zip(paths["faults"], paths["fault-free"]))
-    sensors, bound, judged = campaign_config(args).sensors, [], []
+    sensors, bound, judged, day_bound = campaign_config(args).sensors, [], [], {}
+    at = min(args.budgets, key=lambda b: abs(math.log(b)))  # the budget of the targets: 1 a day
     for path in progress.bar(test, desc="score"):
         rec = read(path)
         sc = detection.scenario_of(rec)
         obs, act = arrays(rec, describe)
         if path in twin_of:
-            bound.append(detection.detectability(fault_effect(obs, read(twin_of[path]), describe, sensors), sc,
-                                                 args.warmup, args.false_alarm_rate))
+            effect = fault_effect(obs, read(twin_of[path]), describe, sensors)
+            bound.append(detection.detectability(effect, sc, args.warmup, args.false_alarm_rate))
+            day_bound[path.name] = detection.detectability(effect, sc, args.warmup,
+                                                           tradeoff.budget_rate(at, rec.sample_period_s))
         trace = trace_run(model, obs, act, mcfg)
         stats = statistics(obs, act, trace)
         for d, stat in stats.items():
@@ -391,7 +352,7 @@ def main() -> None:
         lines.append(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
     print("\n".join(lines))
     curve = None if args.no_curve else trade_off(args, out, model, mcfg, describe, val, cal_stats, judged,
-                                                 statistics, stats_of)
+                                                 statistics, stats_of, day_bound)
     if curve:
         print("\n".join(curve["text"]))
     if args.results:

@@ -38,6 +38,9 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
         (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
     curve = json.loads((out / "fault_curve.json").read_text())
     assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
+    goals = {t["name"]: t for t in curve["targets"]}  # at 1 a day, on 2 held-out hours: short of the 200 asked
+    assert not goals["held-out normal hours"]["met"] and "targets at 1 false alarm(s) per day" in res.stdout
+    assert 0 <= goals["cooling_failure: within 2 min"]["bound"] <= 1
     assert len(list((out / "normal-curve").glob("run-*.mcap"))) > 0
     for d in dets:
         these = sorted((r for r in curve["rows"] if r["detector"] == d and r["kind"] == "sensor_bias"),

@@ -121,6 +121,70 @@ def best(rows: list[dict], budget: float, kind: str, among: list[str]) -> dict |
     return min(cands, key=key) if cands else None
 
 
+def budget_rate(budget_per_day: float, sample_period_s: float) -> float:
+    """The per-sample false-alarm rate of a detector whose every flagged sample is an episode of its own, at a
+    budget of alarm episodes per day: the budget spread over a day's samples (``detection.detectability`` at this
+    rate bounds what any detector can flag at that budget)."""
+    return budget_per_day * sample_period_s / 86400.0
+
+
+def _row(rows: list[dict], detector: str, budget: float, kind: str) -> dict | None:
+    return next((r for r in rows if r["detector"] == detector and r["budget_per_day"] == budget
+                 and r["kind"] == kind), None)
+
+
+def targets(rows: list[dict], budget: float, detector: str, among: list[str], min_hours: float = 200.0,
+            detectable: list[dict] | None = None, reachable: dict[str, float] | None = None) -> list[dict]:
+    """The targets at one budget for ``detector``: on at least ``min_hours`` of held-out normal operation at most
+    ``budget`` false alarm episodes a day, the upper 95 % bound at most twice that; per fault kind a share within
+    the deadline of at least ``detection.TARGET_FDR`` (the stuck valve's over the rows ``detectable``: ``judge`` on
+    its runs whose detectability bound can flag at least half their post-onset samples); a median delay at most
+    half the best of ``among``'s (met where that best misses more than half and ``detector`` does not).
+    ``reachable``: per kind, the share of runs whose detectability bound reaches 1/2 within the deadline.
+
+    Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None)."""
+    r0 = next(r for r in rows if r["detector"] == detector and r["budget_per_day"] == budget)
+    reachable = reachable or {}
+    per_day, high, hours = r0["heldout_per_day"], r0["heldout_ci_high"], r0["heldout_hours"]
+    out = [{"name": "held-out normal hours", "value": hours, "target": f">= {min_hours:g}",
+            "met": hours >= min_hours, "bound": None},
+           {"name": "false alarms / day", "value": per_day, "target": f"<= {budget:g}",
+            "met": per_day is not None and per_day <= budget, "bound": None},
+           {"name": "false alarms / day, upper 95 %", "value": high, "target": f"<= {2 * budget:g}",
+            "met": high is not None and high <= 2 * budget, "bound": None}]
+    for kind in kinds_of(rows):
+        goal, row = D.TARGET_FDR.get(kind), _row(rows, detector, budget, kind)
+        if goal is None or row is None:
+            continue
+        name = f"{kind}: within {_deadline(rows, kind)}"
+        if kind == "stuck_valve" and detectable is not None:
+            row = _row(detectable, detector, budget, kind)
+            name += " (runs the bound can flag half of)"
+        share = None if row is None else row["within_deadline"]
+        out.append({"name": name, "value": share, "target": f">= {goal:g}", "met": share is None or share >= goal,
+                    "bound": reachable.get(kind)})
+        ref = best(rows, budget, kind, among)
+        mine = _row(rows, detector, budget, kind)["median_delay_s"]
+        theirs = None if ref is None else ref["median_delay_s"]
+        ratio = None if mine is None or theirs is None else mine / max(theirs, 1e-9)
+        met = mine is not None and (theirs is None or ratio <= 0.5)
+        out.append({"name": f"{kind}: median delay / best classical's"
+                            f" ({'-' if ref is None else ref['detector']})",
+                    "value": ratio, "target": "<= 0.5",
+                    "met": met, "bound": None})
+    return out
+
+
+def format_targets(targets_: list[dict]) -> list[str]:
+    """One line per target: name, value, target, met or MISSED (and the detectability bound's share)."""
+    out = []
+    for t in targets_:
+        v = "-" if t["value"] is None else f"{t['value']:.3g}"
+        beside = "" if t["bound"] is None else f"  (bound reaches {t['bound']:.2f})"
+        out.append(f"  {t['name']:<54} {v:>7}  target {t['target']:<7} {'met' if t['met'] else 'MISSED'}{beside}")
+    return out
+
+
 def to_csv(rows: list[dict]) -> str:
     """The table as CSV (``COLUMNS``; thresholds joined by ';', None as empty)."""
     buf = io.StringIO()
