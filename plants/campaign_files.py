@@ -108,8 +108,10 @@ def campaign_key(campaign: dict) -> str:
 @contextmanager
 def campaign_output(out_dir: str | os.PathLike, indices: list[int], runs: int, *, campaign: dict,
                     expected: Callable[[int], dict], overwrite: bool = False, resume: bool = False,
-                    shard: tuple[int, int] = (0, 1)) -> Iterator[tuple[Path, list[int]]]:
+                    shard: tuple[int, int] = (0, 1), progress=None) -> Iterator[tuple[Path, list[int]]]:
     """Hold ``out_dir`` (made if missing) while the block simulates into it; yields (folder, indices to simulate).
+    progress: callable(n runs done), told at once of the runs kept (``resume``), so that a bar over ``indices``
+    ends full.
 
     campaign: what defines the campaign (seed, runs, settings), the key its shards share the folder by.
     expected(i): the metadata run i's file gets. Raises FileExistsError (files there that this must not replace,
@@ -121,7 +123,10 @@ def campaign_output(out_dir: str | os.PathLike, indices: list[int], runs: int, *
     with lock.hold(out_dir, shared_key=key) as out:
         for i in indices:
             remove_dead_temporaries(run_path(out, i))
-        yield out, to_simulate(out, indices, runs, overwrite, resume, expected)
+        todo = to_simulate(out, indices, runs, overwrite, resume, expected)
+        if progress and len(todo) < len(indices):
+            progress(len(indices) - len(todo))
+        yield out, todo
 
 
 def missing_runs(runs: list[dict]) -> dict | None:

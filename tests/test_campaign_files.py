@@ -249,6 +249,15 @@ def test_resume_refuses_a_folder_of_another_campaign(tmp_path):
         assert res.returncode == 1 and len(lines) == 1 and "another campaign" in lines[0], (flags, res.stderr)
         assert text in lines[0], (flags, lines[0])
     assert _runs(out) == ["run-00000.mcap", "run-00002.mcap"]
+    from plants.reactor import campaign, simulate
+
+    told = []
+    cfg = simulate.ReactorCampaign(steps=60)
+    campaign.run_campaign(cfg, tmp_path / "mine", 3, 1, progress=told.append)
+    (tmp_path / "mine" / "run-00001.mcap").unlink()
+    told.clear()
+    campaign.run_campaign(cfg, tmp_path / "mine", 3, 1, progress=told.append, resume=True)
+    assert told == [2, 1]  # the kept runs at once, then the one simulated
     both = worldmodel("simulate", "cstr", "--runs", 3, "--out", out, "--resume", "--overwrite", *SMALL)
     assert both.returncode == 2 and "choose one" in both.stderr
 
@@ -260,8 +269,9 @@ def test_resume_completes_a_gym_campaign(tmp_path):
     mp.run_campaign("gym:Pendulum-v1", tmp_path / "ref", **kw)
     out = tmp_path / "cut"
     mp.run_campaign("gym:Pendulum-v1", out, shard=(0, 2), **kw)
-    done = mp.run_campaign("gym:Pendulum-v1", out, resume=True, **kw)
-    assert [s["index"] for s in done] == [1, 3]
+    told = []  # a progress bar over the campaign's runs ends full: the 2 kept are counted too
+    done = mp.run_campaign("gym:Pendulum-v1", out, resume=True, progress=told.append, **kw)
+    assert [s["index"] for s in done] == [1, 3] and sum(told) == 4 and told[0] == 2
     for name in _runs(tmp_path / "ref"):
         assert (out / name).read_bytes() == (tmp_path / "ref" / name).read_bytes(), name
     with pytest.raises(FileExistsError, match="another campaign .policy"):

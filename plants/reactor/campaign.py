@@ -49,7 +49,7 @@ def run_campaign(cfg: ReactorCampaign, out_dir: str | os.PathLike, runs: int, se
     campaign = {"plant": PLANT, "seed": seed, "campaign_runs": runs, "config": config_dict(cfg)}
     expected = partial(_expected, cfg, seed, runs)
     with campaign_output(out_dir, indices, runs, campaign=campaign, expected=expected, overwrite=overwrite,
-                         resume=resume, shard=shard) as (out, todo):
+                         resume=resume, shard=shard, progress=progress) as (out, todo):
         work = partial(_simulate_and_write, cfg, seed, runs, out_dir=str(out), pace_s=pace_s, overwrite=overwrite)
         if pace_s is not None:
             workers, chunk = 1, 1
