@@ -41,6 +41,14 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     goals = {t["name"]: t for t in curve["targets"]}  # at 1 a day, on 2 held-out hours: short of the 200 asked
     assert not goals["held-out normal hours"]["met"] and "targets at 1 false alarm(s) per day" in res.stdout
     assert 0 <= goals["cooling_failure: within 2 min"]["bound"] <= 1
+    seeds = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection_seeds.py"), str(out), str(out)],
+                           capture_output=True, text=True, timeout=120)
+    assert seeds.returncode == 0, seeds.stderr
+    (line,) = [x for x in seeds.stdout.splitlines() if x.startswith("| held-out normal hours |")]
+    assert line.endswith("| no |")  # 2 hours held out, short of the 200 asked, by both "seeds"
+    bad = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection_seeds.py"), str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 1 and bad.stderr.startswith("fault_detection_seeds: error: ")
     assert len(list((out / "normal-curve").glob("run-*.mcap"))) > 0
     for d in dets:
         these = sorted((r for r in curve["rows"] if r["detector"] == d and r["kind"] == "sensor_bias"),

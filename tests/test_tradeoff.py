@@ -59,12 +59,12 @@ def test_targets_judge_shares_delays_against_the_best_classical_and_the_stuck_va
     assert t["held-out normal hours"]["met"] and t["false alarms / day"]["met"]
     assert t["false alarms / day, upper 95 %"]["met"]
     assert t["sensor_bias: within 2 min"]["met"] and t["sensor_bias: within 2 min"]["value"] == 0.96
-    delay = t["sensor_bias: median delay / best classical's (spe)"]
-    assert delay["value"] == 0.6 and not delay["met"]  # 12 s against spe's 20 s: not half
+    delay = t["sensor_bias: median delay / best classical's"]
+    assert delay["value"] == 0.6 and not delay["met"] and delay["reference"] == "spe"  # 12 s against spe's 20 s: not half
     assert not t["stuck_valve: within 2 min"]["met"] and t["stuck_valve: within 2 min"]["bound"] == 0.4
-    assert t["stuck_valve: median delay / best classical's (pca)"]["met"]  # pca misses more than half
+    assert t["stuck_valve: median delay / best classical's"]["met"]  # pca misses more than half
     assert t["fouling: within 20 min"]["met"]
-    assert t["fouling: median delay / best classical's (pca)"]["value"] == 0.6
+    assert t["fouling: median delay / best classical's"]["value"] == 0.6
     # judged on the stuck-valve runs the bound can flag half of: here every one detected in time
     only = tradeoff.targets(rows, 1.0, "wm", ["pca"], detectable=[_row("wm", "stuck_valve", 1.0, 30.0)])
     assert {x["name"]: x for x in only}["stuck_valve: within 2 min (runs the bound can flag half of)"]["met"]

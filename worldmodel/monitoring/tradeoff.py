@@ -142,7 +142,8 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
     half the best of ``among``'s (met where that best misses more than half and ``detector`` does not).
     ``reachable``: per kind, the share of runs whose detectability bound reaches 1/2 within the deadline.
 
-    Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None)."""
+    Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None; a delay target
+    also has "reference", the best classical detector)."""
     r0 = next(r for r in rows if r["detector"] == detector and r["budget_per_day"] == budget)
     reachable = reachable or {}
     per_day, high, hours = r0["heldout_per_day"], r0["heldout_ci_high"], r0["heldout_hours"]
@@ -168,20 +169,19 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
         theirs = None if ref is None else ref["median_delay_s"]
         ratio = None if mine is None or theirs is None else mine / max(theirs, 1e-9)
         met = mine is not None and (theirs is None or ratio <= 0.5)
-        out.append({"name": f"{kind}: median delay / best classical's"
-                            f" ({'-' if ref is None else ref['detector']})",
-                    "value": ratio, "target": "<= 0.5",
-                    "met": met, "bound": None})
+        out.append({"name": f"{kind}: median delay / best classical's", "value": ratio, "target": "<= 0.5",
+                    "met": met, "bound": None, "reference": None if ref is None else ref["detector"]})
     return out
 
 
 def format_targets(targets_: list[dict]) -> list[str]:
     """One line per target: name, value, target, met or MISSED (and the detectability bound's share)."""
-    out = []
+    out, w = [], max((len(t["name"]) for t in targets_), default=0)
     for t in targets_:
         v = "-" if t["value"] is None else f"{t['value']:.3g}"
-        beside = "" if t["bound"] is None else f"  (bound reaches {t['bound']:.2f})"
-        out.append(f"  {t['name']:<54} {v:>7}  target {t['target']:<7} {'met' if t['met'] else 'MISSED'}{beside}")
+        beside = "" if t["bound"] is None else f"  (bound: {t['bound']:.2f} of runs)"
+        beside += f"  ({t['reference']})" if t.get("reference") else ""
+        out.append(f"  {t['name']:<{w}} {v:>7}  target {t['target']:<7} {'met' if t['met'] else 'MISSED'}{beside}")
     return out
 
 

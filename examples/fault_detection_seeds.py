@@ -1,0 +1,71 @@
+"""The fault-detection targets over several training seeds: per target at 1 false alarm a day, every seed's value,
+their mean and spread (min to max), from the OUT folders of ``examples/fault_detection.py`` (one per seed).
+
+    python examples/fault_detection_seeds.py OUT [OUT ...] [--results [FILE]]
+
+Reads each OUT/fault_curve.json (its "targets") and OUT/fault_detection.json (the seed and the model's training
+steps). A target counts as met over the seeds only where every seed meets it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def load(out: Path) -> dict:
+    """{"seed", "steps", "targets" {name: target}} of one fault_detection.py folder."""
+    curve, tab = (json.loads((out / f).read_text()) for f in ("fault_curve.json", "fault_detection.json"))
+    if "targets" not in curve:
+        raise ValueError(f"{out}/fault_curve.json has no targets: rerun examples/fault_detection.py --reuse there")
+    setup = tab["setup"]
+    return {"seed": setup["seed"], "steps": setup["checkpoint_step"],
+            "targets": {t["name"]: t for t in curve["targets"]}}
+
+
+def summary(runs: list[dict]) -> str:
+    """A markdown table: one row per target, a column per seed, then mean [min, max] and whether all meet it."""
+    names = list(runs[0]["targets"])
+    head = ["target", "goal"] + [f"seed {r['seed']} ({r['steps']} steps)" for r in runs] + ["mean [min, max]",
+                                                                                           "met by every seed"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for n in names:
+        ts = [r["targets"].get(n) for r in runs]
+        vals = [None if t is None or t["value"] is None else float(t["value"]) for t in ts]
+        cells = ["-" if t is None else ("-" if v is None else f"{v:.3g}") + ("" if t["met"] else " ✗")
+                 + (f" ({t['reference']})" if t.get("reference") else "") for t, v in zip(ts, vals)]
+        known = [v for v in vals if v is not None]
+        spread = f"{np.mean(known):.3g} [{min(known):.3g}, {max(known):.3g}]" if known else "-"
+        every = all(t is not None and t["met"] for t in ts)
+        out.append("| " + " | ".join([n, ts[0]["target"] if ts[0] else "-", *cells, spread,
+                                      "yes" if every else "no"]) + " |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("outs", nargs="+", type=Path, help="fault_detection.py output folders, one per seed")
+    from worldmodel.results import add_flag, write_section
+
+    add_flag(ap)
+    args = ap.parse_args()
+    try:
+        runs = [load(o) for o in args.outs]
+    except (OSError, ValueError, KeyError) as exc:
+        sys.exit(f"fault_detection_seeds: error: {exc}")
+    text = summary(runs)
+    print(text)
+    if args.results:
+        seeds = ", ".join(str(r["seed"]) for r in runs)
+        body = (f"The targets at 1 false alarm a day over training seeds {seeds} (✗: missed); a median-delay "
+                f"ratio is '-' where the best classical detector (named beside it) misses more than half the runs "
+                f"(met where the monitor does not). Each seed's tables are in its fault-detection sections.\n\n" + text)
+        print(f"wrote section fault-detection-seeds of {write_section('fault-detection-seeds', body, args.results)}")
+
+
+if __name__ == "__main__":
+    main()
