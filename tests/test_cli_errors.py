@@ -139,7 +139,7 @@ def test_train_refuses_a_folder_with_the_metrics_of_a_run_that_never_checkpointe
     assert _tree(out) == {"metrics.jsonl": b'{"step": 1, "loss": 3.0}\n'}
 
 
-@pytest.mark.parametrize("command", ["train", "evaluate", "monitor", "rollout", "whatif", "monitor --rrd"])
+@pytest.mark.parametrize("command", ["train", "evaluate", "monitor", "rollout", "whatif", "monitor --rrd", "demo"])
 def test_an_output_path_in_the_way_fails_before_any_work(setup, tmp_path, command):
     """A file where a folder is needed (or a folder where a file is): one line, exit 1, at once, nothing touched."""
     blocker = tmp_path / "a-file"
@@ -150,7 +150,8 @@ def test_an_output_path_in_the_way_fails_before_any_work(setup, tmp_path, comman
             "monitor": ["monitor", ckpt, data, "--out", blocker / "sub"],
             "rollout": ["rollout", ckpt, data, "--out", blocker / "r.rrd"],
             "whatif": ["whatif", ckpt, data / "run-00001.mcap", "--at", 5, "--out", blocker / "w.rrd"],
-            "monitor --rrd": ["monitor", ckpt, data, "--out", tmp_path / "mon", "--rrd", blocker / "m.rrd"]}[command]
+            "monitor --rrd": ["monitor", ckpt, data, "--out", tmp_path / "mon", "--rrd", blocker / "m.rrd"],
+            "demo": ["demo", "--out", tmp_path / "d", "--model-out", tmp_path / "m", "--rrd", blocker / "d.rrd"]}[command]
     start = time.monotonic()
     res = worldmodel(*args)
     _one_line(res, 1, str(blocker))

@@ -54,6 +54,11 @@ def cmd_demo(args) -> int:
     from worldmodel.errors import DataError
     from worldmodel.training.trainer import train
 
+    from worldmodel import outputs
+
+    outputs.folder(args.out)  # before minutes of work: every output can be written where it is asked for
+    outputs.folder(args.model_out, "--model-out")
+    outputs.file(args.rrd, "--rrd")
     started = time.perf_counter()
     quiet = ["--quiet"] if args.quiet else []
     print(f"[1/6] simulating {args.runs} reactor runs (mixed coolant policies, random faults) into {args.out}")
