@@ -121,15 +121,14 @@ def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], 
     """``tradeoff.targets`` of wm_surprise at budget ``at``: the stuck valve judged on its runs whose bound at that
     budget flags at least half their post-onset samples; per kind the share of runs whose bound reaches 1/2 within
     the deadline."""
-    b = day_bound
-    sv = [r for r in judged if r.name in b and r.kind == "stuck_valve"
-          and b[r.name]["post_flagged"] >= 0.5 * max(1, b[r.name]["post_samples"])]
+    sv = [r for r in judged if r.name in day_bound and r.kind == "stuck_valve"
+          and day_bound[r.name]["post_flagged"] >= 0.5 * max(1, day_bound[r.name]["post_samples"])]
     k = list(args.budgets).index(at)
     detectable = tradeoff.judge(sv, {"wm_surprise": [cals["wm_surprise"][k]]}, [at], warmup, mcfg.merge_gap,
                                 mcfg.min_duration) if sv else []
     reachable = {}
-    for kind in {d["kind"] for d in b.values()}:
-        these = [d for d in b.values() if d["kind"] == kind]
+    for kind in {d["kind"] for d in day_bound.values()}:
+        these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
                                          <= detection.DEADLINE_S.get(kind, math.inf) for d in these]))
     return tradeoff.targets(rows, at, "wm_surprise", list(CURVE[1:]), 200.0, detectable, reachable)
@@ -181,8 +180,8 @@ def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, st
              f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a day",
              *tradeoff.format_targets(goals)]
     tradeoff.write_csv(out / "fault_curve.csv", rows)
-    write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "calibration_runs": len(cal_stats), "calibration_hours": hours,
-                                          "heldout_hours": held, "budgets": list(args.budgets),
+    write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "calibration_runs": len(cal_stats),
+                                          "calibration_hours": hours, "heldout_hours": held, "budgets": list(args.budgets),
                                           "merge_gap": mcfg.merge_gap, "min_duration": mcfg.min_duration})
     tradeoff.write_png(out / "fault_curve.png", rows,
                        f"reactor: detection against false alarms per day (calibrated on {hours:.0f} normal hours, "

@@ -39,15 +39,7 @@ def simulate_all(args, out: Path) -> dict[str, list[Path]]:
     base = campaign_config(args)
     plan = {"normal": (args.train_runs, args.seed), "normal-test": (args.test_normal_runs, args.seed + 1),
             "normal-calibration": (args.calibration_runs, args.seed + 3)}
-    paths: dict[str, list[Path]] = {}
-    for name, (runs, seed) in plan.items():
-        if runs == 0:
-            paths[name] = []
-            continue
-        folder = out / name
-        if not (args.reuse and folder.is_dir() and len(list(folder.glob("run-*.mcap"))) == runs):
-            campaign.run_campaign(base, folder, runs, seed, workers=args.workers, overwrite=True)
-        paths[name] = sorted(folder.glob("run-*.mcap"))
+    paths = {name: more_normal(args, out, name, seed, runs) for name, (runs, seed) in plan.items()}
     specs = scenarios(args.kinds, args.onsets, base.duration_min, args.seed)
     paths["faults"], paths["fault-free"] = [], []
     for j, (kind, mag, onset) in enumerate(progress.bar(specs, desc="fault runs")):

@@ -151,7 +151,8 @@ def test_an_output_path_in_the_way_fails_before_any_work(setup, tmp_path, comman
             "rollout": ["rollout", ckpt, data, "--out", blocker / "r.rrd"],
             "whatif": ["whatif", ckpt, data / "run-00001.mcap", "--at", 5, "--out", blocker / "w.rrd"],
             "monitor --rrd": ["monitor", ckpt, data, "--out", tmp_path / "mon", "--rrd", blocker / "m.rrd"],
-            "demo": ["demo", "--out", tmp_path / "d", "--model-out", tmp_path / "m", "--rrd", blocker / "d.rrd"]}[command]
+            "demo": ["demo", "--out", tmp_path / "d", "--model-out", tmp_path / "m", "--rrd", blocker / "d.rrd"],
+            }[command]
     start = time.monotonic()
     res = worldmodel(*args)
     _one_line(res, 1, str(blocker))

@@ -60,7 +60,8 @@ def test_targets_judge_shares_delays_against_the_best_classical_and_the_stuck_va
     assert t["false alarms / day, upper 95 %"]["met"]
     assert t["sensor_bias: within 2 min"]["met"] and t["sensor_bias: within 2 min"]["value"] == 0.96
     delay = t["sensor_bias: median delay / best classical's"]
-    assert delay["value"] == 0.6 and not delay["met"] and delay["reference"] == "spe"  # 12 s against spe's 20 s: not half
+    # 12 s against spe's 20 s: not half
+    assert delay["value"] == 0.6 and not delay["met"] and delay["reference"] == "spe"
     assert not t["stuck_valve: within 2 min"]["met"] and t["stuck_valve: within 2 min"]["bound"] == 0.4
     assert t["stuck_valve: median delay / best classical's"]["met"]  # pca misses more than half
     assert t["fouling: within 20 min"]["met"]

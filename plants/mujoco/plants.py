@@ -153,7 +153,8 @@ def run_campaign(plant: str, out_dir, runs: int, steps: int, seed: int, policy: 
     campaign = {"plant": p.name, "seed": seed, "campaign_runs": runs, "steps": cfg.steps, "policy": policy,
                 "policy_params": cfg.policy.params(), "pixels": cfg.pixels}
     with campaign_output(out_dir, indices, runs, campaign=campaign, overwrite=overwrite, resume=resume, shard=shard,
-                         progress=progress, expected=lambda i: expected_metadata(checked_sim(), i, episode_seeds(seed, i)[0], seed, runs)
+                         progress=progress,
+                         expected=lambda i: expected_metadata(checked_sim(), i, episode_seeds(seed, i)[0], seed, runs)
                          ) as (out, todo):
         sim = checked_sim()
         if workers <= 1 or len(todo) <= 1:

@@ -123,14 +123,16 @@ def best(rows: list[dict], budget: float, kind: str, among: list[str]) -> dict |
 
 def budget_rate(budget_per_day: float, sample_period_s: float) -> float:
     """The per-sample false-alarm rate of a detector whose every flagged sample is an episode of its own, at a
-    budget of alarm episodes per day: the budget spread over a day's samples (``detection.detectability`` at this
-    rate bounds what any detector can flag at that budget)."""
+    budget of alarm episodes per day: the budget spread over a day's samples (the rate at which
+    ``detection.detectability`` is compared with detectors calibrated to that budget; an approximation, since a
+    detector's flagged samples come in episodes)."""
     return budget_per_day * sample_period_s / 86400.0
 
 
-def _row(rows: list[dict], detector: str, budget: float, kind: str) -> dict | None:
+def _row(rows: list[dict], detector: str, budget: float, kind: str | None = None) -> dict | None:
+    """The row of ``detector`` at ``budget`` for ``kind`` (None: its first row there)."""
     return next((r for r in rows if r["detector"] == detector and r["budget_per_day"] == budget
-                 and r["kind"] == kind), None)
+                 and kind in (None, r["kind"])), None)
 
 
 def targets(rows: list[dict], budget: float, detector: str, among: list[str], min_hours: float = 200.0,
@@ -144,7 +146,7 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
 
     Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None; a delay target
     also has "reference", the best classical detector)."""
-    r0 = next(r for r in rows if r["detector"] == detector and r["budget_per_day"] == budget)
+    r0 = _row(rows, detector, budget)
     reachable = reachable or {}
     per_day, high, hours = r0["heldout_per_day"], r0["heldout_ci_high"], r0["heldout_hours"]
     out = [{"name": "held-out normal hours", "value": hours, "target": f">= {min_hours:g}",
