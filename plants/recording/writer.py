@@ -80,19 +80,22 @@ class RecordingWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        # renamed only once finished and on disk: not when Ctrl-C lands inside finish or fsync
-        if exc_type is None:
-            try:
-                self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-            except OSError as error:
-                self._files.__exit__(*sys.exc_info())
-                raise self._named(error) from None
-            except BaseException:
-                self._files.__exit__(*sys.exc_info())
+        # renamed only once finished and on disk: not when Ctrl-C lands inside finish or fsync. Closing the file
+        # flushes what is left in its buffer, which on a full disk fails too, naming no file
+        try:
+            if exc_type is None:
+                try:
+                    self._writer.finish()
+                    self._file.flush()
+                    os.fsync(self._file.fileno())
+                except BaseException:
+                    self._files.__exit__(*sys.exc_info())
+                    raise
+            self._files.__exit__(exc_type, exc, tb)
+        except OSError as error:
+            if error.errno is None:  # not a failed write: FileExistsError from publishing the file, as it is
                 raise
-        self._files.__exit__(exc_type, exc, tb)
+            raise self._named(error) from None
         if isinstance(exc, OSError) and exc.filename is None:
             raise self._named(exc) from None
 
