@@ -99,6 +99,35 @@ def straight_through(z: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
     return z + probs - sg(probs)
 
 
+class _StraightThrough(torch.autograd.Function):
+    """A categorical one-hot sample z (..., Z) of logits (..., Z) as one autograd node: the value of ``sample``
+    (the exact one-hot), its straight-through gradient (z's gradient to the probabilities, through the unimix
+    mixture and the softmax: (1 - unimix) softmax_backward) computed by hand instead of recorded op by op."""
+
+    @staticmethod
+    def forward(ctx, logits, stoch, classes, unimix, uniform):
+        softmax, probs = categorical_probs(logits, stoch, classes, unimix)
+        rows = sample_index(probs, uniform) + class_offsets(stoch, classes, logits.device)
+        ctx.save_for_backward(softmax)
+        ctx.unimix = unimix
+        return one_hot(rows, logits.shape[-1], logits)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dz):
+        (softmax,) = ctx.saved_tensors
+        d = aten._softmax_backward_data(dz.unflatten(-1, softmax.shape[-2:]) * (1.0 - ctx.unimix), softmax, -1,
+                                        softmax.dtype)
+        return d.flatten(-2), None, None, None, None
+
+
+def sample_straight_through(logits: torch.Tensor, cfg: ModelConfig, mode: bool = False) -> torch.Tensor:
+    """``sample`` for categorical z in one autograd node (``_StraightThrough``): the same draws from torch's
+    generator, the same value (exactly one-hot) and gradient, fewer recorded ops."""
+    u = None if mode else uniforms(logits.shape[:-1] + (cfg.stoch,), logits)
+    return _StraightThrough.apply(logits, cfg.stoch, cfg.classes, cfg.unimix, u)
+
+
 def gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean, std) (..., Z) of parameters (..., 2Z): std = softplus(raw) + 0.1."""
     mean, raw = params.chunk(2, -1)
