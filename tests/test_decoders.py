@@ -12,7 +12,8 @@ from worldmodel.model.loss import recon_loss, world_model_loss
 from worldmodel.model.rssm import RSSM
 from worldmodel.model.world_model import DataSpec, WorldModel
 
-SMALL = ModelConfig(deter=16, hidden=16, embed=16, stoch=4, classes=4, encoder_units=16, decoder_units=16)
+SMALL = ModelConfig(deter=16, hidden=16, embed=16, stoch=4, classes=4, encoder_units=16, decoder_units=16,
+                    design="dreamer")  # the dreamer design's decoders
 SPEC = DataSpec((("s", 2), ("spec", 40)), 2)
 
 

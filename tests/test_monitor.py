@@ -87,11 +87,17 @@ def test_prior_samples_follow_the_prior_and_the_likelihood_is_gaussian(trained):
         assert (freq - probs).abs().max() < 5 * (0.25 / 4000) ** 0.5
         assert torch.equal(M.prior_samples(model, prior, 16, 3, 0), M.prior_samples(model, prior, 16, 3, 0))
         a_prev = None if out["a_prev"] is None else out["a_prev"][0]
-        mean, var = M.predictive(model, h, prior, 16, 3, 0, a_prev)
+        forecast = out["forecast"][0] if "forecast" in out else None
+        mean, var = M.predictive(model, h, prior, 16, 3, 0, a_prev, forecast)
         zs = M.prior_samples(model, prior, 16, 3, 0)
-        dec = torch.stack([model.norm_obs(model.to_physical(model.decode(model.features(h, zs[k], a_prev))))
-                           for k in range(16)])
-        torch.testing.assert_close(mean, dec.mean(0))
+        if model.design == "anchored":  # the forecast, and the spread of the innovations the prior samples carry
+            dec = torch.stack([model.norm_obs(model.physical(model.coords(forecast) + model.innovation(h, zs[k], a_prev)))
+                               for k in range(16)])
+            torch.testing.assert_close(mean, model.norm_obs(forecast))
+        else:
+            dec = torch.stack([model.norm_obs(model.to_physical(model.decode(model.features(h, zs[k], a_prev))))
+                               for k in range(16)])
+            torch.testing.assert_close(mean, dec.mean(0))
         torch.testing.assert_close(var, dec.var(0, unbiased=False))
     tr = M.trace_run(model, obs, act, M.MonitorConfig(samples=16))
     fields = M.fields_of(state["data"]["columns"])

@@ -78,11 +78,13 @@ def test_auto_is_bfloat16_only_on_a_cpu_with_amx():
 
     assert TrainConfig().precision == "auto"
     assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("auto", "cuda:1") == "float32"
-    assert resolve_precision("auto", "cpu") == ("bfloat16" if _cpu_has_amx() else "float32")  # the default size
+    dreamer = ModelConfig(design="dreamer")  # the default size; the anchored design computes in float32
+    assert resolve_precision("auto", "cpu", dreamer) == ("bfloat16" if _cpu_has_amx() else "float32")
+    assert resolve_precision("auto", "cpu") == "float32"
     assert resolve_precision("auto", "cpu", ModelConfig(**SIZES)) == "float32"  # too small to gain
     assert resolve_precision("float32", "cpu") == "float32" and resolve_precision("bfloat16", "cuda") == "bfloat16"
-    m = WorldModel(ModelConfig(), DataSpec((("a", 3),), 2)).set_precision("auto")
-    assert m.precision == resolve_precision("auto") and m.matmul_dtype == getattr(torch, m.precision)
+    m = WorldModel(dreamer, DataSpec((("a", 3),), 2)).set_precision("auto")
+    assert m.precision == resolve_precision("auto", "cpu", dreamer) and m.matmul_dtype == getattr(torch, m.precision)
     assert _pair()[0].set_precision("auto").precision == "float32"
 
 
@@ -101,7 +103,7 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
     data = tmp_path / "reactor"
     campaign.run_campaign(simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=64)), data,
                           runs=3, seed=2)
-    cfg = RunConfig(ModelConfig(**{**SIZES, "deter": 256}), DataConfig(validation_fraction=0.34),
+    cfg = RunConfig(ModelConfig(**{**SIZES, "deter": 256, "design": "dreamer"}), DataConfig(validation_fraction=0.34),
                     TrainConfig(steps=2, batch=2, seq=8, warmup=1, context=4, horizons=(1,), validate_every=2,
                                 checkpoint_every=2, precision=precision))
     train(load([data], cfg.data, cfg.train.seq), tmp_path / "m", cfg, progress=False, log=lambda s: None)

@@ -1,5 +1,6 @@
 """Training on MCAP logs: the loss falls, resume is exact, checkpoints are atomic and checked, bad input is one line."""
 
+import dataclasses
 import json
 import os
 import re
@@ -53,18 +54,44 @@ def test_data_split_by_run_and_normalised_on_training_runs(reactor_runs):
     assert batch["obs"].shape == (5, 24, 69) and batch["is_first"][:, 0].all() and not batch["is_first"][:, 1:].any()
 
 
-def test_training_lowers_the_loss_and_logs(reactor_runs, tmp_path):
+@pytest.mark.parametrize("design", ["anchored", "dreamer"])
+def test_training_lowers_the_loss_and_logs(reactor_runs, tmp_path, design):
     ds = D.load([reactor_runs], DataConfig(), seq=24)
-    result = T.train(ds, tmp_path / "run", _cfg(steps=60, validate_every=30), progress=False, log=lambda s: None)
+    cfg = _cfg(steps=60, validate_every=30)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, design=design))
+    result = T.train(ds, tmp_path / "run", cfg, progress=False, log=lambda s: None)
     lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in lines if "loss" in r]
-    assert np.mean(losses[-3:]) < 0.7 * losses[0]
+    if design == "dreamer":
+        assert np.mean(losses[-3:]) < 0.7 * losses[0]
+    else:  # scale-free (measured against its running typical errors): test_anchored_model_fits_a_batch
+        assert np.isfinite(losses).all() and all(k in lines[-2] for k in ("mse/recon", "mse/open", "branch_start"))
     vals = [r for r in lines if r.get("validation")]
     assert [v["step"] for v in vals] == [30, 60] and "nmse_h5" in result
     assert 0 <= result["data_wait_fraction"] < 0.5
     saved = checkpoint.load(tmp_path / "run" / "checkpoint.pt")
     assert saved["step"] == 60 and saved["config"]["model"]["stoch"] == 4
     assert saved["normalisation"]["obs_mean"] == pytest.approx(ds.obs_mean.tolist(), rel=1e-6)
+
+
+def test_anchored_model_fits_a_batch(reactor_runs):
+    """The anchored loss trains: on one batch, repeated steps bring the posterior's reconstruction and the
+    open-loop forecasts (its plain mean squared errors) well below those of the linear skip it starts as."""
+    from worldmodel.model.loss import world_model_loss
+
+    ds = D.load([reactor_runs], DataConfig(), seq=24)
+    cfg = _cfg()
+    model = T.build_model(cfg, ds, "cpu")
+    opt = T.make_optimizer(model, 3e-3)
+    batch = {k: torch.as_tensor(v) for k, v in D.SequenceSampler(ds.train, 24, 8, 0).sample().items()}
+    first = None
+    for _ in range(150):
+        loss, m = world_model_loss(model, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first or m
+    assert m["mse/recon"] < 0.5 * first["mse/recon"] and m["mse/open"] < first["mse/open"]
 
 
 def test_learning_rate_schedules():
@@ -170,7 +197,7 @@ def test_cli_train_and_its_errors(reactor_runs, tmp_path):
     out = tmp_path / "cli"
     args = ["train", reactor_runs, "--out", out, "--steps", 6, "--batch", 2, "--seq", 16, "--deter", 16,
             "--hidden", 16, "--stoch", 4, "--classes", 4, "--validate-every", 3, "--context", 4,
-            "--recon-weighting", "groups", "--lr-schedule", "cosine", "--quiet"]
+            "--design", "dreamer", "--recon-weighting", "groups", "--lr-schedule", "cosine", "--quiet"]
     res = worldmodel(*args)
     assert res.returncode == 0, res.stderr
     assert "validation open-loop normalised MSE" in res.stdout and (out / "checkpoint.pt").exists()
@@ -180,6 +207,12 @@ def test_cli_train_and_its_errors(reactor_runs, tmp_path):
     assert res.returncode == 1 and "changed configuration" in res.stderr and len(res.stderr.splitlines()) == 1
     res = worldmodel("train", reactor_runs, "--out", out, "--resume", "--steps", 8, "--quiet")
     assert res.returncode == 1 or res.returncode == 0
+    # a flag of the other design is one usage line, before any work
+    for other, design in (("--recon-weighting", "dreamer"), ("--open-loop", "anchored")):
+        value = "groups" if other == "--recon-weighting" else "2"
+        chosen = ["--design", "dreamer"] if design == "anchored" else []
+        res = worldmodel("train", reactor_runs, "--out", tmp_path / "o", other, value, *chosen, "--quiet")
+        assert res.returncode == 2 and f"applies to --design {design} only" in res.stderr, res.stderr
     bad = tmp_path / "junk.pt"
     bad.write_bytes(b"junk")
     for cmd, message in ((["train", tmp_path / "nothing", "--out", tmp_path / "x"], "no such file"),

@@ -11,6 +11,8 @@ import math
 import numbers
 from dataclasses import asdict, dataclass, field
 
+DESIGNS = ("anchored", "dreamer")
+ANCHOR_FEEDBACK = ("forecast", "sample")
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -48,6 +50,13 @@ def _choice(obj, name: str, choices: tuple[str, ...]) -> None:
 class ModelConfig:
     """Sizes and loss weights. Defaults follow DreamerV3 scaled to small vector observations."""
 
+    design: str | None = None
+    """'anchored' (``model/anchored.py``): the RSSM whose forecast starts from what was measured (the last
+    observation enters the recurrence, a linear skip fitted by least squares, the forecast decoded as its
+    correction, trained on its own open-loop rollouts); 'dreamer' (``model/world_model.py``): DreamerV3's world
+    model, decoders of (h, z), with the departures the fields below name. None: 'anchored' for the RSSM with
+    categorical latents (the default), 'dreamer' for the transformer and other latents, which only it has.
+    Checkpoints made before this field existed are 'dreamer'."""
     kind: str = "rssm"
     """'rssm' (recurrent state-space model) or 'transformer' (causal transformer over the same latents)."""
     stochastic: str = "categorical"
@@ -105,20 +114,49 @@ class ModelConfig:
     """Weight of the representation term KL(posterior || sg(prior)), which regularises the posterior."""
     free_nats: float = 1.0
     """Free bits: each KL term, summed over the latent variables, is clipped from below at this many nats."""
+    anchor_basis: int = 8
+    """anchored: a group of at least 32 columns (a spectrum) is represented by this many principal components of
+    its normalised columns on the training split (0: column by column)."""
+    anchor_ridge: float = 1e-4
+    """anchored: ridge penalty of the linear skip's least squares, per training row (standardised regressors)."""
+    anchor_huber: float = 3.0
+    """anchored: errors beyond this many typical errors of their reading and horizon weigh linearly, not
+    quadratically (``model/anchored_loss.py``)."""
+    anchor_start: tuple[int, int] = (8, 14)
+    """anchored: the open-loop branch starts after this many filtered steps (uniform between the two, per batch),
+    and imagines to the end of the sequence: a 64-step sequence trains horizons up to 50-56."""
+    anchor_feedback: str = "forecast"
+    """anchored: what imagination feeds back as the next step's last observation: 'forecast' (the forecast y^)
+    or 'sample' (the forecast plus the innovation of a prior sample)."""
+    open_loop: float = 1.0
+    """anchored: weight of the open-loop term (0: filter terms only, no imagination in training)."""
     transformer_layers: int = 2
     transformer_heads: int = 4
     transformer_context: int = 64
     """Longest history the transformer attends to, steps."""
 
     def __post_init__(self) -> None:
-        for name, choices in (("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS), ("obs_loss", OBS_LOSSES),
-                              ("recon_weighting", RECON_WEIGHTINGS)):
+        if self.design is None:
+            anchored = self.kind == "rssm" and self.stochastic == "categorical"
+            object.__setattr__(self, "design", "anchored" if anchored else "dreamer")
+        for name, choices in (("design", DESIGNS), ("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS),
+                              ("obs_loss", OBS_LOSSES), ("recon_weighting", RECON_WEIGHTINGS),
+                              ("anchor_feedback", ANCHOR_FEEDBACK)):
             _choice(self, name, choices)
         _count(self, 1, "deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units",
                "transformer_layers", "transformer_heads", "transformer_context")
-        _count(self, 0, "encoder_layers", "decoder_layers", "decoder_basis")
-        for name in ("prior_recon", "kl_dyn", "kl_rep", "free_nats"):
+        _count(self, 0, "encoder_layers", "decoder_layers", "decoder_basis", "anchor_basis")
+        for name in ("prior_recon", "kl_dyn", "kl_rep", "free_nats", "anchor_ridge", "open_loop"):
             _number(self, name)
+        _number(self, "anchor_huber", low_open=True)
+        start = self.anchor_start
+        if isinstance(start, str) or len(start) != 2 or not all(isinstance(v, numbers.Integral) and
+                                                                not isinstance(v, bool) for v in start) \
+                or not 2 <= start[0] <= start[1]:
+            raise ValueError(f"anchor_start must be two integers 2 <= first <= second, got {start!r}")
+        if self.design == "anchored" and (self.kind != "rssm" or self.stochastic != "categorical"):
+            raise ValueError("the anchored design is an RSSM with a categorical stochastic state: use --design "
+                             "dreamer for the transformer or other latents")
         _number(self, "unimix", 0, 1, high_open=True)
         if self.kind == "transformer" and self.deter % self.transformer_heads:
             raise ValueError("the transformer's width (deter) must be divisible by transformer_heads")
@@ -225,6 +263,11 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def __post_init__(self) -> None:
+        if self.model.design == "anchored" and self.train.precision == "bfloat16":
+            raise ValueError("precision bfloat16 is implemented for the dreamer design only; the anchored design "
+                             "computes in float32 (use --precision auto or float32, or --design dreamer)")
+
 
 def to_dict(cfg) -> dict:
     return asdict(cfg)
@@ -235,6 +278,9 @@ def _tuples(d: dict) -> dict:
 
 
 def run_config_from_dict(d: dict) -> RunConfig:
-    """Inverse of ``to_dict(RunConfig)``; raises TypeError / ValueError on unknown or invalid fields."""
-    return RunConfig(model=ModelConfig(**_tuples(d["model"])), data=DataConfig(**_tuples(d["data"])),
+    """Inverse of ``to_dict(RunConfig)``; raises TypeError / ValueError on unknown or invalid fields. A model
+    section without ``design`` comes from before the anchored design existed: it is 'dreamer'."""
+    model = _tuples(d["model"])
+    model.setdefault("design", "dreamer")
+    return RunConfig(model=ModelConfig(**model), data=DataConfig(**_tuples(d["data"])),
                      train=TrainConfig(**_tuples(d["train"])))

@@ -1,6 +1,10 @@
-"""The world model.
+"""The world model, in two designs (``ModelConfig.design``; ``designs`` picks the class).
 
-- ``world_model``: encoder, decoders, heads, precision
+- ``anchored``: the anchored RSSM (the default): the last observation enters the recurrence, a least-squares
+  linear skip, the forecast decoded as its correction
+- ``anchored_loss``: its loss: reconstruction, one-step forecast, balanced KL, open-loop imagination, robust
+- ``designs``: which class is which design, and their set-up from the training split
+- ``world_model``: the dreamer design (DreamerV3): encoder, decoders, heads, precision
 - ``layers``: Linear -> LayerNorm -> SiLU blocks and MLPs, float32 or bfloat16 operands
 - ``rssm``: the RSSM: observe, imagine, the step (the plain reference loops)
 - ``gru``: its recurrent cell, the normalised GRU

@@ -43,9 +43,13 @@ def recon_loss(model: WorldModel, raw: dict[str, torch.Tensor], obs: torch.Tenso
     return out
 
 
-def world_model_loss(model: WorldModel, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+def world_model_loss(model, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its named terms for a batch {"obs" (B, T, O), "action" (B, T, A), "is_first" (B, T),
-    optional "reward" (B, T), "cont" (B, T)}."""
+    optional "reward" (B, T), "cont" (B, T)}: the anchored design's (:mod:`.anchored_loss`) or DreamerV3's."""
+    if model.design == "anchored":
+        from .anchored_loss import anchored_loss
+
+        return anchored_loss(model, batch)
     out = model.observe(batch["obs"], batch["action"], batch["is_first"])
     post, prior = out["post"]["post"], out["prior"]
     cfg = model.cfg

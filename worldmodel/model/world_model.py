@@ -10,7 +10,7 @@ physical units again. Shapes: B batch, T time, H horizon, K samples, O observati
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import nn
@@ -39,6 +39,8 @@ def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelC
     if name != "auto":
         return name
     cfg = cfg or ModelConfig()
+    if cfg.design == "anchored":  # computes in float32
+        return "float32"
     wide = max(cfg.deter, cfg.hidden) >= AUTO_BFLOAT16_WIDTH
     return "bfloat16" if wide and torch.device(device).type == "cpu" and _cpu_has_amx() else "float32"
 
@@ -174,8 +176,12 @@ class DataSpec:
 
 
 class WorldModel(nn.Module):
+    design = "dreamer"
+
     def __init__(self, cfg: ModelConfig, spec: DataSpec):
         super().__init__()
+        if cfg.design != self.design:  # this class is the dreamer design, whatever the config's default said
+            cfg = replace(cfg, design=self.design)
         self.cfg, self.spec = cfg, spec
         self.matmul_dtype, self.precision = torch.float32, "float32"
         O, A = spec.obs_size, spec.action_size
@@ -345,6 +351,27 @@ class WorldModel(nn.Module):
         if self.cont_head is not None:
             out["cont_logit"] = _on_latent(self.cont_head, hd, z, index, self.matmul_dtype).squeeze(-1)
         return out
+
+    def prior(self, h: torch.Tensor) -> torch.Tensor:
+        """Prior parameters (..., P) of z_t at h_t (..., D)."""
+        return self.dynamics.prior(h)
+
+    @torch.no_grad()
+    def prior_predictive(self, h: torch.Tensor, a_prev: torch.Tensor | None, z: torch.Tensor,
+                         forecast: torch.Tensor | None = None, rows: torch.Tensor | None = None):
+        """Mean and variance (..., O), normalised units, of o_t before it was seen: K prior samples z (K, ..., Z)
+        of z_t at h_t (..., D) decoded (with a_{t-1} (..., A) normalised where the decoders read it). rows
+        (K, ..., S): a one-hot z's hot rows, for decoding by sums of weight rows. forecast: unused (the anchored
+        design's)."""
+        K = z.shape[0]
+        hk = h.expand(K, *h.shape)
+        ak = None if a_prev is None else a_prev.expand(K, *a_prev.shape)
+        if rows is not None and self.cfg.decoder_layers >= 1 and self.matmul_dtype == torch.float32:
+            raw = self._decode_latent(hk, z, rows, ak)  # a one-hot z: sums of weight rows, no dense matmul
+        else:
+            raw = self.decode(self.features(hk, z, ak))
+        var, mean = torch.var_mean(self.norm_obs(self.to_physical(raw)), 0, unbiased=False)
+        return mean, var
 
     def decode_prior(self, out: dict) -> dict[str, torch.Tensor]:
         """Decoder outputs of a prior sample z_t ~ p(z_t | h_t) at every step of ``observe``'s output (the raw

@@ -12,7 +12,6 @@ import numpy as np
 import torch
 
 from worldmodel.model import latent
-from worldmodel.model.world_model import WorldModel
 from .filter import MonitorConfig, Trace, _step_generator, trace_run
 
 BATCH = 32
@@ -21,7 +20,7 @@ STEPS = 128
 """Steps whose prior samples are decoded in one call (bounds the memory: K x BATCH x STEPS decoder inputs)."""
 
 
-def _samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int):
+def _samples(model, prior: torch.Tensor, samples: int, seed: int, t0: int):
     """(z, rows): K samples z (K, B, n, Z) from prior parameters (B, n, P) of steps t0 .. t0+n-1 of B runs, step
     t's random numbers from (seed, t), the same for every run (as ``filter.prior_samples`` draws them for one run);
     rows (K, B, n, S) the hot rows of a categorical z (None for other latents)."""
@@ -44,7 +43,7 @@ def _samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0
 
 
 @torch.no_grad()
-def _trace_batch(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig,
+def _trace_batch(model, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig,
                  device: str) -> list[Trace]:
     """Traces of B whole runs of equal length: obs (B, T, O), action (B, T, A), every reading present."""
     m = model
@@ -53,19 +52,14 @@ def _trace_batch(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: Mo
     first = torch.zeros(o.shape[:2], dtype=torch.bool, device=device)
     first[:, 0] = True
     res = m.observe(o, a, first, state=None, mode=True)
-    h, prior, a_prev = res["post"]["h"], res["prior"], res["a_prev"]
+    h, prior, a_prev, forecast = res["post"]["h"], res["prior"], res["a_prev"], res.get("forecast")
     K, T = cfg.samples, o.shape[1]
     means, variances = [], []
     for t0 in range(0, T, STEPS):
         sl = slice(t0, min(T, t0 + STEPS))
         z, rows = _samples(m, prior[:, sl], K, cfg.seed, t0)
-        hk = h[:, sl].expand(K, -1, -1, -1)
-        ak = None if a_prev is None else a_prev[:, sl].expand(K, -1, -1, -1)
-        if rows is not None and m.cfg.decoder_layers >= 1 and m.matmul_dtype == torch.float32:
-            raw = m._decode_latent(hk, z, rows, ak)  # a one-hot z: sums of weight rows, no dense matmul
-        else:
-            raw = m.decode(m.features(hk, z, ak))
-        var, mean = torch.var_mean(m.norm_obs(m.to_physical(raw)), 0, unbiased=False)  # over (K, B, n, O)
+        mean, var = m.prior_predictive(h[:, sl], None if a_prev is None else a_prev[:, sl], z,
+                                       None if forecast is None else forecast[:, sl], rows)
         means.append(mean)
         variances.append(var)
     mean, var = torch.cat(means, 1), torch.cat(variances, 1)
@@ -79,7 +73,7 @@ def _trace_batch(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: Mo
     return [Trace(kl[b], resid[b], spread[b], pred[b], innovation[b], recon[b]) for b in range(len(o))]
 
 
-def trace_runs(model: WorldModel, runs, cfg: MonitorConfig, device: str = "cpu", batch: int = BATCH,
+def trace_runs(model, runs, cfg: MonitorConfig, device: str = "cpu", batch: int = BATCH,
                progress=None) -> list[Trace]:
     """The trace of every run [(obs (T_i, O), action (T_i, A))], in order. progress: callable(runs done)."""
     out: list[Trace | None] = [None] * len(runs)

@@ -34,7 +34,6 @@ import torch
 
 from plants.recording import Columns
 from worldmodel.model import latent
-from worldmodel.model.world_model import WorldModel
 
 SMOOTHING = ("ewma", "cusum", "none")
 TERMS = ("kl", "nll", "shift")
@@ -168,7 +167,7 @@ class Trace:
 class SurpriseFilter:
     """The exact online filter of one run: feed steps in chunks of any size, get the same trace as one pass."""
 
-    def __init__(self, model: WorldModel, cfg: MonitorConfig, device: str = "cpu"):
+    def __init__(self, model, cfg: MonitorConfig, device: str = "cpu"):
         self.model, self.cfg, self.device = model, cfg, device
         self.state: dict | None = None
         self.t = 0
@@ -208,8 +207,9 @@ class SurpriseFilter:
         res = m.observe(o, a, first, state=self.state, mode=True)
         if given is None:
             a_prev = None if res["a_prev"] is None else res["a_prev"][0]
+            forecast = res["forecast"][0] if "forecast" in res else None
             mean, var = predictive(m, res["post"]["h"][0], res["prior"][0], self.cfg.samples, self.cfg.seed, self.t,
-                                   a_prev)
+                                   a_prev, forecast)
         else:
             mean, var = given
         a_norm = m.norm_action(a[0])
@@ -230,8 +230,10 @@ class SurpriseFilter:
         else:
             img = m.imagine(self.state, self.last_action[:, None], samples=1, mode=True)
             h = img["h"][0, :, 0]  # (1, D): h_t from h_{t-1}, z_{t-1}, a_{t-1}
-            a_prev = m.norm_action(self.last_action) if m.cfg.decoder_action else None
-            given = predictive(m, h, m.dynamics.prior(h), self.cfg.samples, self.cfg.seed, self.t, a_prev)
+            anchored = m.design == "anchored"
+            a_prev = m.norm_action(self.last_action) if anchored or m.cfg.decoder_action else None
+            given = predictive(m, h, m.prior(h), self.cfg.samples, self.cfg.seed, self.t, a_prev,
+                               img["obs"][0, :, 0] if anchored else None)
             guess = (given[0] * m.obs_std + m.obs_mean)[0].double().cpu().numpy()
             filled = np.where(ok, obs, guess)
         tr = self._observe(filled[None], action[None], given)
@@ -246,7 +248,7 @@ def _step_generator(seed: int, t: int, device: str) -> torch.Generator:
     return g
 
 
-def prior_samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: int, t0: int) -> torch.Tensor:
+def prior_samples(model, prior: torch.Tensor, samples: int, seed: int, t0: int) -> torch.Tensor:
     """K samples z (K, n, Z) from prior parameters (n, P) of steps t0 .. t0+n-1; step t draws from (seed, t).
 
     The distribution and the sampling are the model's (model/latent.py); only the random numbers differ: K per
@@ -268,19 +270,17 @@ def prior_samples(model: WorldModel, prior: torch.Tensor, samples: int, seed: in
     return latent.one_hot(rows, S * C, probs)
 
 
-def predictive(model: WorldModel, h: torch.Tensor, prior: torch.Tensor, samples: int, seed: int,
-               t0: int, a_prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and variance (n, O) of the decoded prior samples at h (n, D), prior (n, P), normalised units; a_prev
-    (n, A): the normalised previous actions, for a model whose decoders read them (``decoder_action``)."""
+def predictive(model, h: torch.Tensor, prior: torch.Tensor, samples: int, seed: int, t0: int,
+               a_prev: torch.Tensor | None = None, forecast: torch.Tensor | None = None):
+    """Mean and variance (n, O), normalised units, of o_t before it was seen at h (n, D), prior (n, P), from K prior
+    samples (``model.prior_predictive``); a_prev (n, A): the normalised previous actions, for a model that reads
+    them; forecast (n, O): the anchored design's one-step forecast, physical."""
     z = prior_samples(model, prior, samples, seed, t0)
-    a = None if a_prev is None else a_prev.expand(samples, -1, -1)
-    feat = model.features(h.expand(samples, -1, -1), z, a)
-    pred = model.norm_obs(model.to_physical(model.decode(feat)))  # (K, n, O)
-    return pred.mean(0), pred.var(0, unbiased=False)
+    return model.prior_predictive(h, a_prev, z, forecast)
 
 
 @torch.no_grad()
-def trace_run(model: WorldModel, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig, device: str = "cpu",
+def trace_run(model, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig, device: str = "cpu",
               present: np.ndarray | None = None) -> Trace:
     """The trace of a whole run in one pass: obs (T, O), action (T, A)."""
     return SurpriseFilter(model, cfg, device).extend(obs, action, present)

@@ -155,7 +155,9 @@ def filter_run(model, obs: np.ndarray, action: np.ndarray, anchors) -> dict:
         first[0, 0] = start == 0
         out = model.observe(o[:, start:end], a[:, start:end], first, state=state, mode=True)
         state = out["state"]
-        if one_pass:  # what RSSM.observe returns as its last state, at every anchor (a: the dynamics' input)
+        if one_pass and model.design == "anchored":
+            states = [model.state_after(out, m) for m in marks]
+        elif one_pass:  # what RSSM.observe returns as its last state, at every anchor (a: the dynamics' input)
             h, z, a_in = out["post"]["h"], out["post"]["z"], model.norm_action(a)
             states = [{"h": h[:, m], "z": z[:, m], "a": a_in[:, m]} for m in marks]
         elif end - 1 in marks:

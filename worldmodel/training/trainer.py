@@ -33,6 +33,7 @@ from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable
 from worldmodel.evaluation.openloop import horizon_readings
 from worldmodel.evaluation.readings import short_name
 from worldmodel.model.loss import world_model_loss
+from worldmodel.model.designs import make_model, prepare
 from worldmodel.model.world_model import DataSpec, WorldModel
 from worldmodel.outputs import append, writing
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
@@ -63,12 +64,13 @@ def _distributed(device: str) -> tuple[int, int, str]:
     return dist.get_rank(), world, device
 
 
-def build_model(cfg: RunConfig, data: Dataset, device: str) -> WorldModel:
+def build_model(cfg: RunConfig, data: Dataset, device: str):
+    """An untrained model of ``cfg.model.design``, set up from the training split (normalisation, bases, the
+    anchored design's linear skip)."""
     torch.manual_seed(cfg.train.seed)
-    model = WorldModel(cfg.model, data.spec).set_precision(cfg.train.precision, device)
+    model = make_model(cfg.model, data.spec).set_precision(cfg.train.precision, device)
     model.set_normalisation(data.obs_mean, data.obs_std, data.act_mean, data.act_std)
-    if model.bases:
-        model.fit_bases([ep.obs for ep in data.train])
+    prepare(model, [(ep.obs, ep.action) for ep in data.train])
     return model.to(device)
 
 
@@ -311,6 +313,10 @@ def validate(model: WorldModel, data: Dataset, cfg: RunConfig, step: int) -> dic
 
 
 def _recon(metrics: dict) -> float:
+    """The reconstruction error: the dreamer design's loss terms, the anchored design's plain mean squared error
+    (its loss terms are scale-free)."""
+    if "mse/recon" in metrics:
+        return metrics["mse/recon"]
     return sum(v for k, v in metrics.items() if k.startswith("recon/"))
 
 
@@ -367,7 +373,7 @@ def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel
         cfg = run_config_from_dict(state["config"])
         spec = DataSpec.from_dict(state["data"]["spec"])
         # the precision it was trained under (checkpoints before it was stored: the configured one)
-        model = WorldModel(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
+        model = make_model(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "

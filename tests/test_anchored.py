@@ -1,0 +1,227 @@
+"""The anchored world model: its special cases (ARX, persistence), the fused filter against the plain loop,
+chunked filtering, imagination against filtering, the loss's branch, old checkpoints, and the design flag."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from worldmodel.config import ModelConfig, RunConfig, TrainConfig, run_config_from_dict, to_dict
+from worldmodel.evaluation.baselines import ARX
+from worldmodel.model.anchored import AnchoredWorldModel, horizon_bucket
+from worldmodel.model.anchored_loss import anchored_loss, imagine_branch
+from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.training.data import Episode
+
+SMALL = ModelConfig(deter=24, hidden=24, embed=24, stoch=4, classes=5, encoder_units=24, decoder_units=24,
+                    anchor_basis=3)
+SPEC = DataSpec((("sensors", 2), ("spectrum", 40)), 1)
+
+
+def _runs(n=6, T=80, seed=0):
+    """Runs of a damped oscillator driven by a random action, seen by 2 sensors and a 40-channel 'spectrum'
+    (two bands whose weights follow the state), with noise."""
+    rng = np.random.default_rng(seed)
+    bands = np.stack([np.exp(-0.5 * ((np.arange(40) - c) / 4.0) ** 2) for c in (12, 27)], 1)  # (40, 2)
+    out = []
+    for _ in range(n):
+        x, v = rng.normal(), 0.0
+        act = np.cumsum(rng.normal(0, 0.3, (T, 1)), 0).astype(np.float32)
+        obs = np.zeros((T, 42), np.float32)
+        for t in range(T):
+            x, v = x + 0.1 * v, 0.95 * v - 0.1 * x + 0.1 * float(act[t - 1, 0] if t else 0.0)
+            state = np.array([x, v])
+            obs[t, :2] = state + rng.normal(0, 0.01, 2)
+            obs[t, 2:] = bands @ np.array([1.0 + 0.3 * x, 0.5 + 0.2 * v]) + rng.normal(0, 0.005, 40)
+        out.append((obs, act))
+    return out
+
+
+def _model(cfg=SMALL, runs=None, seed=0):
+    torch.manual_seed(seed)
+    runs = runs or _runs()
+    m = AnchoredWorldModel(cfg, SPEC)
+    obs = np.concatenate([o for o, _ in runs])
+    act = np.concatenate([a for _, a in runs])
+    m.set_normalisation(obs.mean(0), obs.std(0), act.mean(0), act.std(0))
+    m.prepare(runs)
+    return m, runs
+
+
+def _batch(runs, T=40):
+    obs = torch.as_tensor(np.stack([o[:T] for o, _ in runs]))
+    act = torch.as_tensor(np.stack([a[:T] for _, a in runs]))
+    first = torch.zeros(obs.shape[:2], dtype=torch.bool)
+    first[:, 0] = True
+    return obs, act, first
+
+
+def test_an_untrained_model_forecasts_as_least_squares_arx_in_its_coordinates():
+    """The forecast heads start at zero: the one-step forecast is the linear skip, ridge least squares of y_t on
+    [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over the training runs, here refitted with numpy."""
+    m, runs = _model()
+    with torch.no_grad():
+        ys = [m.coords(torch.as_tensor(o)).double().numpy() for o, _ in runs]
+    us = [((a - m.act_mean.numpy()) / m.act_std.numpy()).astype(np.float64) for _, a in runs]
+    X = np.concatenate([np.concatenate([y[1:-1], y[:-2], u[1:-1], u[:-2], np.ones((len(y) - 2, 1))], 1)
+                        for y, u in zip(ys, us)])
+    Y = np.concatenate([y[2:] for y in ys])
+    d = X.shape[1]
+    pen = np.sqrt(SMALL.anchor_ridge * len(X)) * np.eye(d)[:-1]
+    theta = np.linalg.lstsq(np.concatenate([X, pen]), np.concatenate([Y, np.zeros((d - 1, Y.shape[1]))]),
+                            rcond=None)[0]
+    obs, act, first = _batch(runs)
+    with torch.no_grad():
+        out = m.observe(obs, act, first, mode=True)
+    y, yhat = out["y"].double().numpy(), out["y_hat"].double().numpy()
+    ours = np.concatenate([y[:, 1:-1], y[:, :-2]], -1)
+    u = ((act.numpy() - m.act_mean.numpy()) / m.act_std.numpy()).astype(np.float64)
+    rows = np.concatenate([ours, u[:, 1:-1], u[:, :-2], np.ones(ours.shape[:2] + (1,))], -1)
+    np.testing.assert_allclose(yhat[:, 2:], rows @ theta, atol=2e-4)
+    # its scale is the residual spread of that fit, and wide groups are k principal components
+    assert m.M == 2 + 3 and m.coordinates_of(40) == 3 and m.coordinates_of(2) == 2
+    np.testing.assert_allclose(m.scale.numpy(), np.maximum((Y - X @ theta).std(0), 1e-3), rtol=1e-4)
+
+
+def test_persistence_is_a_special_case():
+    """Theta = [I, 0, ...] and zero heads: every imagined step repeats the last observation (in the coordinate
+    subspace of the wide group)."""
+    m, runs = _model()
+    M = m.M
+    with torch.no_grad():
+        m.lin.weight.zero_()
+        m.lin.weight[:, :M] = torch.eye(M)
+        m.lin.bias.zero_()
+        obs, act, first = _batch(runs)
+        st = m.observe(obs[:, :20], act[:, :20], first[:, :20], mode=True)["state"]
+        imagined = m.imagine(st, act[:, 19:39], samples=3)["obs"]
+        last = m.physical(m.coords(obs[:, 19]))
+    torch.testing.assert_close(imagined, last[None, :, None].expand_as(imagined), atol=1e-4, rtol=0)
+
+
+def test_the_fused_filter_is_the_plain_loop():
+    """fused.py's kernel and the step-by-step loop: the same states, samples (the same uniforms) and gradients."""
+    m, runs = _model()
+    obs, act, first = _batch(runs)
+    y, a = m.coords(obs), m.norm_action(act)
+    outs = []
+    for fused in (True, False):
+        m.fused = fused
+        m.zero_grad()
+        torch.manual_seed(5)
+        f = m.filter(y, a)
+        loss = (f["h"] ** 2).mean() + (f["post"] * torch.linspace(-1, 1, f["post"].shape[-1])).mean() + \
+            (m.innovation(f["h"], f["z"], f["inputs"]["a1"]) ** 2).mean()
+        loss.backward()
+        outs.append(({k: f[k].detach() for k in ("h", "z", "post")},
+                     {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}))
+    m.fused = True
+    for k in outs[0][0]:
+        torch.testing.assert_close(outs[0][0][k], outs[1][0][k], atol=1e-5, rtol=1e-4, msg=k)
+    assert set(outs[0][1]) == set(outs[1][1])
+    for n in outs[0][1]:
+        torch.testing.assert_close(outs[0][1][n], outs[1][1][n], atol=1e-5, rtol=1e-3, msg=n)
+
+
+def test_chunked_filtering_and_resets_match_one_pass():
+    m, runs = _model()
+    obs, act, first = _batch(runs)
+    with torch.no_grad():
+        whole = m.observe(obs, act, first, mode=True)
+        head = m.observe(obs[:, :15], act[:, :15], first[:, :15], mode=True)
+        rest = m.observe(obs[:, 15:], act[:, 15:], first[:, 15:], state=head["state"], mode=True)
+        torch.testing.assert_close(torch.cat([head["kl"], rest["kl"]], 1), whole["kl"], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(torch.cat([head["pred"], rest["pred"]], 1), whole["pred"], atol=1e-4, rtol=1e-4)
+        # a reset at step 15 (the plain loop) starts over as a fresh filter of the steps from there
+        again = first.clone()
+        again[:, 15] = True
+        restarted = m.observe(obs, act, again, mode=True)
+        fresh = m.observe(obs[:, 15:], act[:, 15:], first[:, 15:], mode=True)
+        torch.testing.assert_close(restarted["pred"][:, 15:], fresh["pred"], atol=1e-4, rtol=1e-4)
+        for t in (0, 7, 14):
+            s = m.state_after(whole, t)
+            part = m.observe(obs[:, :t + 1], act[:, :t + 1], first[:, :t + 1], mode=True)["state"]
+            for k in s:
+                torch.testing.assert_close(s[k], part[k], atol=1e-5, rtol=1e-5, msg=f"{k} at {t}")
+
+
+def test_imagination_starts_from_the_filters_one_step_forecast_and_the_branch_is_imagination():
+    m, runs = _model()
+    with torch.no_grad():  # a trained-looking model: heads away from zero
+        for head in (m.forecast_head, m.innovation_head):
+            head[-1].weight.normal_(0, 0.3)
+    obs, act, first = _batch(runs)
+    C = 16
+    with torch.no_grad():
+        whole = m.observe(obs, act, first, mode=True)
+        st = m.observe(obs[:, :C], act[:, :C], first[:, :C], mode=True)["state"]
+        img = m.imagine(st, act[:, C - 1:C + 9], mode=True)
+        torch.testing.assert_close(img["obs"][0, :, 0], whole["forecast"][:, C], atol=1e-4, rtol=1e-4)
+        # the loss's branch: the same recursion (prior modes here) from the same filtered state
+        f = m.filter(whole["y"], whole["inputs"]["a"], mode=True)
+        sample = m.sample
+        m.sample = lambda logits, mode=False: sample(logits, True)
+        try:
+            branch = imagine_branch(m, f, C)
+        finally:
+            m.sample = sample
+    torch.testing.assert_close(m.physical(branch[:, :10]), img["obs"][0], atol=1e-4, rtol=1e-4)
+
+
+def test_the_loss_trains_its_terms_and_resumes_its_scale():
+    m, runs = _model()
+    obs, act, first = _batch(runs)
+    batch = {"obs": obs, "action": act, "is_first": first}
+    m.train()
+    loss, metrics = anchored_loss(m, batch, start=10)
+    loss.backward()
+    assert {"kl_dyn", "kl_rep", "recon", "forecast", "open", "mse/open", "branch_start"} <= set(metrics)
+    assert all(np.isfinite(v) for v in metrics.values())
+    # horizons 1..30 of the branch: buckets 0 (reconstruction) to 5 (16-31)
+    assert int(m.loss_updates) == 1 and (m.loss_scale[:6] > 0).all() and (m.loss_scale[6:] == 0).all()
+    assert m.lin.weight.grad.abs().sum() > 0 and m.forecast_head[-1].weight.grad.abs().sum() > 0
+    before = m.loss_scale.clone()
+    m.eval()
+    anchored_loss(m, batch, start=10)  # validation does not move the running scale
+    torch.testing.assert_close(m.loss_scale, before)
+    growth = m.error_growth(50)
+    assert growth.shape == (50, SPEC.obs_size) and (growth >= 1).all() and (growth[0] == 1).all()
+    with pytest.raises(ValueError, match="start at step 0"):
+        anchored_loss(m, {**batch, "is_first": torch.ones_like(first)})
+    assert horizon_bucket(torch.tensor([1, 2, 3, 4, 7, 8, 63, 64, 500])).tolist() == [1, 2, 2, 3, 3, 4, 6, 7, 7]
+
+
+def test_the_design_flag_and_old_checkpoints():
+    assert ModelConfig().design == "anchored"
+    assert ModelConfig(kind="transformer").design == "dreamer" and ModelConfig(stochastic="gaussian").design == "dreamer"
+    with pytest.raises(ValueError, match="anchored design"):
+        ModelConfig(design="anchored", stochastic="none")
+    with pytest.raises(ValueError, match="anchor_start"):
+        ModelConfig(anchor_start=(1, 5))
+    with pytest.raises(ValueError, match="bfloat16"):
+        RunConfig(train=TrainConfig(precision="bfloat16"))
+    old = to_dict(RunConfig(model=ModelConfig(design="dreamer")))
+    del old["model"]["design"]  # a configuration saved before the field existed
+    for k in [k for k in old["model"] if k.startswith("anchor") or k == "open_loop"]:
+        del old["model"][k]
+    assert run_config_from_dict(old).model.design == "dreamer"
+    assert WorldModel(ModelConfig(), SPEC).cfg.design == "dreamer"
+
+
+def test_the_one_node_straight_through_sample_is_latents_sample():
+    cfg = ModelConfig(stoch=6, classes=7)
+    logits = torch.randn(5, 3, 42, requires_grad=True)
+    weights = torch.randn(5, 3, 42)
+    from worldmodel.model import latent
+    got = []
+    for fn in (latent.sample, latent.sample_straight_through):
+        torch.manual_seed(2)
+        z = fn(logits, cfg)
+        (grad,) = torch.autograd.grad((z * weights).sum(), logits)
+        got.append((z.detach(), grad))
+    torch.testing.assert_close(got[0][0], got[1][0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(got[0][1], got[1][1], atol=1e-6, rtol=1e-5)
+    assert torch.equal(got[1][0].unflatten(-1, (6, 7)).sum(-1), torch.ones(5, 3, 6))  # exactly one-hot
+    mode = latent.sample_straight_through(logits, cfg, mode=True)
+    assert torch.equal(mode.unflatten(-1, (6, 7)).argmax(-1), logits.unflatten(-1, (6, 7)).argmax(-1))
