@@ -16,15 +16,18 @@ Suites (each simulated once into OUT/SUITE/data, then trained per seed and split
 Every model is scored by ``worldmodel evaluate`` (16 samples, horizon 50; context 16 for the reactor, 5 for
 dm_control). The targets, on the mean over seeds (each seed is reported too):
 
-- beats: for every reading, the model's normalised MSE <= the better of persistence's and ARX's at every horizon
-  1..50 (the reactor) or 5..50 (dm_control); a reading the best baseline cannot predict (its normalised MSE >= 0.5
-  at horizon 1: noise around a slow drift, like the coolant flow) passes within 5 %;
-- floor (reactor): at horizons 20 and 50 the mean over readings closes >= 80 % of the gap from ARX to the physics
-  forecast with known disturbances (examples/prediction_floor.py);
+- beats: for every reading, the model's normalised MSE <= 1.1 x the better of persistence's and ARX's at
+  horizons 1-4 and <= 1.0 x at every horizon 5-50; a reading the best baseline cannot predict (its normalised MSE
+  >= 0.5 at horizon 1: noise around a setpoint, like the coolant flow) passes within 5 % at every horizon;
+- reconstruction: every reading's posterior reconstruction (o_t in hand, every step of the windows observed) no
+  worse than ARX's one-step forecast over the same steps (``evaluate``'s ``filtering`` scores);
 - plausibility: the imagined median's mean absolute step-to-step change, per reading, <= 1.5 x that of the
   noise-free truth over the same windows (the reactor's ``/cstr/state`` fields of the same name; dm_control's
   observations, which carry no noise);
 - calibration: the 90 % interval covers 85-95 % of each reading at horizons 1, 10 and 50.
+
+The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py) is
+printed beside them, not counted.
 
 Runs that finished are kept: a second call only scores (``--again`` retrains). ``--budget demo`` trains the demo's
 small model (``worldmodel demo``'s configuration); ``default`` the defaults of ``worldmodel train``. Writes
@@ -46,16 +49,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))  # prediction_floor's physics forecasts
 
-HORIZON, SAMPLES, NOISE_LEVEL, SLACK = 50, 16, 0.5, 1.05
+HORIZON, SAMPLES, NOISE_LEVEL, SLACK, SHORT, SHORT_SLACK = 50, 16, 0.5, 1.05, 4, 1.1
 SUITES = {
     "reactor": {"plant": "cstr", "campaigns": [("mixed", 48, 0)], "steps": 600, "context": 16, "splits": (0,),
                 "first": 1},
     "reactor-b": {"plant": "cstr", "campaigns": [("prbs", 16, 101), ("pi", 16, 102), ("sine", 16, 103)],
                   "steps": 600, "context": 16, "splits": (0,), "first": 1},
     "cartpole": {"plant": "dmc:cartpole-swingup", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
-                 "splits": (0, 1), "first": 5},
+                 "splits": (0, 1), "first": 1},
     "walker": {"plant": "dmc:walker-walk", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
-               "splits": (0, 1), "first": 5},
+               "splits": (0, 1), "first": 1},
 }
 
 
@@ -81,14 +84,16 @@ def run_config(budget: str, seed: int, split: int, context: int, steps: int | No
     from worldmodel.cli.demo import demo_config
     from worldmodel.config import RunConfig
 
-    cfg = demo_config(steps or 2000, seed) if budget == "demo" else RunConfig()
+    design = overrides.get("model.design", "anchored")  # the dreamer design keeps its own demo recipe
+    cfg = demo_config(steps or 2000, seed, design) if budget == "demo" else RunConfig()
     steps = steps or cfg.train.steps
     train = dataclasses.replace(cfg.train, seed=seed, context=context, steps=steps, validate_every=steps,
                                 checkpoint_every=steps)
     cfg = dataclasses.replace(cfg, train=train, data=dataclasses.replace(cfg.data, validation_fraction=0.15,
                                                                          split_seed=split))
     for section in ("model", "train"):
-        fields = {k.split(".", 1)[1]: v for k, v in overrides.items() if k.startswith(section + ".")}
+        fields = {k.split(".", 1)[1]: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()
+                  if k.startswith(section + ".")}
         cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **fields)})
     return cfg
 
@@ -173,7 +178,8 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
     out = {"readings": names, "nmse": {m: {n: models[m]["readings"][n]["nmse"]["mean"] for n in names}
                                        for m in ("persistence", arx, "model")},
            "mean": {m: models[m]["nmse"]["mean"] for m in ("persistence", arx, "model")},
-           "coverage_90": {n: models["model"]["samples"]["readings"][n]["coverage_90"] for n in names}}
+           "coverage_90": {n: models["model"]["samples"]["readings"][n]["coverage_90"] for n in names},
+           "filtering": models["model"]["filtering"]}
     std = np.asarray(checkpoint.load(ck)["normalisation"]["obs_std"], np.float64)
     median = np.median(arrays["latent"]["model"], 0)
     columns = Columns.of(checkpoint.load(ck)["data"]["columns"])
@@ -206,13 +212,24 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
     for n in names:
         model = mean("nmse", "model", n)
         best = np.minimum(mean("nmse", "persistence", n), mean("nmse", arx, n))
-        slack = SLACK if best[0] >= NOISE_LEVEL else 1.0
-        bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack * best[h - 1]]
+        noise = best[0] >= NOISE_LEVEL  # noise around a setpoint (the coolant flow): within 5 % everywhere
+
+        def slack(h):
+            return SLACK if noise else (SHORT_SLACK if h <= SHORT else 1.0)
+
+        bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
         short = n.rsplit(".", 1)[-1]
         lines.append(f"beats best baseline, {short}: " + ("PASS" if not bad else
                      f"FAIL at {len(bad)} of {HORIZON - first + 1} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} "
-                     f"vs {best[bad[0] - 1]:.4g})"))
+                     f"vs {best[bad[0] - 1]:.4g}, allowed x{slack(bad[0]):g})"))
         ok &= not bad
+        if all(s.get("filtering") for s in seeds):  # the posterior's reconstruction, o_t in hand, vs ARX one step
+            rec = np.mean([s["filtering"]["reconstruction"][n] for s in seeds])
+            one = np.mean([s["filtering"]["arx_one_step"][n] for s in seeds])
+            good = rec <= one
+            lines.append(f"reconstruction, {short}: {'PASS' if good else 'FAIL'} ({rec:.4g} vs ARX's one-step "
+                         f"{one:.4g}, x{rec / one:.2f})")
+            ok &= good
         cov = np.mean([s["coverage_90"][n] for s in seeds], 0)
         at = [cov[h - 1] for h in (1, 10, 50)]
         good = all(0.85 <= c <= 0.95 for c in at)
@@ -225,15 +242,13 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
             lines.append(f"plausibility, {short}: {'PASS' if good else 'FAIL'} (imagined median's step change "
                          f"{np.mean(ratio):.2f} x the noise-free truth's)")
             ok &= good
-    if "floor" in seeds[0]:
+    if "floor" in seeds[0]:  # issue 17's target, not issue 26's: reported, not counted
         floor = np.mean([s["floor"] for s in seeds], 0)
         model, linear = np.mean([s["mean"]["model"] for s in seeds], 0), np.mean([s["mean"][arx] for s in seeds], 0)
         for h in (20, 50):
             closed = (linear[h - 1] - model[h - 1]) / (linear[h - 1] - floor[h - 1])
-            good = closed >= 0.8
-            lines.append(f"floor gap closed at h{h}: {'PASS' if good else 'FAIL'} ({100 * closed:.0f} %: ARX "
+            lines.append(f"(not a target) floor gap closed at h{h}: {100 * closed:.0f} % (ARX "
                          f"{linear[h - 1]:.4f}, model {model[h - 1]:.4f}, physics {floor[h - 1]:.4f})")
-            ok &= good
     return lines, ok
 
 

@@ -32,6 +32,8 @@ def _ok(res):
 
 def _train(data, out, steps=20, validation_fraction=0.25, **model):
     """A tiny real training run (in-process: the console script's start-up would double this file's time)."""
+    if model.get("stochastic", "categorical") != "categorical" or model.get("kind", "rssm") != "rssm":
+        model.setdefault("design", "dreamer")  # the only design with these dynamics
     cfg = RunConfig(dataclasses.replace(TINY, **model), DataConfig(validation_fraction=validation_fraction),
                     TrainConfig(steps=steps, batch=8, seq=16, lr=1e-3, warmup=5, context=C, horizons=(1, 5),
                                 validate_every=steps, checkpoint_every=steps))
@@ -57,7 +59,7 @@ def setup(tmp_path_factory):
 
 def test_report_schema_and_configuration(setup):
     root, data, _, res, report = setup
-    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 3
+    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 4
     assert report["config"] | {"arx": None} == {"context": C, "horizon": H, "samples": K, "seed": 0,
                                                 "windows_per_run": 4, "lab_threshold": 0.1, "min_runs": 2,
                                                 "observation_noise": True, "arx": None, "device": "cpu"}
@@ -180,7 +182,10 @@ def test_world_model_scores_are_consistent(setup):
         assert set(s["channels"]) == {"/cstr/sensors", "/cstr/spectrum"}
     # a deterministic state (--stochastic none) gives K equal latent samples; the categorical RSSM and ARX spread
     assert max(report["models"]["gru"]["samples"]["latent_sharpness"]["mean"]) < 1e-4  # float rounding only
-    assert min(report["models"]["rssm"]["samples"]["latent_sharpness"]["mean"]) > 1e-3
+    # (the anchored design's first forecast is its filtered state's, before any prior sample: it spreads only as
+    # much as the samples' posteriors differ; from the second step on its prior samples' innovations spread it)
+    rssm_spread = report["models"]["rssm"]["samples"]["latent_sharpness"]["mean"]
+    assert rssm_spread[0] > 1e-4 and min(rssm_spread[1:]) > 1e-3
     # the samples scored carry each reading's one-step error on the context as noise: the GRU's spread is that
     # noise alone (a K-sample standard deviation falls short of sigma by a few %), the RSSM's at least as much
     for name in ("gru", "rssm"):

@@ -150,6 +150,17 @@ class ARX:
         out = y[:, :, context:] * self.obs_std + self.obs_mean
         return out if samples else out[0]
 
+    def one_step(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """One-step forecasts with the measured regressors at every step: obs (N, T, O), action (N, T, A) physical
+        -> (N, T, O) physical, y_t from y_{t-1} .. y_{t-p} and u_{t-1} .. u_{t-q}; NaN for t < max(p, q)."""
+        y = (np.asarray(obs, np.float64) - self.obs_mean) / self.obs_std
+        u = (np.asarray(action, np.float64) - self.act_mean) / self.act_std
+        out = np.full(y.shape, np.nan)
+        m = max(self.p, self.q)
+        for i in range(len(y)):
+            out[i, m:] = _regressors(y[i], u[i], self.p, self.q) @ self.theta
+        return out * self.obs_std + self.obs_mean
+
     def _step(self, y: np.ndarray, u: np.ndarray, t: int, K: int, N: int) -> None:
         """y[:, :, t] from the p earlier steps of y (K, N, T, O) and the q earlier actions u (N, T, A)."""
         p, q = self.p, self.q

@@ -13,13 +13,17 @@ predictive mean, the average of the K samples (with K = 1: the mode rollout, the
 step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
 the samples scored (coverage, CRPS, sharpness) add Gaussian noise of the one-step errors on the context, with
 their covariance across dimensions (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
-ARX samples add its Gaussian one-step residual noise; persistence has no distribution.
+The anchored design's noise at horizon k is that one-step error times the model's own error growth from
+horizon 1 to k (``AnchoredWorldModel.error_growth``, from its training on its own rollouts): its samples spread
+less than its forecast errs. ARX samples add its Gaussian one-step residual noise; persistence has no
+distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
 (:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
 training split), and the headline ``nmse`` is the mean over readings, each weighted alike.
 
-``metrics.json`` (schema ``worldmodel-evaluation`` version 3: ``nmse`` is the mean over readings, the mean over
+``metrics.json`` (schema ``worldmodel-evaluation`` version 4: world models' ``filtering`` scores, and the anchored
+design's samples carry its horizon-scaled noise; version 3: ``nmse`` is the mean over readings, the mean over
 dimensions that version 2 called ``nmse`` is ``nmse_dims``, and ``readings`` are new; version 2: coverage, CRPS
 and sharpness of world models include the observation noise, which version 1 left out; H lists are indexed by
 horizon h - 1, "spread"
@@ -33,11 +37,13 @@ over horizons 1..H)::
               channels {topic: [first, end) dimension range}, readings {name "topic.field": {columns [first,
               end), components (1 for a scalar), explained}}, train_runs, heldout_runs (names),
               runs_evaluated, windows [{run, start}], training_split_matches_checkpoint
-    checkpoints: [{name, path, step, model {kind, stochastic, deter, stoch, classes}, train_steps}]
+    checkpoints: [{name, path, step, model {design, kind, stochastic, deter, stoch, classes}, train_steps}]
     versions: worldmodel, plants, torch, numpy, matplotlib, python
     models:   {name: {
         kind:         "world_model" | "persistence" | "arx"
-        world models: point ("mean of samples" | "mode rollout"), nmse_mode (spread of the mode rollout's)
+        world models: point ("mean of samples" | "mode rollout"), nmse_mode (spread of the mode rollout's),
+                      filtering {reconstruction, forecast (null for the dreamer design), arx_one_step: {reading:
+                      normalised MSE over the steps after the context, every step observed}} (``filtering_scores``)
         nmse:         spread of the point prediction's normalised MSE, the mean over readings (each alike),
                       plus per_run (R x H)
         nmse_dims:    the same, the mean over observation dimensions
@@ -82,7 +88,7 @@ from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
 from .scoring import json_numbers, json_spread, score
 
-SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 3
+SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 4
 _MAX_SAMPLE_BYTES = 2 << 30
 """Largest sample array (K x N x H x O float32) the evaluator holds per model."""
 
@@ -226,7 +232,38 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     factor = (v * np.sqrt(np.clip(w, 0, None))).astype(np.float32)  # factor @ factor.T = E^T E / M
     noise = np.sqrt(np.mean(np.square(errors), 0))
     eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
-    return latent.mean(0), latent + eps @ factor.T, mode, latent, noise
+    added = eps @ factor.T
+    if hasattr(model, "error_growth"):  # the anchored design: its error grows with the horizon beyond its spread
+        added *= model.error_growth(H).astype(np.float32)
+    return latent.mean(0), latent + added, mode, latent, noise
+
+
+@torch.no_grad()
+def filtering_scores(model, obs: np.ndarray, act: np.ndarray, context: int, arx: ARX, std: np.ndarray, runs,
+                     fitted) -> dict:
+    """How well the model holds the present: with every step of the windows observed (obs (N, T, O), act (N, T,
+    A) physical), each reading's normalised MSE over the steps after the context of its posterior reconstruction
+    (o_t in hand), of its one-step forecast while filtering (the anchored design's y^_t, before o_t; None for
+    the dreamer design, which has none), and of ARX's one-step forecast (measured regressors), each the mean over
+    runs. Returns {"reconstruction", "forecast", "arx_one_step": {reading: value}}."""
+    device = model.obs_mean.device
+    o = torch.as_tensor(obs, device=device)
+    a = torch.as_tensor(act, device=device)
+    first = torch.zeros(o.shape[:2], dtype=torch.bool, device=device)
+    first[:, 0] = True
+    out = model.observe(o, a, first, mode=True)
+    later = slice(context, None)
+    truth = obs[:, later]
+
+    def score(pred):
+        err = readings.squared_error(pred[:, later], truth, fitted, std).mean(1)  # (N, R)
+        by_run = metrics.per_run(err, runs).mean(0)
+        return {r.name: float(v) for r, v in zip(fitted, by_run)}
+
+    forecast = out.get("forecast")
+    return {"reconstruction": score(out["pred"].float().cpu().numpy()),
+            "forecast": None if forecast is None else score(forecast.float().cpu().numpy()),
+            "arx_one_step": score(arx.one_step(obs, act))}
 
 
 def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: EvalConfig, progress: bool = True,
@@ -307,7 +344,8 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
         entries[ck.name] = {"kind": "world_model", **score(point, smp, truth, std, runs, channels,
                                                            cfg.lab_threshold, fitted, latent, noise),
                             "point": "mean of samples" if smp is not None else "mode rollout",
-                            "nmse_mode": json_spread(mode_by_run)}
+                            "nmse_mode": json_spread(mode_by_run),
+                            "filtering": filtering_scores(ck.model, obs, act, context, arx, std, runs, fitted)}
         bar.update(1)
     bar.close()
     report = {
@@ -361,7 +399,8 @@ def _fit_arx(data: Dataset, cfg: EvalConfig, context: int) -> tuple[ARX, dict]:
 def _checkpoint_entry(ck: Loaded) -> dict:
     m = ck.state["config"]["model"]
     return {"name": ck.name, "path": ck.path, "step": int(ck.state.get("step", -1)),
-            "model": {k: m.get(k) for k in ("kind", "stochastic", "deter", "stoch", "classes")},
+            "model": {k: m.get(k, "dreamer" if k == "design" else None)
+                      for k in ("design", "kind", "stochastic", "deter", "stoch", "classes")},
             "train_steps": ck.state["config"]["train"].get("steps")}
 
 
