@@ -34,16 +34,21 @@ def add_demo(sub) -> None:
                         "threshold for one false alarm a day rests well on 200 h)")
     p.add_argument("--workers", type=positive_int, default=2, help="worker processes")
     p.add_argument("--seed", type=nonneg_int, default=0, help="campaign and training seed")
+    p.add_argument("--design", choices=("anchored", "dreamer"), default="anchored",
+                   help="the world model trained: anchored (the forecast starts from the last measurement) or "
+                        "dreamer (DreamerV3's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def demo_config(train_steps: int, seed: int):
-    """A small model that learns the reactor in minutes on a laptop CPU."""
+def demo_config(train_steps: int, seed: int, design: str = "anchored"):
+    """A small model that learns the reactor in minutes on a laptop CPU: the anchored design (its learning rate
+    3e-4), or the dreamer design with the recipe it had before (5e-4)."""
     from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
-    model = ModelConfig(deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
+    model = ModelConfig(design=design, deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
                         decoder_units=128)
-    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=5e-4, warmup=100, seed=seed,
+    lr = 3e-4 if design == "anchored" else 5e-4
+    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=lr, warmup=100, seed=seed,
                         validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
                         horizons=(1, 5, 10, 20))
     return RunConfig(model, DataConfig(validation_fraction=0.15), train)
@@ -66,9 +71,9 @@ def cmd_demo(args) -> int:
           "--out", str(args.out), "--fault", "random", "--workers", str(args.workers), "--overwrite", *quiet])
     print("[2/6] what was recorded:")
     _run(["info", str(args.out)], check=False)  # a warning about a recording is printed, not fatal here
-    cfg = demo_config(args.train_steps, args.seed)
-    print(f"[3/6] training a small RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x{cfg.model.classes} "
-          f"categorical) for {args.train_steps} steps into {args.model_out}")
+    cfg = demo_config(args.train_steps, args.seed, args.design)
+    print(f"[3/6] training a small {cfg.model.design} RSSM ({cfg.model.deter} deter, {cfg.model.stoch}x"
+          f"{cfg.model.classes} categorical) for {args.train_steps} steps into {args.model_out}")
     data = load([args.out], cfg.data, cfg.train.seq)
     if args.model_out.exists():
         shutil.rmtree(args.model_out)

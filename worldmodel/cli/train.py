@@ -9,15 +9,15 @@ import sys
 from pathlib import Path
 
 from worldmodel import outputs, progress
-from worldmodel.config import (LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS, STOCHASTIC_KINDS,
-                               DataConfig, ModelConfig, RunConfig, TrainConfig)
+from worldmodel.config import (DESIGNS, LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS,
+                               STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig)
 
 from .args import (DEVICE_HELP, device, nonneg_float, nonneg_int, open_fraction, positive_float, positive_int,
                    usage_error)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
-    "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
+    "design": ("model", "design"), "open_loop": ("model", "open_loop"), "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
     "hidden": ("model", "hidden"), "stoch": ("model", "stoch"), "classes": ("model", "classes"),
     "obs_loss": ("model", "obs_loss"), "kl_dyn": ("model", "kl_dyn"), "kl_rep": ("model", "kl_rep"),
     "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
@@ -33,9 +33,15 @@ _FLAGS = {
 }
 
 
+_DREAMER_ONLY = ("obs_loss", "recon_weighting", "decoder_action", "decoder_basis", "decoder_symlog", "prior_recon")
+_ANCHORED_ONLY = ("open_loop",)
+
+
 def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a world model on recordings",
-                       description="Train a DreamerV3-style world model on MCAP recordings. Writes OUT/checkpoint.pt, "
+                       description="Train a world model on MCAP recordings: by default the anchored RSSM (its "
+                                   "forecast starts from the last measurement; trained on its own open-loop "
+                                   "rollouts), or with --design dreamer DreamerV3's. Writes OUT/checkpoint.pt, "
                                    "OUT/metrics.jsonl and OUT/config.json. Runs under torchrun for data-parallel "
                                    "training.")
     p.add_argument("data", nargs="+", type=Path, help="recordings: .mcap files or folders")
@@ -59,6 +65,12 @@ def add_train(sub) -> None:
                    help="after the warm-up: constant (default, as DreamerV3) or cosine (decays to 5%% of --lr by "
                         "the last step; finer reconstructions)")
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of weights and batches (default 0)")
+    p.add_argument("--design", choices=DESIGNS, default=None,
+                   help="anchored (default: the last observation enters the recurrence, a least-squares linear "
+                        "skip, the forecast decoded as its correction, open-loop training) or dreamer (DreamerV3's "
+                        "world model, the default of --model transformer and of non-categorical latents)")
+    p.add_argument("--open-loop", type=nonneg_float, default=None, metavar="W",
+                   help="anchored: weight of the open-loop imagination term (default 1; 0: none)")
     p.add_argument("--model", choices=MODEL_KINDS, default=None, help="latent dynamics (default rssm)")
     p.add_argument("--stochastic", choices=STOCHASTIC_KINDS, default=None,
                    help="stochastic state: categorical (default), gaussian, none")
@@ -106,6 +118,16 @@ def _config(args, base: RunConfig) -> RunConfig:
         value = getattr(args, flag)
         if value is not None:
             sections[section][name] = tuple(value) if isinstance(value, list) else value
+    model = sections["model"]
+    if "design" not in model and ("kind" in model or "stochastic" in model):
+        model["design"] = None  # the design these dynamics have (ModelConfig.design)
+    design = model.get("design", base.model.design) or \
+        ModelConfig(kind=model.get("kind", base.model.kind), stochastic=model.get("stochastic", "categorical")).design
+    other = {"anchored": _DREAMER_ONLY, "dreamer": _ANCHORED_ONLY}[design]
+    given = [f"--{flag.replace('_', '-')}" for flag in other if getattr(args, flag) is not None]
+    if given:
+        raise usage_error("train", f"{', '.join(given)} applies to --design "
+                                   f"{'dreamer' if design == 'anchored' else 'anchored'} only")
     try:
         return RunConfig(model=dataclasses.replace(base.model, **sections["model"]),
                          data=dataclasses.replace(base.data, **sections["data"]),

@@ -1,8 +1,9 @@
 """The world model's standard work, timed: what ``worldmodel bench`` and benchmarks/bench_worldmodel.py print.
 
 Standard work: obs 8, action 2, deter 256, hidden 256, 32 x 32 categorical, MLP decoder 2 x 256. One training
-step = forward, backward and AdamW step on a batch of 16 sequences x 50 steps. Imagination = 1000 trajectories
-x 50 steps from posterior states, decoded to observations.
+step = forward, backward and AdamW step on a batch of 16 sequences x 50 steps (the anchored design: its filter
+and its open-loop branch, fitted first to random runs). Imagination = 1000 trajectories x 50 steps from
+posterior states, decoded to observations.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import torch
 from worldmodel import __version__
 from worldmodel.config import ModelConfig
 from worldmodel.model.loss import world_model_loss
-from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.model.designs import make_model, prepare
+from worldmodel.model.world_model import DataSpec
 from worldmodel.results import cpu_model
 
 from .allocator import keep_freed_memory
@@ -27,12 +29,18 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, precision: str = "auto") -> dict:
-    """Medians of ``repeats`` timed training steps and imaginations (after ``warmup``), with matmul operands of
-    type ``precision`` (see ``WorldModel.set_precision``; 'auto' is reported as the one it chose)."""
+def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, precision: str = "auto",
+                  design: str = "anchored") -> dict:
+    """Medians of ``repeats`` timed training steps and imaginations (after ``warmup``), of the model of ``design``
+    with matmul operands of type ``precision`` (see ``WorldModel.set_precision``; 'auto' is reported as the one
+    it chose)."""
     keep_freed_memory()
     torch.manual_seed(0)
-    model = WorldModel(ModelConfig(), DataSpec((("obs", 8),), 2)).set_precision(precision, device).to(device)
+    model = make_model(ModelConfig(design=design), DataSpec((("obs", 8),), 2)).set_precision(precision, device)
+    g = torch.Generator().manual_seed(1)
+    prepare(model, [(torch.randn(200, 8, generator=g).numpy(), torch.randn(200, 2, generator=g).numpy())
+                    for _ in range(4)])
+    model = model.to(device)
     opt = make_optimizer(model, lr=1e-4)
     B, T = 16, 50
     batch = {"obs": torch.randn(B, T, 8, device=device), "action": torch.randn(B, T, 2, device=device),
@@ -71,7 +79,7 @@ def standard_work(repeats: int = 20, device: str = "cpu", warmup: int = 5, preci
         "imagine_s": round(statistics.median(imag), 4),
         "train_step_ms_all": [round(1e3 * s, 2) for s in steps],
         "imagine_s_all": [round(s, 4) for s in imag],
-        "precision": model.precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "design": model.design, "precision": model.precision, "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
         "cpu": cpu_model(), "worldmodel": __version__,
         "parameters": sum(p.numel() for p in model.parameters()),
     }
