@@ -225,3 +225,50 @@ def test_the_one_node_straight_through_sample_is_latents_sample():
     assert torch.equal(got[1][0].unflatten(-1, (6, 7)).sum(-1), torch.ones(5, 3, 6))  # exactly one-hot
     mode = latent.sample_straight_through(logits, cfg, mode=True)
     assert torch.equal(mode.unflatten(-1, (6, 7)).argmax(-1), logits.unflatten(-1, (6, 7)).argmax(-1))
+
+
+def test_a_checkpoint_from_before_the_designs_loads_as_the_dreamer_design(tmp_path):
+    """A checkpoint whose configuration has no design (and none of the anchored fields) was made by the DreamerV3
+    model: it loads as it and predicts what it predicted."""
+    from worldmodel.config import DataConfig
+    from worldmodel.training import checkpoint
+    from worldmodel.training.trainer import load_model
+
+    m = WorldModel(dataclasses.replace(SMALL, design="dreamer"), SPEC)
+    cfg = to_dict(RunConfig(model=dataclasses.replace(SMALL, design="dreamer"), data=DataConfig()))
+    for k in [k for k in cfg["model"] if k == "design" or k.startswith("anchor") or k == "open_loop"]:
+        del cfg["model"][k]
+    checkpoint.save(tmp_path / "old.pt", {"model": m.state_dict(), "config": cfg, "step": 0,
+                                          "data": {"spec": SPEC.to_dict()}})
+    loaded, state = load_model(tmp_path / "old.pt")
+    assert type(loaded).__name__ == "WorldModel" and loaded.cfg.design == "dreamer"
+    for k, v in m.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v)
+
+
+def test_the_one_node_blocks_are_the_recorded_ones():
+    """layers.mlp_one_node and gru.gru_step_one_node: the values and gradients of the op-by-op versions."""
+    from worldmodel.model.gru import GRUCell, gru_step_one_node
+    from worldmodel.model.layers import mlp, mlp_one_node
+
+    torch.manual_seed(0)
+    net = mlp(7, 5, 2, 11)
+    gru, norm = torch.nn.Linear(6 + 4, 12, bias=False), torch.nn.LayerNorm(12)
+    with torch.no_grad():
+        norm.weight.normal_(1, 0.2)
+        norm.bias.normal_(0, 0.2)
+    x, xg, h = torch.randn(9, 7), torch.randn(9, 6), torch.randn(9, 4)
+    params = [*net.parameters(), gru.weight, norm.weight, norm.bias]
+    got = []
+    for one_node in (False, True):
+        xi, xgi, hi = (v.clone().requires_grad_() for v in (x, xg, h))
+        y = mlp_one_node(net, xi) if one_node else net(xi)
+        h2 = gru_step_one_node(gru, norm, xgi, hi) if one_node else \
+            GRUCell(gru.weight, norm.weight, norm.bias, norm.eps)(xgi, hi)
+        loss = (y * torch.arange(5.0)).sum() + (h2 * torch.linspace(-1, 2, 4)).sum()
+        grads = torch.autograd.grad(loss, [xi, xgi, hi, *params])
+        got.append((y.detach(), h2.detach(), grads))
+    torch.testing.assert_close(got[0][0], got[1][0])
+    torch.testing.assert_close(got[0][1], got[1][1])
+    for a, b in zip(got[0][2], got[1][2]):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)

@@ -33,6 +33,8 @@ import torch.nn.functional as F
 
 from . import latent
 from .anchored import LOSS_BUCKETS, AnchoredWorldModel, horizon_bucket
+from .gru import gru_step_one_node
+from .layers import block_one_node, mlp_one_node
 from .world_model import symlog
 
 SCALE_DECAY = 0.99
@@ -58,15 +60,20 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int) -> torch.Tens
     y, A1, A2 = inp["y"], inp["a1"], inp["a2"]
     T = y.shape[1]
     h, z, y1, y2 = f["h"][:, start - 1], f["z"][:, start - 1], y[:, start - 1], y[:, start - 2]
-    cell = model.cell()
     feedback_forecast = model.cfg.anchor_feedback == "forecast"
+    # the step as ``imagine`` takes it, each block one autograd node (layers.mlp_one_node, gru.gru_step_one_node)
+    M = model.M
+    W_lin = model.lin.weight
+    lin_a = F.linear(torch.cat([A1[:, start:], A2[:, start:]], -1), W_lin[:, 2 * M:], model.lin.bias)  # (B, n, M)
+    W_y1, W_y2 = W_lin[:, :M].t(), W_lin[:, M:2 * M].t()
     preds = []
-    for t in range(start, T):
+    for k, t in enumerate(range(start, T)):
         a1 = A1[:, t]
-        lin = model.linear(y1, y2, a1, A2[:, t])
-        h = cell(model.core_input(z, a1, y1), h)
-        z = model.sample(model.prior(h))
-        y_hat = model.forecast(h, a1, lin)
+        lin = torch.addmm(torch.addmm(lin_a[:, k], y1, W_y1), y2, W_y2)
+        h = gru_step_one_node(model.gru, model.gru_norm, block_one_node(model.img_in, torch.cat([z, a1, y1], -1)),
+                              h)
+        z = model.sample(mlp_one_node(model.prior_net, h))
+        y_hat = lin + model.scale * mlp_one_node(model.forecast_head, torch.cat([h, a1], -1))
         preds.append(y_hat)
         y2, y1 = y1, y_hat if feedback_forecast else y_hat + model.innovation(h, z, a1).detach()
     return torch.stack(preds, 1)

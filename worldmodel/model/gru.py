@@ -12,6 +12,9 @@ backward differentiates these lines), and both imagination loops. Shapes: B batc
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
+
+aten = torch.ops.aten
 
 
 def folded_bias(norm_b: torch.Tensor) -> torch.Tensor:
@@ -48,3 +51,47 @@ class GRUCell:
     def __call__(self, x: torch.Tensor, h: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """h_t (B, D) from x_t (B, Hid) and h_{t-1} (B, D), written into ``out`` where given."""
         return self.update(self.gates(torch.cat([x, h], -1) @ self.weight_t)[0], h, out=out)
+
+
+class _GRUStep(torch.autograd.Function):
+    """h_t (B, D) of x_t (B, Hid), h_{t-1} (B, D), the GRU weight W (3D, Hid + D) and its LayerNorm's weight and
+    (unfolded) bias (3D,) as one autograd node; the backward differentiates ``GRUCell``'s lines by hand:
+
+        h = h_in + u (c - h_in),  c = tanh(r g_c),  r, u = sigmoid(g_r), sigmoid(g_u - 1)
+        dh_in = dh (1 - u) + [x, h_in]'s share of dg W,  dg_u = dh (c - h_in) u (1 - u),
+        dg_c = dh u (1 - c^2) r,  dg_r = dh u (1 - c^2) g_c r (1 - r)
+    """
+
+    @staticmethod
+    def forward(ctx, x, h, W, norm_w, norm_b, eps):
+        D = h.shape[-1]
+        xh = torch.cat([x, h], -1)
+        g = xh @ W.t()
+        gn, mean, rstd = torch.native_layer_norm(g, (3 * D,), norm_w, folded_bias(norm_b), eps)
+        s = torch.sigmoid(gn)
+        r, u = s[:, :D], s[:, 2 * D:]
+        c = torch.tanh(r * gn[:, D:2 * D])
+        ctx.save_for_backward(xh, W, g, gn, mean, rstd, s, c, norm_w, norm_b)
+        ctx.eps = eps
+        return torch.lerp(h, c, u)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dh_out):
+        xh, W, g, gn, mean, rstd, s, c, norm_w, norm_b = ctx.saved_tensors
+        D = dh_out.shape[-1]
+        Hid = xh.shape[-1] - D
+        h = xh[:, Hid:]
+        r, u = s[:, :D], s[:, 2 * D:]
+        dc = dh_out * u
+        d_rc = dc * (1 - c * c)
+        d_gn = torch.cat([d_rc * gn[:, D:2 * D] * r * (1 - r), d_rc * r, dh_out * (c - h) * u * (1 - u)], -1)
+        d_g, d_w, d_b = aten.native_layer_norm_backward(d_gn, g, (3 * D,), mean, rstd, norm_w,
+                                                        folded_bias(norm_b), [True, True, True])
+        d_xh = d_g @ W
+        return d_xh[:, :Hid], d_xh[:, Hid:] + dh_out * (1 - u), d_g.t() @ xh, d_w, d_b, None
+
+
+def gru_step_one_node(gru: torch.nn.Linear, norm: torch.nn.LayerNorm, x: torch.Tensor, h: torch.Tensor):
+    """``GRUCell``'s h_t (B, D) of x_t (B, Hid) and h_{t-1} (B, D) as one autograd node (``_GRUStep``)."""
+    return _GRUStep.apply(x, h, gru.weight, norm.weight, norm.bias, norm.eps)
