@@ -119,6 +119,10 @@ class ModelConfig:
     its normalised columns on the training split (0: column by column)."""
     anchor_ridge: float = 1e-4
     """anchored: ridge penalty of the linear skip's least squares, per training row (standardised regressors)."""
+    anchor_skip_trainable: bool = False
+    """anchored: the linear skip stays its least-squares fit (True: trained with the rest after it; on the reactor
+    that made the coupled jacket and coolant-inlet readings drift 50 steps out: 0.07 and 0.09 against 0.03 and
+    0.05 fixed, the mean of 3 and 2 seeds, docs/results.md)."""
     anchor_huber: float = 3.0
     """anchored: errors beyond this many typical errors of their reading and horizon weigh linearly, not
     quadratically (``model/anchored_loss.py``)."""

@@ -86,6 +86,7 @@ class AnchoredWorldModel(nn.Module):
         self.register_buffer("error_q90", torch.zeros(LOSS_BUCKETS, M))
         """The running 90 % quantile of the absolute errors per horizon bucket and coordinate (``error_growth``)."""
         self.lin = nn.Linear(2 * M + 2 * A, M)
+        self.lin.requires_grad_(cfg.anchor_skip_trainable)
         self.img_in = LinearNormAct(Z + A + M, Hid)
         self.gru = nn.Linear(Hid + D, 3 * D, bias=False)
         self.gru_norm = nn.LayerNorm(3 * D)
