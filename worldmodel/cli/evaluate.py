@@ -156,6 +156,13 @@ def table(report: dict) -> str:
     for name, m in report["models"].items():
         if m["kind"] == "world_model" and arx is not None:
             lines.append(verdict(report, name, arx))
+            lines.append(verdict_best(report, name, arx))
+            if m.get("filtering"):
+                f = m["filtering"]
+                parts = [f"{short} x{f['reconstruction'][full] / f['arx_one_step'][full]:.2f}"
+                         for full, short in _reading_names(report).items() if f["arx_one_step"][full]]
+                lines.append(f"{name} holds the present: its reconstruction (o_t in hand) over ARX's one-step "
+                             f"forecast, per reading: " + ", ".join(parts))
     if not data["training_split_matches_checkpoint"]:
         lines.append("note: the data's training split differs from the checkpoint's (see the warning above)")
     return "\n".join(lines)
@@ -183,6 +190,31 @@ def readings_table(report: dict, shown: list[int]) -> list[str]:
             lines.append(f"{short if i == 0 else '':<{first}}{name:<{second}}"
                          + "".join(f"{_fmt(curve[h - 1]):>9}" for h in shown))
     return lines
+
+
+SHORT_HORIZONS, SHORT_SLACK, NOISE_SLACK, NOISE_LEVEL = 4, 1.1, 1.05, 0.5
+"""The accuracy target's allowance (README, Targets): within 10 % of the better baseline at horizons 1-4, no
+worse from 5; a reading the better baseline cannot predict one step ahead (normalised MSE >= 0.5: noise around a
+setpoint) within 5 % everywhere."""
+
+
+def verdict_best(report: dict, model: str, arx: str) -> str:
+    """One line: reading by reading, the horizons at which ``model`` misses the accuracy target against the
+    better of persistence and ARX."""
+    H = report["config"]["horizon"]
+    parts = []
+    for full, short in _reading_names(report).items():
+        ours = report["models"][model]["readings"][full]["nmse"]["mean"]
+        best = [min(a, b) if a is not None and b is not None else a if b is None else b
+                for a, b in zip(report["models"]["persistence"]["readings"][full]["nmse"]["mean"],
+                                report["models"][arx]["readings"][full]["nmse"]["mean"])]
+        noise = best[0] is not None and best[0] >= NOISE_LEVEL
+        missed = [h for h in range(1, H + 1) if best[h - 1] is not None and not (
+            ours[h - 1] is not None and ours[h - 1] <= best[h - 1] * (
+                NOISE_SLACK if noise else SHORT_SLACK if h <= SHORT_HORIZONS else 1.0))]
+        parts.append(f"{short} yes" if not missed else f"{short} misses {len(missed)} (first h{missed[0]})")
+    return (f"{model} within the target of the better of persistence and {arx} (x1.1 at h1-{SHORT_HORIZONS}, "
+            f"x1.0 after): " + ", ".join(parts))
 
 
 def verdict(report: dict, model: str, baseline: str) -> str:

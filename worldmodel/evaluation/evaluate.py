@@ -12,7 +12,8 @@ posterior samples and imagines with prior samples (``--seed`` fixes the draws). 
 predictive mean, the average of the K samples (with K = 1: the mode rollout, the most likely latent at every
 step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the noise-free part of a reading, so
 the samples scored (coverage, CRPS, sharpness) add Gaussian noise of the one-step errors on the context, with
-their covariance across dimensions (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
+their correlation across dimensions and each column's central 90 % spanning the 90 % quantile of its absolute
+errors (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
 The anchored design's noise at horizon k is that one-step error times the model's own error growth from
 horizon 1 to k (``AnchoredWorldModel.error_growth``, from its training on its own rollouts): its samples spread
 less than its forecast errs. ARX samples add its Gaussian one-step residual noise; persistence has no
@@ -22,8 +23,9 @@ Every physical reading (one field of an observation channel: a temperature, a sp
 (:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
 training split), and the headline ``nmse`` is the mean over readings, each weighted alike.
 
-``metrics.json`` (schema ``worldmodel-evaluation`` version 4: world models' ``filtering`` scores, and the anchored
-design's samples carry its horizon-scaled noise; version 3: ``nmse`` is the mean over readings, the mean over
+``metrics.json`` (schema ``worldmodel-evaluation`` version 4: world models' ``filtering`` scores, the observation
+noise scaled to the one-step errors' 90 % quantile instead of their second moment, and the anchored design's
+grows with the horizon; version 3: ``nmse`` is the mean over readings, the mean over
 dimensions that version 2 called ``nmse`` is ``nmse_dims``, and ``readings`` are new; version 2: coverage, CRPS
 and sharpness of world models include the observation noise, which version 1 left out; H lists are indexed by
 horizon h - 1, "spread"
@@ -124,6 +126,8 @@ class EvalConfig:
 
 NOISE_STEPS = 3
 """One-step errors for the observation noise come from the last this many context steps of every window."""
+NORMAL_Q90 = 1.6448536269514722
+"""The 95 % quantile of the standard normal: a Gaussian's central 90 % spans +- this many standard deviations."""
 
 
 @dataclass
@@ -227,12 +231,15 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
         return latent.mean(0), latent, mode, None, None
     errors = one_step_errors(model, obs, act, context, cfg)  # (M, O)
     # Gaussian with the errors' second moment E^T E / M across dimensions: a spectrum's error, correlated over
-    # wavelengths, keeps its shape (independent noise per column would be far too narrow on its components)
+    # wavelengths, keeps its shape (independent noise per column would be far too narrow on its components);
+    # each column's scale then set so that its central 90 % spans the 90 % quantile of its absolute errors (a
+    # runaway's few large errors would otherwise widen every window's interval: the second moment is theirs)
     w, v = np.linalg.eigh(errors.T @ errors / len(errors))
     factor = (v * np.sqrt(np.clip(w, 0, None))).astype(np.float32)  # factor @ factor.T = E^T E / M
-    noise = np.sqrt(np.mean(np.square(errors), 0))
+    rms = np.sqrt(np.mean(np.square(errors), 0))
+    noise = np.quantile(np.abs(errors), 0.9, axis=0) / NORMAL_Q90
     eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
-    added = eps @ factor.T
+    added = (eps @ factor.T) * np.where(rms > 0, noise / np.where(rms > 0, rms, 1.0), 0.0).astype(np.float32)
     if hasattr(model, "error_growth"):  # the anchored design: its error grows with the horizon beyond its spread
         added *= model.error_growth(H).astype(np.float32)
     return latent.mean(0), latent + added, mode, latent, noise

@@ -4,7 +4,8 @@
   with a band from the 5 % to the 95 % quantile of the runs, one panel for all dimensions and one per channel,
   the Lab threshold dashed; it reads only the report (metrics.json), so the figure can be redrawn from the file.
 - :func:`traces`: real against imagined trajectories for a few runs and dimensions: the context and what happened
-  (black), the first world model's samples (median and 5-95 % band), the other models' and ARX's predictions.
+  (black), the first world model's imagined median (of its samples before the observation noise) and the 5-95 %
+  band of its predictive samples, the other models' and ARX's predictions.
 """
 
 from __future__ import annotations
@@ -103,10 +104,11 @@ def traces(report: dict, arrays: dict, path: Path, runs: int = 3, dims: list[int
             ax.plot(np.concatenate([t_ctx, t_fut]), recorded, color="black", lw=1.2, label="recorded")
             ax.axvline(C - 0.5, color="grey", lw=0.8, ls=":")
             smp = arrays["samples"].get(main)
-            if smp is not None:
-                lo, med, hi = np.quantile(smp[:, w, :, d], [0.05, 0.5, 0.95], axis=0)
+            if smp is not None:  # the band of the predictive samples, the median of what the model imagined
+                lo, hi = np.quantile(smp[:, w, :, d], [0.05, 0.95], axis=0)
+                med = np.median(arrays.get("latent", {}).get(main, smp)[:, w, :, d], axis=0)
                 ax.fill_between(t_fut, lo, hi, color="tab:blue", alpha=0.25, lw=0)
-                ax.plot(t_fut, med, color="tab:blue", lw=1.4, label=f"{main}: median, 5-95 %")
+                ax.plot(t_fut, med, color="tab:blue", lw=1.4, label=f"{main}: imagined median, 5-95 %")
             else:
                 ax.plot(t_fut, arrays["points"][main][w, :, d], color="tab:blue", lw=1.4, label=main)
             for name in others:
