@@ -180,7 +180,11 @@ def test_the_loss_trains_its_terms_and_resumes_its_scale():
     assert all(np.isfinite(v) for v in metrics.values())
     # horizons 1..30 of the branch: buckets 0 (reconstruction) to 5 (16-31)
     assert int(m.loss_updates) == 1 and (m.loss_scale[:6] > 0).all() and (m.loss_scale[6:] == 0).all()
-    assert m.lin.weight.grad.abs().sum() > 0 and m.forecast_head[-1].weight.grad.abs().sum() > 0
+    # the skip stays its least-squares fit unless asked to train
+    assert m.lin.weight.grad is None and m.forecast_head[-1].weight.grad.abs().sum() > 0
+    trained, _ = _model(dataclasses.replace(SMALL, anchor_skip_trainable=True), runs)
+    anchored_loss(trained, batch, start=10)[0].backward()
+    assert trained.lin.weight.grad.abs().sum() > 0
     before = m.loss_scale.clone()
     m.eval()
     anchored_loss(m, batch, start=10)  # validation does not move the running scale

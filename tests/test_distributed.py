@@ -25,6 +25,7 @@ def test_two_process_ddp_keeps_replicas_identical(tmp_path):
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     spread = [r["replica_max_abs_diff"] for r in records if "replica_max_abs_diff" in r]
     assert spread == [0.0], spread
-    losses = [r["loss"] for r in records if "loss" in r]
-    assert losses[-1] < 0.8 * losses[0], losses
+    # the anchored loss is scale-free (normalised by running error medians), so its plain errors must fall
+    errors = [r["mse/forecast"] for r in records if "mse/forecast" in r]
+    assert len(errors) >= 2 and errors[-1] < 0.8 * errors[0], errors
     assert (out / "checkpoint.pt").exists()
