@@ -320,7 +320,20 @@ def read_source(path, source: Source) -> list[Recording]:
     obs = [decoded[t] for t in source.selection("obs")]
     act = [decoded[t] for t in source.selection("action")]
     al, tops = align(obs, act, source.rate_hz, source.gap_periods, source.min_ticks, name=path)
-    return recordings(path, al, tops, source)
+    runs = recordings(path, al, tops, source)
+    if any(d.truncated for d in decoded.values()):  # said once, on the file's first segment
+        runs[0].truncated = True
+        runs[0].warnings.append(truncation_warning(path, decoded))
+    return runs
+
+
+def truncation_warning(path: str, decoded: dict[str, foreign.Decoded]) -> str:
+    """The line for a file that ends mid-write (no footer): what was recovered per topic, and what is lost."""
+    counts = ", ".join(f"{topic} {len(d)}" for topic, d in decoded.items())
+    times = [d.log_time_ns[[0, -1]] for d in decoded.values() if len(d)]
+    span = (max(int(t[1]) for t in times) - min(int(t[0]) for t in times)) / 1e9 if times else 0.0
+    return (f"{path} is truncated (incomplete write); recovered the complete messages up to {span:.1f} s of log "
+            f"time ({counts}); what its writer wrote after its last complete record is lost")
 
 
 def alignment_summary(path, obs, action, rate_hz: float | None = None, gap_periods: float = 3.0) -> dict:

@@ -152,6 +152,7 @@ def _rollout(args) -> int:
         model, state, ckpt, args.data, files, args.threshold, "--threshold", names=args.runs is None)
     data_cfg = checkpoint.run_config(state, ckpt).data  # read as training read them (field paths, clock)
     recs = [r for p in _select(args.runs, files, validation, "rollout") for r in read_run(p, data_cfg)]
+    _warn("rollout", recs)
     bar = progress.bar(total=0, desc="rollout", unit="forecast", quiet=args.quiet)
     results, notes = rollout.run_rollouts(model, state["data"], recs, cfg, threshold, source, progress=bar)
     bar.close()
@@ -169,6 +170,12 @@ def _rollout(args) -> int:
           f"threshold {threshold:.4g} nats ({source}) in {time.perf_counter() - start:.1f} s; open it with "
           f"'rerun {args.out}'")
     return 0
+
+
+def _warn(command: str, recs) -> None:
+    """A line on stderr for each warning of the runs read (a truncated file, a damaged span left out), once."""
+    for w in dict.fromkeys(w for r in recs for w in r.warnings):
+        print(f"worldmodel {command}: warning: {w}", file=sys.stderr)
 
 
 def cmd_whatif(args) -> int:
@@ -191,6 +198,7 @@ def _whatif(args) -> int:
         raise _usage("whatif", f"{args.run} has {len(recs)} segments at the model's clock; name one as "
                                f"{recs[1].path}")
     rec = recs[0]
+    _warn("whatif", recs)
     obs, act = rollout.run_arrays(rec, state["data"])
     if args.at > len(obs) - 1:
         raise _usage("whatif", f"--at {args.at} is past the run's last step {len(obs) - 1}")

@@ -95,7 +95,7 @@ def normal_runs(paths, state: dict):
     training = mean.shape == ds.obs_mean.shape and np.allclose(ds.obs_mean, mean, rtol=1e-4, atol=1e-6)
     pool = ds.val if training else ds.train + ds.val
     normal = [e for e in pool if e.name not in faulted]
-    warnings = []
+    warnings = list(ds.warnings)  # a truncated file, a damaged span left out, runs too short
     if training:
         warnings.append(f"the calibration data are the model's training recordings: calibrating on their "
                         f"{len(normal)} fault-free validation runs only")

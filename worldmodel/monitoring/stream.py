@@ -111,6 +111,10 @@ class RunMonitor:
     def poll(self):
         """Read and score what arrived: (the follower's update, steps scored now)."""
         up = self.follower.poll()
+        if isinstance(self.follower, RecordedFollower) and up.new_bytes:  # a foreign file read whole: its warnings
+            rec = self.follower.rec
+            for line in rec.warnings:
+                self._event("damaged" if line.startswith(f"{rec.path}: damaged") else "truncated", line, None)
         for topic, spec in up.channels.items():
             self._check_channel(topic, spec)
         for e in up.events:
