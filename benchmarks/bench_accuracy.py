@@ -29,8 +29,9 @@ dm_control). The targets, on the mean over seeds (each seed is reported too):
 The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py) is
 printed beside them, not counted.
 
-Runs that finished are kept: a second call only scores (``--again`` retrains). ``--budget demo`` trains the demo's
-small model (``worldmodel demo``'s configuration); ``default`` the defaults of ``worldmodel train``. Writes
+Runs that finished are kept, and their figures (``scores.json`` beside each checkpoint): a second call only
+scores what changed (``--again`` retrains). ``--budget demo`` trains the demo's small model (``worldmodel demo``'s
+configuration); ``default`` the defaults of ``worldmodel train``. Writes
 OUT/accuracy-VARIANT.json and, with ``--results``, the tables into docs/results.md (section accuracy; an ablation
 with ``--set`` into a section of its own).
 """
@@ -161,6 +162,30 @@ def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
             cols.append(v.reshape(HORIZON, -1))
         out.append(np.concatenate(cols, 1))
     return np.stack(out)
+
+
+SCORES, SCORES_VERSION = "scores.json", 1
+"""The figures of one model, kept beside its checkpoint; bump the version when what score_one computes changes."""
+
+
+def scored(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
+    """:func:`score_one`, or the figures it wrote beside this same checkpoint (its size and time, the horizon, samples,
+    context, seed and ``SCORES_VERSION`` all equal)."""
+    from plants.files import write_json
+
+    st = ck.stat()
+    key = {"version": SCORES_VERSION, "checkpoint": [st.st_size, st.st_mtime_ns], "horizon": HORIZON,
+           "samples": SAMPLES, "context": suite["context"], "seed": seed}
+    path = ck.parent / SCORES
+    try:
+        kept = json.loads(path.read_text())
+        if kept.get("key") == key:
+            return kept["scores"]
+    except (OSError, ValueError):
+        pass
+    scores = score_one(ck, data, suite, seed)
+    write_json(path, {"key": key, "scores": scores})
+    return scores
 
 
 def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
@@ -318,7 +343,7 @@ def main() -> int:
                 w, now = train_one(data, run, cfg, args.again, args.quiet)
                 wall.append(w)
                 fresh.append(now)
-                seeds.append(score_one(run / "checkpoint.pt", data, suite, seed))
+                seeds.append(scored(run / "checkpoint.pt", data, suite, seed))
             lines, ok = targets(suite, seeds)
             all_ok &= ok
             key = f"{name} split {split}"
@@ -333,7 +358,7 @@ def main() -> int:
     total = sum(len(r["train_wall_s"]) for r in results.values())
     summary = (f"{'all targets met' if all_ok else 'targets not met'}; this call {wall / 60:.1f} min on "
                f"{cpu_model()} ({variant}{', ' + str(args.train_steps) + ' steps' if args.train_steps else ''}), "
-               f"{now} of {total} models trained in it, the others found trained and scored again; training "
+               f"{now} of {total} models trained in it, the others found trained; training "
                + (f"took {np.median(walls):.0f} s per model (median of {len(walls)}), {sum(walls) / 60:.1f} min "
                   f"in all" if walls else "time not recorded"))
     print(summary)

@@ -30,9 +30,9 @@ from .schema import ChannelSpec, message_class_from_schema
 from .writer import FORMAT_VERSION, METADATA_NAME
 
 MAGIC = integrity.MAGIC
-CACHE_VERSION = 2
-"""Bump when the decoded layout changes, so that old cache entries are not used (2: channel specs carry their
-file's schema)."""
+CACHE_VERSION = 3
+"""Bump when the decoded layout changes, so that old cache entries are not used (3: a truncated foreign file's
+first run carries its warning; 2: channel specs carry their file's schema)."""
 
 
 class RecordingError(Exception):
