@@ -109,6 +109,9 @@ def add_train(sub) -> None:
                    help="matmul operands: auto (default: bfloat16 for models 256 wide or more on CPUs with AMX, "
                         "else float32), float32, or bfloat16 (mixed precision)")
     p.add_argument("--no-cache", action="store_true", help="do not use or write the decoded-recording cache")
+    p.add_argument("--logdir", type=Path, default=None,
+                   help="where the TensorBoard event files go (default OUT; open with 'tensorboard --logdir OUT')")
+    p.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard event files")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -169,7 +172,8 @@ def _train(args) -> int:
           f"{len(data.val)}; observations {data.spec.obs_size} ({', '.join(data.obs_topics)}), actions "
           f"{data.spec.action_size} ({', '.join(data.action_topics)}); matmul precision "
           f"{resolve_precision(cfg.train.precision, cfg.train.device, cfg.model)}")
-    result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet)
+    result = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet, logdir=args.logdir,
+                   tensorboard=not args.no_tensorboard)
     nmse = ", ".join(f"h{k[6:]} {v:.3f}" for k, v in result.items() if k.startswith("nmse_h"))
     print(f"done: {ckpt}; validation open-loop normalised MSE, mean of the readings, {nmse}")
     return 0

@@ -165,6 +165,7 @@ def anchored_loss(model: AnchoredWorldModel, batch: dict[str, torch.Tensor],
     for name, (e2, _) in zip(("recon", "forecast", "open"), groups):  # plain mean squared errors, per reading
         metrics[f"mse/{name}"] = float((e2.detach() * model.reading_weight).sum(-1).mean()) / readings
     metrics["kl"] = float(kl_dyn.detach().mean())
+    metrics["kl_free_share"] = float((kl_dyn.detach() < cfg.free_nats).float().mean())  # held up by free bits
     metrics["loss"] = float(loss.detach())
     if start is not None:
         metrics["branch_start"] = start

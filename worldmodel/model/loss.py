@@ -72,5 +72,6 @@ def world_model_loss(model, batch: dict[str, torch.Tensor]) -> tuple[torch.Tenso
         loss = loss + terms["cont"]
     metrics = {k: float(v.detach()) for k, v in terms.items()}
     metrics["kl"] = float(kl_dyn.detach().mean())
+    metrics["kl_free_share"] = float((kl_dyn.detach() < free).float().mean())  # steps the free bits hold up
     metrics["loss"] = float(loss.detach())
     return loss, metrics

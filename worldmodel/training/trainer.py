@@ -110,12 +110,14 @@ def check_out(out: str | os.PathLike, resume: bool) -> None:
 
 
 def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = False, progress: bool = True,
-          log=print, stop_after: int | None = None) -> dict:
+          log=print, stop_after: int | None = None, logdir: str | os.PathLike | None = None,
+          tensorboard: bool = True) -> dict:
     """Train on ``data`` into the folder ``out``; returns the last validation figures.
 
     resume: continue from out/checkpoint.pt (its configuration must equal ``cfg``); without it, ``out`` must hold
     no other run's checkpoint or metrics (:func:`check_out`). stop_after: end after this many optimiser steps of
-    this call, with a checkpoint (for tests of interrupted runs).
+    this call, with a checkpoint (for tests of interrupted runs). tensorboard: write TensorBoard curves into
+    ``logdir`` (default ``out``; :mod:`.tensorboard`).
     """
     out = Path(out)
     check_out(out, resume)
@@ -147,8 +149,13 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     net = _Loss(model)
     if world > 1:  # gradients are averaged across ranks during backward
         net = torch.nn.parallel.DistributedDataParallel(net)
+    curves = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        if tensorboard:
+            from .tensorboard import Curves
+
+            curves = Curves(out if logdir is None else logdir, start_step=step)
         with writing(out / "config.json"):
             write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(),
                                               "versions": versions(*VERSIONS), "matmul_precision": model.precision})
@@ -170,6 +177,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
     bar = progress_bar(total=cfg.train.steps, desc="train", unit="step", quiet=not progress or rank != 0,
                        initial=step, delay=0)
     last_ckpt, wait, busy, done_here = time.monotonic(), 0.0, 0.0, 0
+    last_log = (time.monotonic(), step)
     result: dict = {}
     sigint_at = int(os.environ.get(SIGINT_AT_STEP, "0"))
     interrupts = _Interrupts().install()
@@ -197,14 +205,22 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             bar.set_postfix(loss=f"{metrics['loss']:.3f}", recon=f"{_recon(metrics):.3f}",
                             kl=f"{metrics['kl']:.2f}", refresh=False)
             if rank == 0 and (step % 10 == 0 or step == 1):
-                _append(out / METRICS, {"step": step, **metrics, "grad_norm": grad_norm,
-                                        "lr": sched.get_last_lr()[0], "data_wait_fraction": wait / busy})
+                now = time.monotonic()
+                record = {"step": step, **metrics, "grad_norm": grad_norm, "lr": sched.get_last_lr()[0],
+                          "data_wait_fraction": wait / busy,
+                          "steps_per_s": (step - last_log[1]) / max(now - last_log[0], 1e-9)}
+                last_log = (now, step)
+                _append(out / METRICS, record)
+                if curves is not None:
+                    curves.train(step, record)
             interrupts.step_ends()  # a Ctrl-C held during the step is raised here
             if step % cfg.train.validate_every == 0 or step == cfg.train.steps:
                 result = validate(model, data, cfg, step)
                 result["data_wait_fraction"] = wait / busy
                 if rank == 0:
                     _append(out / METRICS, result)
+                    if curves is not None:
+                        curves.validation(result)
                     log(_format_validation(result))
             minutes = (time.monotonic() - last_ckpt) / 60
             if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or \
@@ -221,6 +237,8 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
         raise
     finally:
         interrupts.restore()
+        if curves is not None:
+            curves.close()
     bar.close()
     if world > 1:
         result["replica_max_abs_diff"] = _replica_spread(model)
