@@ -105,7 +105,7 @@ def cmd_demo(args) -> int:
           f"{report}/nmse_vs_horizon.png and traces.png show the evaluation, {monitored}/alarms.json the "
           f"alarms; 'worldmodel info "
           f"{args.out}/run-00000.mcap' describes a recording; the model is {ckpt}, its metrics "
-          f"{args.model_out}/metrics.jsonl")
+          f"{args.model_out}/metrics.jsonl, its curves 'tensorboard --logdir {args.model_out}'")
     return 0
 
 
