@@ -164,7 +164,7 @@ def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
     return np.stack(out)
 
 
-SCORES, SCORES_VERSION = "scores.json", 1
+SCORES, SCORES_VERSION = "scores.json", 2
 """The figures of one model, kept beside its checkpoint; bump the version when what score_one computes changes."""
 
 

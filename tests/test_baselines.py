@@ -182,6 +182,15 @@ def test_interval_coverage_of_calibrated_and_overconfident_samples():
     assert metrics.coverage(narrow, truth, 0.5).mean() == pytest.approx(expected, abs=0.025)
     with pytest.raises(ValueError):
         metrics.coverage(calibrated, truth, 1.0)
+    # few samples: still the level for a calibrated model (the interval between sample quantiles of 16 samples
+    # would cover 13.5 / 17 = 79 %), and below it for an overconfident one
+    few = rng.standard_normal((16, N, 1, 1))
+    assert metrics.coverage(few, truth, 0.9).mean() == pytest.approx(0.9, abs=0.01)
+    lo, hi = np.quantile(few, [0.05, 0.95], axis=0)
+    assert ((truth >= lo) & (truth <= hi)).mean() == pytest.approx(13.5 / 17, abs=0.015)
+    assert metrics.coverage(0.5 * few, truth, 0.9).mean() < 0.75
+    # ties: a truth equal to every sample lies anywhere in its rank span, level's share of it
+    assert metrics.coverage(np.zeros((4, 1, 1, 1)), np.zeros((1, 1, 1)), 0.9).item() == pytest.approx(0.9)
 
 
 def test_lab_horizon_per_run_means_and_spread():

@@ -59,7 +59,7 @@ def setup(tmp_path_factory):
 
 def test_report_schema_and_configuration(setup):
     root, data, _, res, report = setup
-    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 4
+    assert report["schema"] == "worldmodel-evaluation" and report["schema_version"] == 5
     assert report["config"] | {"arx": None} == {"context": C, "horizon": H, "samples": K, "seed": 0,
                                                 "windows_per_run": 4, "lab_threshold": 0.1, "min_runs": 2,
                                                 "observation_noise": True, "arx": None, "device": "cpu"}

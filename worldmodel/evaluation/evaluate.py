@@ -23,7 +23,10 @@ Every physical reading (one field of an observation channel: a temperature, a sp
 (:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
 training split), and the headline ``nmse`` is the mean over readings, each weighted alike.
 
-``metrics.json`` (schema ``worldmodel-evaluation`` version 4: world models' ``filtering`` scores, the observation
+``metrics.json`` (schema ``worldmodel-evaluation`` version 5: coverage from the truth's rank among the samples,
+which a calibrated model brings to the level at any number of samples (``metrics.coverage``; version 4 took the
+interval between sample quantiles: 79 % for a calibrated model's 90 % with 16 samples); version 4: world
+models' ``filtering`` scores, the observation
 noise scaled to the one-step errors' 90 % quantile instead of their second moment, and the anchored design's
 grows with the horizon; version 3: ``nmse`` is the mean over readings, the mean over
 dimensions that version 2 called ``nmse`` is ``nmse_dims``, and ``readings`` are new; version 2: coverage, CRPS
@@ -90,7 +93,7 @@ from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
 from .scoring import json_numbers, json_spread, score
 
-SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 4
+SCHEMA, SCHEMA_VERSION = "worldmodel-evaluation", 5
 _MAX_SAMPLE_BYTES = 2 << 30
 """Largest sample array (K x N x H x O float32) the evaluator holds per model."""
 

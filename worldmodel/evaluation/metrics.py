@@ -56,18 +56,25 @@ def lab_horizon(curve: np.ndarray, threshold: float = LAB_THRESHOLD) -> int | No
 
 
 def coverage(samples: np.ndarray, truth: np.ndarray, level: float) -> np.ndarray:
-    """Whether the truth lies in the central ``level`` interval of the samples: samples (K, N, H, O), truth
-    (N, H, O) -> (N, H, O) float 0/1.
+    """How much the truth lies in the central ``level`` interval of the distribution the samples come from:
+    samples (K, N, H, O), truth (N, H, O) -> (N, H, O) in [0, 1], whose mean a calibrated model brings to
+    ``level`` at any K.
 
-    The interval runs from the (1 - level) / 2 to the (1 + level) / 2 sample quantile (linear interpolation
-    between order statistics), so with few samples it is slightly narrower than the distribution's own and a
-    calibrated model covers a little less than ``level``; with K = 16 the 90 % interval spans order statistics
-    0.75 to 15.25 (of 1..16 in between).
+    From the truth's rank among the K samples (r below it, t equal to it): under calibration its probability
+    integral transform is uniform on [r / (K + 1), (r + t + 1) / (K + 1)], and the value is the share of that
+    span inside [(1 - level) / 2, (1 + level) / 2]. (The interval between sample quantiles would be too narrow
+    with few samples: a calibrated model's 90 % interval from 16 samples spans order statistics 1.75 to 15.25 and
+    covers 13.5 / 17 = 79 % on average, not 90 %.)
     """
     if not 0 < level < 1:
         raise ValueError(f"coverage level must be within (0, 1), got {level}")
-    lo, hi = np.quantile(np.asarray(samples, np.float64), [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return ((truth >= lo) & (truth <= hi)).astype(np.float64)
+    samples, truth = np.asarray(samples, np.float64), np.asarray(truth, np.float64)
+    K = samples.shape[0]
+    below, ties = (samples < truth).sum(0), (samples == truth).sum(0)
+    lo, hi = below / (K + 1), (below + ties + 1) / (K + 1)
+    inside = np.minimum(hi, (1 + level) / 2) - np.maximum(lo, (1 - level) / 2)
+    out = np.clip(inside, 0.0, None) / (hi - lo)
+    return np.where(np.isfinite(truth) & np.isfinite(samples).all(0), out, 0.0)
 
 
 def crps(samples: np.ndarray, truth: np.ndarray, fair: bool = True) -> np.ndarray:
