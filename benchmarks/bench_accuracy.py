@@ -164,7 +164,7 @@ def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
     return np.stack(out)
 
 
-SCORES, SCORES_VERSION = "scores.json", 2
+SCORES, SCORES_VERSION = "scores.json", 3
 """The figures of one model, kept beside its checkpoint; bump the version when what score_one computes changes."""
 
 
@@ -226,7 +226,27 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
         by_reading = per_run(err, runs).mean(0)  # (H, R)
         out["floor"] = by_reading.mean(-1).tolist()
         out["floor_readings"] = {n: by_reading[:, j].tolist() for j, n in enumerate(names)}
+        normal = normal_windows(report, suite["context"])
+        if normal.any():
+            out["normal_windows"] = [int(normal.sum()), len(normal)]
+            out["nmse_normal"] = {}
+            for m in ("persistence", arx, "model"):
+                e = per_run(readings.squared_error(arrays["points"][m][normal], arrays["truth"][normal], fitted, std),
+                            runs[normal]).mean(0)  # (H, R)
+                out["nmse_normal"][m] = {n: e[:, j].tolist() for j, n in enumerate(names)}
     return out
+
+
+def normal_windows(report: dict, context: int) -> np.ndarray:
+    """(N,) bool: the windows of the report whose run has no fault and no runaway before the horizon's end."""
+    from plants.recording import read
+
+    out, cache = [], {}
+    for w in report["data"]["windows"]:
+        rec = cache.setdefault(w["run"], read(w["run"]))
+        end_s = (w["start"] + context + HORIZON) * rec.sample_period_s
+        out.append(not any(e.get("kind") in ("fault", "runaway") and e["t_s"] < end_s for e in rec.events))
+    return np.asarray(out)
 
 
 def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
@@ -267,6 +287,17 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
             lines.append(f"plausibility, {short}: {'PASS' if good else 'FAIL'} (imagined median's step change "
                          f"{np.mean(ratio):.2f} x the noise-free truth's)")
             ok &= good
+    if all("nmse_normal" in s for s in seeds):  # the windows that are not decided by a fault or a runaway
+        k, n_all = seeds[0]["normal_windows"]
+        for n in names:
+            model = mean("nmse_normal", "model", n)
+            best = np.minimum(mean("nmse_normal", "persistence", n), mean("nmse_normal", arx, n))
+            slack = lambda h: SLACK if best[0] >= NOISE_LEVEL else (SHORT_SLACK if h <= SHORT else 1.0)  # noqa: E731
+            bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
+            lines.append(f"(not a target) on the {k} of {n_all} windows without a fault or runaway up to h{HORIZON}, "
+                         f"beats best baseline, {n.rsplit('.', 1)[-1]}: " + ("PASS" if not bad else
+                         f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs "
+                         f"{best[bad[0] - 1]:.4g}); h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
     if "floor" in seeds[0]:  # issue 17's target, not issue 26's: reported, not counted
         floor = np.mean([s["floor"] for s in seeds], 0)
         model, linear = np.mean([s["mean"]["model"] for s in seeds], 0), np.mean([s["mean"][arx] for s in seeds], 0)

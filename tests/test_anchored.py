@@ -84,6 +84,25 @@ def test_an_untrained_model_forecasts_as_least_squares_arx_in_its_coordinates():
     np.testing.assert_allclose(m.scale.numpy(), np.maximum((Y - X @ theta).std(0), 1e-3), rtol=1e-4)
 
 
+def test_the_huber_skip_fit_ignores_a_burst_that_least_squares_follows():
+    """A transient on a few steps of one run (as a runaway's) pulls the least-squares skip off the dynamics of
+    every other step; the Huber fit stays on them (its one-step residuals on the clean runs are smaller)."""
+    runs = _runs()
+    obs = runs[0][0].copy()
+    obs[30:36, 0] += np.linspace(0, 40, 6, dtype=np.float32)  # sensor 0 runs away for 6 of 480 steps
+    burst = [(obs, runs[0][1])] + runs[1:]
+    fits = {}
+    for fit in ("least_squares", "huber"):
+        m, _ = _model(dataclasses.replace(SMALL, anchor_skip_fit=fit), burst)
+        obs_b, act, first = _batch(runs[1:])
+        with torch.no_grad():
+            out = m.observe(obs_b, act, first, mode=True)
+        fits[fit] = float(torch.median((out["y_hat"][:, 2:, 0] - out["y"][:, 2:, 0]).abs()))
+    assert fits["huber"] < 0.5 * fits["least_squares"], fits
+    with pytest.raises(ValueError, match="anchor_skip_fit"):
+        dataclasses.replace(SMALL, anchor_skip_fit="l1")
+
+
 def test_persistence_is_a_special_case():
     """Theta = [I, 0, ...] and zero heads: every imagined step repeats the last observation (in the coordinate
     subspace of the wide group)."""

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 
 DESIGNS = ("anchored", "dreamer")
 ANCHOR_FEEDBACK = ("forecast", "sample")
+ANCHOR_SKIP_FITS = ("least_squares", "huber")
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -119,6 +120,10 @@ class ModelConfig:
     its normalised columns on the training split (0: column by column)."""
     anchor_ridge: float = 1e-4
     """anchored: ridge penalty of the linear skip's least squares, per training row (standardised regressors)."""
+    anchor_skip_fit: str = "least_squares"
+    """anchored: how the linear skip is fitted: "least_squares" (ridge), or "huber" (ridge with Huber weights by
+    iteratively reweighted least squares, each reading's residuals scaled by their MAD, c = 1.345: the runaway
+    and fault steps that dominate the squared error weigh less, so the skip fits normal operation)."""
     anchor_skip_trainable: bool = False
     """anchored: the linear skip stays its least-squares fit (True: trained with the rest after it; on the reactor
     that made the coupled jacket and coolant-inlet readings drift 50 steps out: 0.07 and 0.09 against 0.03 and
@@ -145,7 +150,7 @@ class ModelConfig:
             object.__setattr__(self, "design", "anchored" if anchored else "dreamer")
         for name, choices in (("design", DESIGNS), ("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS),
                               ("obs_loss", OBS_LOSSES), ("recon_weighting", RECON_WEIGHTINGS),
-                              ("anchor_feedback", ANCHOR_FEEDBACK)):
+                              ("anchor_feedback", ANCHOR_FEEDBACK), ("anchor_skip_fit", ANCHOR_SKIP_FITS)):
             _choice(self, name, choices)
         _count(self, 1, "deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units",
                "transformer_layers", "transformer_heads", "transformer_context")

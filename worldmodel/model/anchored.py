@@ -160,6 +160,8 @@ class AnchoredWorldModel(nn.Module):
         penalty = np.sqrt(self.cfg.anchor_ridge * len(X)) * np.eye(d)[:-1]  # every coefficient but the bias
         theta = np.linalg.lstsq(np.concatenate([X, penalty]), np.concatenate([Y, np.zeros((d - 1, Y.shape[1]))]),
                                 rcond=None)[0]
+        if self.cfg.anchor_skip_fit == "huber":
+            theta = _huber_fit(X, Y, penalty, theta)
         s = np.maximum((Y - X @ theta).std(0), 1e-3)
         self.lin.weight.data.copy_(torch.as_tensor(theta[:-1].T, dtype=torch.float32))
         self.lin.bias.data.copy_(torch.as_tensor(theta[-1], dtype=torch.float32))
@@ -385,3 +387,23 @@ class AnchoredWorldModel(nn.Module):
         y_hat = self.coords(forecast)
         y = y_hat + self.innovation(h.expand(K, *h.shape), z, a_prev.expand(K, *a_prev.shape))
         return self.norm_obs(forecast), self.norm_obs(self.physical(y)).var(0, unbiased=False)
+
+
+HUBER_C, HUBER_ITERATIONS = 1.345, 8
+"""The robust skip fit's Huber threshold (in MADs scaled to a normal's standard deviation) and its iterations."""
+
+
+def _huber_fit(X: np.ndarray, Y: np.ndarray, penalty: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Ridge regression of each column of Y (n, M) on X (n, d) with Huber weights, by iteratively reweighted least
+    squares from ``theta`` (d, M): a residual beyond HUBER_C robust standard deviations (1.4826 MAD) weighs
+    HUBER_C sigma / |r| of one within them."""
+    theta = theta.copy()
+    zeros = np.zeros((len(penalty), 1))
+    for _ in range(HUBER_ITERATIONS):
+        R = Y - X @ theta
+        sigma = 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0) + 1e-12
+        for j in range(Y.shape[1]):
+            root_w = np.sqrt(np.minimum(1.0, HUBER_C * sigma[j] / np.maximum(np.abs(R[:, j]), 1e-300)))[:, None]
+            theta[:, j] = np.linalg.lstsq(np.concatenate([X * root_w, penalty]),
+                                          np.concatenate([Y[:, j:j + 1] * root_w, zeros]), rcond=None)[0][:, 0]
+    return theta
