@@ -227,7 +227,8 @@ def test_progress_bars_are_on_stderr_late_and_none_when_quiet(capsys):
         assert out == ""
         return err
 
-    assert "work: 100%" in run(delay=0) and "3/3 [" in run(delay=0) and "run/s" in run(delay=0)
+    # stderr captured here is no terminal: a plain line, not a bar (tests/test_progress.py has the terminal)
+    assert "work: 3/3 run [" in run(delay=0) and "run/s" in run(delay=0) and "\r" not in run(delay=0)
     assert run() == ""  # done before the delay: no bar at all
     assert run(quiet=True, delay=0) == ""
     assert list(progress.bar(range(7), desc="items", quiet=True)) == list(range(7))  # a bar over an iterable

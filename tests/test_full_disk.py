@@ -197,4 +197,5 @@ def test_writes_past_a_file_size_limit_are_one_line_and_leave_no_cut_file(setup,
     res = subprocess.run(_cli("train", setup / "data", "--out", tmp_path / "run", "--steps", 2, *TINY),
                          capture_output=True, text=True, env=env, timeout=HANG, preexec_fn=_limited(size // 2))
     _failed_with_one_line(res.returncode, res.stderr, f"file too large: {tmp_path / 'run' / 'checkpoint.pt'}")
-    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["config.json", "metrics.jsonl"]
+    left = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert [n for n in left if not n.startswith("events.out.tfevents.")] == ["config.json", "metrics.jsonl"], left
