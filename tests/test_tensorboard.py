@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -80,6 +81,9 @@ def test_the_purge_drops_what_a_killed_run_logged_after_its_checkpoint(tmp_path)
     for step in (1, 10, 20, 30):  # a run killed after logging step 30, its checkpoint from step 15
         first.train(step, {"loss": 1.0, "kl": 2.0})
     first.close()
+    # TensorBoard reads a folder's event files in name order, names that start with the second they were made:
+    # a resume is a later process, here a later second (within one it would sort by a per-process counter)
+    time.sleep(1.1)
     resumed = Curves(tmp_path, start_step=15)
     for step in (20, 30, 40):
         resumed.train(step, {"loss": 0.5, "kl": 2.0})
