@@ -46,3 +46,14 @@ def worldmodel(*args, cwd=None, env=None, timeout=300):
     full_env = {**os.environ, **(env or {})}
     return subprocess.run(cmd + [str(a) for a in args], cwd=cwd, env=full_env, capture_output=True, text=True,
                           timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def tiny_reactor(tmp_path_factory):
+    """Three 120-step reactor runs (64 wavelengths), simulated once per session by the CLI: data for tests of
+    what training writes."""
+    out = tmp_path_factory.mktemp("tiny-reactor") / "data"
+    res = worldmodel("simulate", "cstr", "--runs", "3", "--steps", "120", "--wavelengths", "64", "--out", out,
+                     "--quiet")
+    assert res.returncode == 0, res.stderr
+    return out

@@ -7,7 +7,6 @@ import json
 import math
 import time
 
-import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from conftest import worldmodel
@@ -23,18 +22,9 @@ def curves(logdir) -> dict[str, list[tuple[int, float]]]:
     return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("tb") / "data"
-    res = worldmodel("simulate", "cstr", "--runs", "3", "--steps", "120", "--wavelengths", "64", "--out", out,
-                     "--quiet")
-    assert res.returncode == 0, res.stderr
-    return out
-
-
-def test_train_writes_the_curves(data, tmp_path):
+def test_train_writes_the_curves(tiny_reactor, tmp_path):
     run = tmp_path / "run"
-    res = worldmodel("train", data, "--out", run, *TRAIN)
+    res = worldmodel("train", tiny_reactor, "--out", run, *TRAIN)
     assert res.returncode == 0, res.stderr
     got = curves(run)
     for t in ("loss/total", "loss/kl_dyn", "loss/kl_rep", "loss/recon", "loss/forecast", "loss/open", "kl/per_step",
@@ -55,21 +45,21 @@ def test_train_writes_the_curves(data, tmp_path):
     assert math.isclose(dict(got["val/T_K/h1"])[30], val[30]["readings"][name]["1"], rel_tol=1e-6)
 
 
-def test_logdir_and_no_tensorboard(data, tmp_path):
-    res = worldmodel("train", data, "--out", tmp_path / "a", "--logdir", tmp_path / "logs", *TRAIN)
+def test_logdir_and_no_tensorboard(tiny_reactor, tmp_path):
+    res = worldmodel("train", tiny_reactor, "--out", tmp_path / "a", "--logdir", tmp_path / "logs", *TRAIN)
     assert res.returncode == 0, res.stderr
     assert "loss/total" in curves(tmp_path / "logs") and not list((tmp_path / "a").glob("events.out.tfevents*"))
-    res = worldmodel("train", data, "--out", tmp_path / "b", "--no-tensorboard", *TRAIN)
+    res = worldmodel("train", tiny_reactor, "--out", tmp_path / "b", "--no-tensorboard", *TRAIN)
     assert res.returncode == 0, res.stderr
     assert not list((tmp_path / "b").glob("events.out.tfevents*")) and (tmp_path / "b" / "checkpoint.pt").exists()
 
 
-def test_a_resume_continues_the_curves(data, tmp_path):
+def test_a_resume_continues_the_curves(tiny_reactor, tmp_path):
     run = tmp_path / "run"
     env = {"WORLDMODEL_TEST_SIGINT_AT_STEP": "17"}  # Ctrl-C in step 17: the checkpoint of step 16
-    res = worldmodel("train", data, "--out", run, *TRAIN, env=env)
+    res = worldmodel("train", tiny_reactor, "--out", run, *TRAIN, env=env)
     assert res.returncode != 0
-    res = worldmodel("train", data, "--out", run, "--resume", *TRAIN)
+    res = worldmodel("train", tiny_reactor, "--out", run, "--resume", *TRAIN)
     assert res.returncode == 0, res.stderr
     got = curves(run)
     assert [s for s, _ in got["loss/total"]] == [1, 10, 20, 30]
