@@ -26,8 +26,9 @@ dm_control). The targets, on the mean over seeds (each seed is reported too):
   observations, which carry no noise);
 - calibration: the 90 % interval covers 85-95 % of each reading at horizons 1, 10 and 50.
 
-The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py) is
-printed beside them, not counted.
+The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py) and
+the comparison with the baselines on the windows without a fault or runaway up to h50 are printed beside them,
+not counted.
 
 Runs that finished are kept, and their figures (``scores.json`` beside each checkpoint): a second call only
 scores what changed (``--again`` retrains). ``--budget demo`` trains the demo's small model (``worldmodel demo``'s
@@ -143,17 +144,22 @@ def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> tup
     return wall, True
 
 
-def noise_free(report: dict, columns, context: int) -> np.ndarray | None:
-    """(N, H, O) the recorded noise-free truth of every column over the report's windows where the plant records
-    one (the reactor's /cstr/state field of the same name; NaN elsewhere), None for a noise-free plant."""
+def recordings(report: dict) -> dict:
+    """The report's runs, each read once: run path -> Recording."""
     from plants.recording import read
 
+    return {run: read(run) for run in dict.fromkeys(w["run"] for w in report["data"]["windows"])}
+
+
+def noise_free(report: dict, recs: dict, columns, context: int) -> np.ndarray | None:
+    """(N, H, O) the recorded noise-free truth of every column over the report's windows where the plant records
+    one (the reactor's /cstr/state field of the same name; NaN elsewhere), None for a noise-free plant. recs: the
+    runs (:func:`recordings`)."""
     if report["data"]["plant"] != "cstr":
         return None
-    out, cache = [], {}
+    out = []
     for w in report["data"]["windows"]:
-        rec = cache.setdefault(w["run"], read(w["run"]))
-        state = rec.channel("/cstr/state").data
+        state = recs[w["run"]].channel("/cstr/state").data
         s = w["start"] + context
         cols = []
         for c in columns:
@@ -208,7 +214,8 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
     std = np.asarray(checkpoint.load(ck)["normalisation"]["obs_std"], np.float64)
     median = np.median(arrays["latent"]["model"], 0)
     columns = Columns.of(checkpoint.load(ck)["data"]["columns"])
-    truth = noise_free(report, columns, suite["context"])
+    recs = recordings(report) if report["data"]["plant"] == "cstr" else {}
+    truth = noise_free(report, recs, columns, suite["context"])
     truth = arrays["truth"] if truth is None else truth
     ours = readings.step_change(median, fitted, std).mean(0)
     with np.errstate(invalid="ignore"):
@@ -226,7 +233,7 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
         by_reading = per_run(err, runs).mean(0)  # (H, R)
         out["floor"] = by_reading.mean(-1).tolist()
         out["floor_readings"] = {n: by_reading[:, j].tolist() for j, n in enumerate(names)}
-        normal = normal_windows(report, suite["context"])
+        normal = normal_windows(report, recs, suite["context"])
         if normal.any():
             out["normal_windows"] = [int(normal.sum()), len(normal)]
             out["nmse_normal"] = {}
@@ -237,13 +244,11 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
     return out
 
 
-def normal_windows(report: dict, context: int) -> np.ndarray:
+def normal_windows(report: dict, recs: dict, context: int) -> np.ndarray:
     """(N,) bool: the windows of the report whose run has no fault and no runaway before the horizon's end."""
-    from plants.recording import read
-
-    out, cache = [], {}
+    out = []
     for w in report["data"]["windows"]:
-        rec = cache.setdefault(w["run"], read(w["run"]))
+        rec = recs[w["run"]]
         end_s = (w["start"] + context + HORIZON) * rec.sample_period_s
         out.append(not any(e.get("kind") in ("fault", "runaway") and e["t_s"] < end_s for e in rec.events))
     return np.asarray(out)

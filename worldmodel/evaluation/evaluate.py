@@ -219,7 +219,9 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
     minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
     step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
-    carry Gaussian noise with the second moment of ``one_step_errors`` across dimensions (drawn from (seed, 2));
+    carry Gaussian noise with the correlation of ``one_step_errors`` across dimensions, each column scaled so that
+    its central 90 % spans the 90 % quantile of its absolute errors (drawn from (seed, 2); the anchored design's
+    grows with the horizon by ``error_growth``);
     the latent samples are the model's own.
     """
     H = cfg.horizon

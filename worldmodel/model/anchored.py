@@ -124,9 +124,9 @@ class AnchoredWorldModel(nn.Module):
     def prepare(self, train: list[tuple[np.ndarray, np.ndarray]]) -> None:
         """Fit what comes from the training split ([(obs (T, O), action (T, A))] physical; call
         ``set_normalisation`` first): the principal bases of wide groups, and the linear skip Theta by ridge least
-        squares of y_t on [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over every step t >= 2 of every run, with s the
-        standard deviation of its residuals (at least 1e-3: a coordinate the skip predicts exactly still gets a
-        correction scale)."""
+        squares of y_t on [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over every step t >= 2 of every run (with
+        ``anchor_skip_fit`` 'huber', reweighted from there by :func:`_huber_fit`), with s the standard deviation
+        of its residuals (at least 1e-3: a coordinate the skip predicts exactly still gets a correction scale)."""
         mean, std = self.obs_mean.double().cpu().numpy(), self.obs_std.double().cpu().numpy()
         proj, center = np.zeros((self.spec.obs_size, self.M)), np.zeros(self.spec.obs_size)
         weight = np.ones(self.M)
