@@ -119,6 +119,56 @@ def test_persistence_is_a_special_case():
     torch.testing.assert_close(imagined, last[None, :, None].expand_as(imagined), atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("skip_trainable", [False, True])
+def test_the_fused_branch_is_the_plain_loop(skip_trainable):
+    """fused_branch.py's kernel and imagine_branch's step-by-step loop: the same forecasts (the same prior draws)
+    and the same gradients of every parameter, through the fed-back forecasts, the prior's straight-through
+    samples and into the filtered state the branch starts from (heads and weights moved off their start)."""
+    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_trainable=skip_trainable))
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(3)
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    obs, act, first = _batch(runs)
+    y, a = m.coords(obs), m.norm_action(act)
+    outs = []
+    for fused in (True, False):
+        m.zero_grad()
+        torch.manual_seed(5)
+        f = m.filter(y, a)
+        m.fused = fused
+        branch = imagine_branch(m, f, 9)
+        m.fused = True
+        w = torch.linspace(-1, 1, branch.numel()).view_as(branch)
+        ((branch * w).sum() + 0.1 * (branch ** 2).sum()).backward()
+        outs.append((branch.detach(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}))
+    torch.testing.assert_close(outs[0][0], outs[1][0], atol=1e-5, rtol=1e-4)
+    assert set(outs[0][1]) == set(outs[1][1])
+    assert ("lin.weight" in outs[0][1]) == skip_trainable
+    for n in outs[0][1]:
+        torch.testing.assert_close(outs[0][1][n], outs[1][1][n], atol=1e-4, rtol=1e-3, msg=n)
+
+
+def test_the_innovation_head_sums_the_hot_rows_as_the_dense_layer_would():
+    """``innovation`` takes the one-hot z as a sum of rows: the value and the gradients of the dense head."""
+    m, _ = _model()
+    with torch.no_grad():
+        for p in m.innovation_head.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    h = torch.randn(3, 7, SMALL.deter, requires_grad=True)
+    a1 = torch.randn(3, 7, 1)
+    rows = torch.randint(0, SMALL.classes, (3, 7, SMALL.stoch))
+    z = torch.nn.functional.one_hot(rows, SMALL.classes).float().flatten(-2).requires_grad_()
+    grads = []
+    for dense in (False, True):
+        h.grad = z.grad = None
+        m.zero_grad()
+        out = m.scale * m.innovation_head(torch.cat([h, z, a1], -1)) if dense else m.innovation(h, z, a1)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        grads.append([out.detach(), h.grad, z.grad] + [p.grad for p in m.innovation_head.parameters()])
+    for got, want in zip(*grads):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+
 def test_the_fused_filter_is_the_plain_loop():
     """fused.py's kernel and the step-by-step loop: the same states, samples (the same uniforms) and gradients."""
     m, runs = _model()
@@ -179,13 +229,11 @@ def test_imagination_starts_from_the_filters_one_step_forecast_and_the_branch_is
         torch.testing.assert_close(img["obs"][0, :, 0], whole["forecast"][:, C], atol=1e-4, rtol=1e-4)
         # the loss's branch: the same recursion (prior modes here) from the same filtered state
         f = m.filter(whole["y"], whole["inputs"]["a"], mode=True)
-        sample = m.sample
-        m.sample = lambda logits, mode=False: sample(logits, True)
-        try:
-            branch = imagine_branch(m, f, C)
-        finally:
-            m.sample = sample
-    torch.testing.assert_close(m.physical(branch[:, :10]), img["obs"][0], atol=1e-4, rtol=1e-4)
+        for fused in (True, False):
+            m.fused = fused
+            branch = imagine_branch(m, f, C, mode=True)
+            m.fused = True
+            torch.testing.assert_close(m.physical(branch[:, :10]), img["obs"][0], atol=1e-4, rtol=1e-4)
 
 
 def test_the_loss_trains_its_terms_and_resumes_its_scale():

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 
 from . import latent
 from .anchored import LOSS_BUCKETS, AnchoredWorldModel, horizon_bucket
+from .fused_branch import fused_branch
 from .gru import gru_step_one_node
 from .layers import block_one_node, mlp_one_node
 from .world_model import symlog
@@ -51,11 +52,12 @@ def draw_start(model: AnchoredWorldModel, T: int) -> int | None:
     return int(torch.randint(lo, hi + 1, ()).item())
 
 
-def imagine_branch(model: AnchoredWorldModel, f: dict, start: int) -> torch.Tensor:
+def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = False) -> torch.Tensor:
     """The branch off the filter ``f`` (``AnchoredWorldModel.filter``'s output, with gradients) after step
     start - 1: the forecasts y^ (B, T - start, M) of steps start .. T - 1 under the recorded actions, prior
-    samples z, the forecasts (or, with ``anchor_feedback`` 'sample', the forecast plus a prior sample's innovation,
-    its noise without gradient) fed back."""
+    samples z (mode: the prior's modes), the forecasts (or, with ``anchor_feedback`` 'sample', the forecast plus a prior sample's innovation,
+    its noise without gradient) fed back. With ``model.fused`` and forecasts fed back, the loop is
+    fused_branch.py's kernel; the step-by-step loop below is its reference."""
     inp = f["inputs"]
     y, A1, A2 = inp["y"], inp["a1"], inp["a2"]
     T = y.shape[1]
@@ -65,6 +67,8 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int) -> torch.Tens
     M = model.M
     W_lin = model.lin.weight
     lin_a = F.linear(torch.cat([A1[:, start:], A2[:, start:]], -1), W_lin[:, 2 * M:], model.lin.bias)  # (B, n, M)
+    if model.fused and feedback_forecast:  # fused_branch.py: the same loop as one node
+        return fused_branch(model, h, z, y1, y2, lin_a, A1[:, start:], mode)
     W_y1, W_y2 = W_lin[:, :M].t(), W_lin[:, M:2 * M].t()
     preds = []
     for k, t in enumerate(range(start, T)):
@@ -72,7 +76,7 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int) -> torch.Tens
         lin = torch.addmm(torch.addmm(lin_a[:, k], y1, W_y1), y2, W_y2)
         h = gru_step_one_node(model.gru, model.gru_norm, block_one_node(model.img_in, torch.cat([z, a1, y1], -1)),
                               h)
-        z = model.sample(mlp_one_node(model.prior_net, h))
+        z = model.sample(mlp_one_node(model.prior_net, h), mode)
         y_hat = lin + model.scale * mlp_one_node(model.forecast_head, torch.cat([h, a1], -1))
         preds.append(y_hat)
         y2, y1 = y1, y_hat if feedback_forecast else y_hat + model.innovation(h, z, a1).detach()
