@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from worldmodel.config import ModelConfig

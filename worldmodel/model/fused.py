@@ -26,6 +26,7 @@ from torch.autograd.function import once_differentiable
 
 from . import latent
 from .gru import GRUCell
+from .gru import partials as gru_partials
 
 aten = torch.ops.aten
 
@@ -185,22 +186,15 @@ class _FusedObserve(torch.autograd.Function):
         x0_, x0n_, m1_, r1_, m2_, r2_, p1n_, m3_, r3_ = ctx.lists
         T, B, D = H_all.shape
         Hid, P, Z, A = XH.shape[-1] - D, W_po.shape[0], z_seq.shape[-1], a_prev.shape[-1]
-        D2, D3 = 2 * D, 3 * D
+        D3 = 3 * D
         N = T * B
         dtype = XH.dtype
         new = XH.new_empty
         W_z, W_a, W_ph, W_pe = W_in[:, :Z], W_in[:, Z:], W_post[:, :D], W_post[:, D:]
         g_, p1_, sm_ = G.unbind(0), P1.unbind(0), SM.unbind(0)
         # the GRU's partial derivatives, all steps at once: h = h_in + u (c - h_in), c = tanh(r g_c) = tanh(rc)
-        r, u = SIG[..., :D], SIG[..., D2:]
-        jac = new(T, B, 3, D)  # dh/dg: reset, candidate, update
-        dc_da = aten.tanh_backward(u, C)  # u (1 - c^2) = dh/d(rc)
-        jr = torch.mul(dc_da, RC, out=jac[:, :, 0])
-        jr.addcmul_(jr, r, value=-1.0)  # dh/dg_r = dh/d(rc) g_c r (1 - r) = dh/d(rc) rc (1 - r)
-        torch.mul(dc_da, r, out=jac[:, :, 1])  # dh/dg_c
-        aten.sigmoid_backward.grad_input(torch.sub(C, XH[:T, :, Hid:]), u, grad_input=jac[:, :, 2])  # dh/dg_u
-        jac_ = jac.unbind(0)
-        omu_ = torch.sub(1.0, u).unbind(0)  # dh/dh_in, directly
+        jac, omu = gru_partials(SIG, RC, C, XH[:T, :, Hid:])  # dh/dg (T, B, 3, D), dh/dh_in directly
+        jac_, omu_ = jac.unbind(0), omu.unbind(0)
         # outside gradients: of h_{t-1} as the bias of step t's matmul to [x1, h_{t-1}], of z_t and post_t likewise
         bias = XH.new_zeros(T, B, Hid + D)
         dH = d_h.transpose(0, 1)

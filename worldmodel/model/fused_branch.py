@@ -28,6 +28,7 @@ from torch.autograd.function import once_differentiable
 
 from . import latent
 from .gru import GRUCell, folded_bias
+from .gru import partials as gru_partials
 from .layers import LinearNormAct
 
 aten = torch.ops.aten
@@ -178,15 +179,8 @@ class _FusedBranch(torch.autograd.Function):
         N = n * B
         gb = folded_bias(g_b)
         new = Y2.new_empty
-        # the GRU's partial derivatives, all steps at once: h = h_in + u (c - h_in), c = tanh(r g_c) = tanh(rc)
-        r, u = SIG[..., :D], SIG[..., 2 * D:]
-        jac = new(n, B, 3, D)  # dh/dg: reset, candidate, update
-        dc_da = aten.tanh_backward(u, C)  # u (1 - c^2) = dh/d(rc)
-        jr = torch.mul(dc_da, RC, out=jac[:, :, 0])
-        jr.addcmul_(jr, r, value=-1.0)  # dh/dg_r = dh/d(rc) rc (1 - r)
-        torch.mul(dc_da, r, out=jac[:, :, 1])  # dh/dg_c
-        aten.sigmoid_backward.grad_input(torch.sub(C, XH[:, :, Hid:]), u, grad_input=jac[:, :, 2])  # dh/dg_u
-        jac_, omu_ = jac.unbind(0), torch.sub(1.0, u).unbind(0)
+        jac, omu = gru_partials(SIG, RC, C, XH[:, :, Hid:])  # the GRU's partial derivatives, all steps at once
+        jac_, omu_ = jac.unbind(0), omu.unbind(0)
         dP = d_pred.transpose(0, 1).unbind(0)
         carry = Y2.new_zeros(n + 2, B, M)  # extra gradient of y^_k at k + 2 (1: the given y1, 0: y2)
         carry_ = carry.unbind(0)

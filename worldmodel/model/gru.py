@@ -53,6 +53,24 @@ class GRUCell:
         return self.update(self.gates(torch.cat([x, h], -1) @ self.weight_t)[0], h, out=out)
 
 
+def partials(sig: torch.Tensor, rc: torch.Tensor, c: torch.Tensor, h_in: torch.Tensor):
+    """The cell's partial derivatives for a hand-written backward, any leading shape (...): dh/dg (..., 3, D) for
+    the reset, candidate and update parts of the normalised gates, and dh/dh_in (..., D) = 1 - u, from the forward's
+    sig (..., 3D), rc, c and h_{t-1} (..., D) (``update``'s buffers)::
+
+        dh/dg_r = u (1 - c^2) rc (1 - r),  dh/dg_c = u (1 - c^2) r,  dh/dg_u = (c - h_in) u (1 - u)
+    """
+    D = c.shape[-1]
+    r, u = sig[..., :D], sig[..., 2 * D:]
+    jac = c.new_empty(*c.shape[:-1], 3, D)
+    dc_da = aten.tanh_backward(u, c)  # u (1 - c^2) = dh/d(rc)
+    jr = torch.mul(dc_da, rc, out=jac[..., 0, :])
+    jr.addcmul_(jr, r, value=-1.0)
+    torch.mul(dc_da, r, out=jac[..., 1, :])
+    aten.sigmoid_backward.grad_input(torch.sub(c, h_in), u, grad_input=jac[..., 2, :])
+    return jac, torch.sub(1.0, u)
+
+
 class _GRUStep(torch.autograd.Function):
     """h_t (B, D) of x_t (B, Hid), h_{t-1} (B, D), the GRU weight W (3D, Hid + D) and its LayerNorm's weight and
     (unfolded) bias (3D,) as one autograd node; the backward differentiates ``GRUCell``'s lines by hand:
