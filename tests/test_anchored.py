@@ -119,12 +119,13 @@ def test_persistence_is_a_special_case():
     torch.testing.assert_close(imagined, last[None, :, None].expand_as(imagined), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("skip_trainable", [False, True])
-def test_the_fused_branch_is_the_plain_loop(skip_trainable):
+@pytest.mark.parametrize("skip_trainable, z_grad", [(False, False), (True, False), (False, True)])
+def test_the_fused_branch_is_the_plain_loop(skip_trainable, z_grad):
     """fused_branch.py's kernel and imagine_branch's step-by-step loop: the same forecasts (the same prior draws)
-    and the same gradients of every parameter, through the fed-back forecasts, the prior's straight-through
-    samples and into the filtered state the branch starts from (heads and weights moved off their start)."""
-    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_trainable=skip_trainable))
+    and the same gradients of every parameter, through the fed-back forecasts (with ``anchor_branch_z_grad``, the
+    prior's straight-through samples) and into the filtered state the branch starts from (heads and weights moved
+    off their start)."""
+    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_trainable=skip_trainable, anchor_branch_z_grad=z_grad))
     with torch.no_grad():
         g = torch.Generator().manual_seed(3)
         for p in m.parameters():
@@ -145,6 +146,7 @@ def test_the_fused_branch_is_the_plain_loop(skip_trainable):
     torch.testing.assert_close(outs[0][0], outs[1][0], atol=1e-5, rtol=1e-4)
     assert set(outs[0][1]) == set(outs[1][1])
     assert ("lin.weight" in outs[0][1]) == skip_trainable
+    assert ("prior_net.1.weight" in outs[0][1]) == z_grad  # the prior learns from the branch only through z
     for n in outs[0][1]:
         torch.testing.assert_close(outs[0][1][n], outs[1][1][n], atol=1e-4, rtol=1e-3, msg=n)
 
@@ -278,6 +280,11 @@ def test_the_design_flag_and_old_checkpoints():
         del old["model"][k]
     assert run_config_from_dict(old).model.design == "dreamer"
     assert WorldModel(ModelConfig(), SPEC).cfg.design == "dreamer"
+    # an anchored run saved before anchor_branch_z_grad existed had the branch's latent gradients: it resumes so
+    new = to_dict(RunConfig())
+    assert run_config_from_dict(new).model.anchor_branch_z_grad is False
+    del new["model"]["anchor_branch_z_grad"]
+    assert run_config_from_dict(new).model.anchor_branch_z_grad is True
 
 
 def test_the_one_node_straight_through_sample_is_latents_sample():

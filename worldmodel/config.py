@@ -139,6 +139,11 @@ class ModelConfig:
     or 'sample' (the forecast plus the innovation of a prior sample)."""
     open_loop: float = 1.0
     """anchored: weight of the open-loop term (0: filter terms only, no imagination in training)."""
+    anchor_branch_z_grad: bool = False
+    """anchored: the open-loop branch's latent samples (the filtered z it starts from, the prior's samples) carry
+    no gradient, so the prior is fitted by the KL alone and the open-loop term cannot shape it to serve the
+    forecast (the KL surprise the monitor reads stays a fit of the posterior); True: straight-through gradients
+    through them, as the posterior's samples have."""
     transformer_layers: int = 2
     transformer_heads: int = 4
     transformer_context: int = 64
@@ -288,8 +293,10 @@ def _tuples(d: dict) -> dict:
 
 def run_config_from_dict(d: dict) -> RunConfig:
     """Inverse of ``to_dict(RunConfig)``; raises TypeError / ValueError on unknown or invalid fields. A model
-    section without ``design`` comes from before the anchored design existed: it is 'dreamer'."""
+    section without ``design`` comes from before the anchored design existed: it is 'dreamer'; one without
+    ``anchor_branch_z_grad`` from before that option: its branch had the latent gradients (True)."""
     model = _tuples(d["model"])
     model.setdefault("design", "dreamer")
+    model.setdefault("anchor_branch_z_grad", True)
     return RunConfig(model=ModelConfig(**model), data=DataConfig(**_tuples(d["data"])),
                      train=TrainConfig(**_tuples(d["train"])))

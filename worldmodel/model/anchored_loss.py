@@ -55,20 +55,23 @@ def draw_start(model: AnchoredWorldModel, T: int) -> int | None:
 def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = False) -> torch.Tensor:
     """The branch off the filter ``f`` (``AnchoredWorldModel.filter``'s output, with gradients) after step
     start - 1: the forecasts y^ (B, T - start, M) of steps start .. T - 1 under the recorded actions, prior
-    samples z (mode: the prior's modes), the forecasts (or, with ``anchor_feedback`` 'sample', the forecast plus a
+    samples z (mode: the prior's modes; straight-through only with ``anchor_branch_z_grad``), the forecasts (or, with ``anchor_feedback`` 'sample', the forecast plus a
     prior sample's innovation, its noise without gradient) fed back. With ``model.fused`` and forecasts fed back,
     the loop is fused_branch.py's kernel; the step-by-step loop below is its reference."""
     inp = f["inputs"]
     y, A1, A2 = inp["y"], inp["a1"], inp["a2"]
     T = y.shape[1]
+    z_grad = model.cfg.anchor_branch_z_grad
     h, z, y1, y2 = f["h"][:, start - 1], f["z"][:, start - 1], y[:, start - 1], y[:, start - 2]
+    if not z_grad:
+        z = z.detach()
     feedback_forecast = model.cfg.anchor_feedback == "forecast"
     # the step as ``imagine`` takes it, each block one autograd node (layers.mlp_one_node, gru.gru_step_one_node)
     M = model.M
     W_lin = model.lin.weight
     lin_a = F.linear(torch.cat([A1[:, start:], A2[:, start:]], -1), W_lin[:, 2 * M:], model.lin.bias)  # (B, n, M)
     if model.fused and feedback_forecast:  # fused_branch.py: the same loop as one node
-        return fused_branch(model, h, z, y1, y2, lin_a, A1[:, start:], mode)
+        return fused_branch(model, h, z, y1, y2, lin_a, A1[:, start:], mode, z_grad)
     W_y1, W_y2 = W_lin[:, :M].t(), W_lin[:, M:2 * M].t()
     preds = []
     for k, t in enumerate(range(start, T)):
@@ -77,6 +80,8 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = 
         h = gru_step_one_node(model.gru, model.gru_norm, block_one_node(model.img_in, torch.cat([z, a1, y1], -1)),
                               h)
         z = model.sample(mlp_one_node(model.prior_net, h), mode)
+        if not z_grad:
+            z = z.detach()
         y_hat = lin + model.scale * mlp_one_node(model.forecast_head, torch.cat([h, a1], -1))
         preds.append(y_hat)
         y2, y1 = y1, y_hat if feedback_forecast else y_hat + model.innovation(h, z, a1).detach()

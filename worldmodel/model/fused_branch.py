@@ -35,10 +35,12 @@ aten = torch.ops.aten
 
 
 def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2: torch.Tensor,
-                 lin_a: torch.Tensor, a1: torch.Tensor, mode: bool = False) -> torch.Tensor:
+                 lin_a: torch.Tensor, a1: torch.Tensor, mode: bool = False, z_grad: bool = True) -> torch.Tensor:
     """The branch's forecasts y^ (B, n, M) from the filtered h0 (B, D), z0 (B, Z) and the last two coordinates
     y1, y2 (B, M), under lin_a (B, n, M) (the skip's action terms and bias per step) and the actions a1 (B, n, A)
-    each step sees; prior samples with uniforms from torch's generator, drawn at once (mode: the prior's modes)."""
+    each step sees; prior samples with uniforms from torch's generator, drawn at once (mode: the prior's modes).
+    z_grad: straight-through gradients through the prior's samples and into z0 (False: the samples are inputs
+    without gradient, and the backward skips the prior)."""
     cfg = model.cfg
     n = lin_a.shape[1]
     uniform = None if mode else latent.uniforms((n, h0.shape[0], cfg.stoch), h0)
@@ -53,7 +55,7 @@ def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2
             head += [layer.weight, layer.bias]
     M = model.M
     W_lin = model.lin.weight
-    sizes = (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, pn.eps, tuple(head_eps))
+    sizes = (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, pn.eps, tuple(head_eps), z_grad)
     return _FusedBranch.apply(sizes, h0.contiguous(), z0.contiguous(), y1, y2, lin_a, a1, uniform,
                               model.img_in[0].weight, n1.weight, n1.bias, model.gru.weight, gn.weight, gn.bias,
                               p1.weight, pn.weight, pn.bias, p2.weight, p2.bias, W_lin[:, :M], W_lin[:, M:2 * M],
@@ -62,7 +64,7 @@ def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2
 
 class _FusedBranch(torch.autograd.Function):
     """The branch loop, forward and backward, for the inputs ``fused_branch`` prepares: sizes (S, K, unimix, the
-    eps of the input, GRU and prior norms, the head's norms), h0 (B, D), z0 (B, Z), y1, y2 (B, M), lin_a (B, n, M),
+    eps of the input, GRU and prior norms, the head's norms, z_grad), h0 (B, D), z0 (B, Z), y1, y2 (B, M), lin_a (B, n, M),
     a1 (B, n, A), uniform (n, B, S, 1), the parameters (W_y1, W_y2 the skip's blocks for y~_{t-1}, y~_{t-2}; scale
     s (M,); the head's [W, norm weight, norm bias] per layer, then [W, b]). Returns y^ (B, n, M).
 
@@ -73,7 +75,7 @@ class _FusedBranch(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sizes, h0, z0, y1, y2, lin_a, a1, uniform, W_in, n1_w, n1_b, W_gru, g_w, g_b, W_p1, np_w,
                 np_b, W_p2, b_p2, W_y1, W_y2, scale, *head):
-        S, K, unimix, eps1, eps_g, eps_p, head_eps = sizes
+        S, K, unimix, eps1, eps_g, eps_p, head_eps, _ = sizes
         B, n, M = lin_a.shape
         D, A, Hid, Z = h0.shape[-1], a1.shape[-1], W_in.shape[0], S * K
         L = len(head_eps)
@@ -162,7 +164,7 @@ class _FusedBranch(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, d_pred):
-        S, K, unimix, eps1, eps_g, eps_p, head_eps = ctx.sizes
+        S, K, unimix, eps1, eps_g, eps_p, head_eps, z_grad = ctx.sizes
         L = len(head_eps)
         saved = ctx.saved_tensors
         XIN, Y2, XH, G, SIG, RC, C, HS, Q, QS, SM, F0 = saved[:12]
@@ -199,6 +201,7 @@ class _FusedBranch(torch.autograd.Function):
         only_input = [True, False, False]
         mm, addmm, addcmul = torch.mm, torch.addmm, torch.addcmul
         dh_carry, dz_carry = Y2.new_zeros(B, D), None
+        W_in_y = W_in[:, Z + A:].contiguous()
         slope = 1.0 - unimix
         for k in reversed(range(n)):
             dy = torch.add(dP[k], carry_[k + 2], out=dlin_[k])
@@ -225,9 +228,13 @@ class _FusedBranch(torch.autograd.Function):
             dx0n = silu_bwd(dxh[:, :Hid], sv["x0n"][k], grad_input=dx0n_[k])
             dx0 = ln_bwd(dx0n, sv["x0"][k], (Hid,), sv["m1"][k], sv["r1"][k], n1_w, n1_b, only_input)[0]
             DX0[k] = dx0
-            dxin = mm(dx0, W_in)
-            dz_carry = dxin[:, :Z]
-            carry_[k + 1].add_(dxin[:, Z + A:]).addmm_(dy, W_y1)
+            if z_grad:
+                dxin = mm(dx0, W_in)
+                dz_carry = dxin[:, :Z]
+                dxin_y = dxin[:, Z + A:]
+            else:  # only the fed-back forecast's part of the input layer
+                dxin_y = mm(dx0, W_in_y)
+            carry_[k + 1].add_(dxin_y).addmm_(dy, W_y1)
             carry_[k].addmm_(dy, W_y2)
         need = ctx.needs_input_grad
         flat = lambda x: x.reshape(N, -1)  # noqa: E731
@@ -238,7 +245,9 @@ class _FusedBranch(torch.autograd.Function):
         _, dn1_w, dn1_b = ln_bwd(flat(DX0N), stk(sv["x0"]), (Hid,), stk(sv["m1"]), stk(sv["r1"]), n1_w, n1_b, ln_w)
         dW_gru = DG.t() @ flat(XH)
         _, dg_w, dg_b = ln_bwd(flat(DGN), flat(G), (3 * D,), stk(sv["m2"]), stk(sv["r2"]), g_w, gb, ln_w)
-        if n > 1:
+        if not z_grad:  # the prior got no gradient
+            dW_p1 = dnp_w = dnp_b = dW_p2 = db_p2 = None
+        elif n > 1:
             Nq = (n - 1) * B
             DQ = torch.stack(DQ[:-1]).view(Nq, Hid)
             dW_p1 = DQ.t() @ HS[:-1].reshape(Nq, D)
@@ -247,7 +256,8 @@ class _FusedBranch(torch.autograd.Function):
                                      np_w, np_b, ln_w)
         else:
             dW_p1, dnp_w, dnp_b = torch.zeros_like(W_p1), torch.zeros_like(np_w), torch.zeros_like(np_b)
-        dW_p2, db_p2 = flat(DLOG).t() @ flat(QS), flat(DLOG).sum(0)
+        if z_grad:
+            dW_p2, db_p2 = flat(DLOG).t() @ flat(QS), flat(DLOG).sum(0)
         d_head = []
         for i in range(L):
             W, w, b = layers[i]
