@@ -171,6 +171,7 @@ def test_the_innovation_head_sums_the_hot_rows_as_the_dense_layer_would():
     for got, want in zip(*grads):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
 
+
 def test_the_fused_filter_is_the_plain_loop():
     """fused.py's kernel and the step-by-step loop: the same states, samples (the same uniforms) and gradients."""
     m, runs = _model()

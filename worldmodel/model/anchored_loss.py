@@ -55,8 +55,9 @@ def draw_start(model: AnchoredWorldModel, T: int) -> int | None:
 def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = False) -> torch.Tensor:
     """The branch off the filter ``f`` (``AnchoredWorldModel.filter``'s output, with gradients) after step
     start - 1: the forecasts y^ (B, T - start, M) of steps start .. T - 1 under the recorded actions, prior
-    samples z (mode: the prior's modes; straight-through only with ``anchor_branch_z_grad``), the forecasts (or, with ``anchor_feedback`` 'sample', the forecast plus a
-    prior sample's innovation, its noise without gradient) fed back. With ``model.fused`` and forecasts fed back,
+    samples z (mode: the prior's modes; straight-through only with ``anchor_branch_z_grad``), the forecasts (or,
+    with ``anchor_feedback`` 'sample', the forecast plus a prior sample's innovation, its noise without gradient)
+    fed back. With ``model.fused`` and forecasts fed back,
     the loop is fused_branch.py's kernel; the step-by-step loop below is its reference."""
     inp = f["inputs"]
     y, A1, A2 = inp["y"], inp["a1"], inp["a2"]

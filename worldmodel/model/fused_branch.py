@@ -64,9 +64,10 @@ def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2
 
 class _FusedBranch(torch.autograd.Function):
     """The branch loop, forward and backward, for the inputs ``fused_branch`` prepares: sizes (S, K, unimix, the
-    eps of the input, GRU and prior norms, the head's norms, z_grad), h0 (B, D), z0 (B, Z), y1, y2 (B, M), lin_a (B, n, M),
-    a1 (B, n, A), uniform (n, B, S, 1), the parameters (W_y1, W_y2 the skip's blocks for y~_{t-1}, y~_{t-2}; scale
-    s (M,); the head's [W, norm weight, norm bias] per layer, then [W, b]). Returns y^ (B, n, M).
+    eps of the input, GRU and prior norms, the head's norms, z_grad), h0 (B, D), z0 (B, Z), y1, y2 (B, M),
+    lin_a (B, n, M), a1 (B, n, A), uniform (n, B, S, 1), the parameters (W_y1, W_y2 the skip's blocks for
+    y~_{t-1}, y~_{t-2}; scale s (M,); the head's [W, norm weight, norm bias] per layer, then [W, b]). Returns
+    y^ (B, n, M).
 
     The input layer of steps k >= 1 is one embedding bag over the rows of W_in^T: z_{k-1}'s S hot rows (weight 1),
     then the action and coordinate rows weighted by a1_k and y1; step 0 takes the given z0 as a dense matrix (the
