@@ -170,7 +170,7 @@ def noise_free(report: dict, recs: dict, columns, context: int) -> np.ndarray | 
     return np.stack(out)
 
 
-SCORES, SCORES_VERSION = "scores.json", 3
+SCORES, SCORES_VERSION = "scores.json", 4
 """The figures of one model, kept beside its checkpoint; bump the version when what score_one computes changes."""
 
 

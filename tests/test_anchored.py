@@ -260,10 +260,33 @@ def test_the_loss_trains_its_terms_and_resumes_its_scale():
     anchored_loss(m, batch, start=10)  # validation does not move the running scale
     torch.testing.assert_close(m.loss_scale, before)
     growth = m.error_growth(50)
-    assert growth.shape == (50, SPEC.obs_size) and (growth >= 1).all() and (growth[0] == 1).all()
+    assert growth.shape == (50, m.M) and (growth >= 1).all() and (growth[0] == 1).all()
+    _check_grow_errors(m)
     with pytest.raises(ValueError, match="start at step 0"):
         anchored_loss(m, {**batch, "is_first": torch.ones_like(first)})
     assert horizon_bucket(torch.tensor([1, 2, 3, 4, 7, 8, 63, 64, 500])).tolist() == [1, 2, 2, 3, 3, 4, 6, 7, 7]
+
+
+def _check_grow_errors(m):
+    """grow_errors scales a scalar column's error by its coordinate's ratio, a spectrum's error along one of its
+    principal components by that component's, and leaves a spectrum's error off its components as it was."""
+    H = 50
+    with torch.no_grad():  # a growth that differs between the spectrum's components
+        m.error_q90.copy_(1 + torch.arange(m.error_q90.shape[0] + 0.0)[:, None] * torch.linspace(0.5, 2, m.M))
+    ratio = m.error_growth(H)
+    assert ratio[-1, 0] > ratio[1, 0] > 1 and not np.allclose(ratio[-1, 2], ratio[-1, 3])
+    std, P = m.obs_std.numpy().astype(np.float64), m.proj.numpy().astype(np.float64)
+    scalar = np.zeros((H, SPEC.obs_size))
+    scalar[:, 1] = 0.5 * std[1]
+    np.testing.assert_allclose(m.grow_errors(scalar)[:, 1], 0.5 * std[1] * ratio[:, 1], rtol=1e-6)
+    for j in (2, 3, 4):  # the spectrum's components
+        along = np.tile(P[:, j] * std, (H, 1))
+        np.testing.assert_allclose(m.grow_errors(along), along * ratio[:, j:j + 1], rtol=1e-5, atol=1e-9)
+    rng = np.random.default_rng(0)
+    off = rng.standard_normal(SPEC.obs_size) * np.r_[0, 0, np.ones(40)]
+    off -= P @ (P.T @ off)  # no part along any coordinate
+    off = np.tile(off * std, (H, 1))
+    np.testing.assert_allclose(m.grow_errors(off), off, atol=1e-5 * np.abs(off).max())  # float32 basis
 
 
 def test_the_design_flag_and_old_checkpoints():

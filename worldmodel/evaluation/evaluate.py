@@ -14,9 +14,9 @@ step); the mode rollout is scored as well ("nmse_mode"). A decoder predicts the 
 the samples scored (coverage, CRPS, sharpness) add Gaussian noise of the one-step errors on the context, with
 their correlation across dimensions and each column's central 90 % spanning the 90 % quantile of its absolute
 errors (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
-The anchored design's noise at horizon k is that one-step error times the model's own error growth from
-horizon 1 to k (``AnchoredWorldModel.error_growth``, from its training on its own rollouts): its samples spread
-less than its forecast errs. ARX samples add its Gaussian one-step residual noise; persistence has no
+The anchored design's noise at horizon k is that one-step error grown by the model's own error growth from
+horizon 1 to k, coordinate by coordinate (``AnchoredWorldModel.grow_errors``, from its training on its own
+rollouts; a spectrum's along its principal components): its samples spread less than its forecast errs. ARX samples add its Gaussian one-step residual noise; persistence has no
 distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
@@ -221,7 +221,7 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
     carry Gaussian noise with the correlation of ``one_step_errors`` across dimensions, each column scaled so that
     its central 90 % spans the 90 % quantile of its absolute errors (drawn from (seed, 2); the anchored design's
-    grows with the horizon by ``error_growth``);
+    grows with the horizon by ``grow_errors``);
     the latent samples are the model's own.
     """
     H = cfg.horizon
@@ -245,8 +245,8 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     noise = np.quantile(np.abs(errors), 0.9, axis=0) / NORMAL_Q90
     eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
     added = (eps @ factor.T) * np.where(rms > 0, noise / np.where(rms > 0, rms, 1.0), 0.0).astype(np.float32)
-    if hasattr(model, "error_growth"):  # the anchored design: its error grows with the horizon beyond its spread
-        added *= model.error_growth(H).astype(np.float32)
+    if hasattr(model, "grow_errors"):  # the anchored design: its error grows with the horizon beyond its spread
+        added = model.grow_errors(added)
     return latent.mean(0), latent + added, mode, latent, noise
 
 

@@ -335,24 +335,28 @@ class AnchoredWorldModel(nn.Module):
         return out
 
     def error_growth(self, horizon: int) -> np.ndarray:
-        """(H, O): how much wider this model's errors are at horizons 1..H than at horizon 1, per observation
-        column: the ratio of the running 90 % quantiles of its absolute open-loop errors on the training split
-        (``error_q90``, at least 1; a wide group's components averaged; a bucket never trained on takes the last
-        one trained), 1 for an untrained model. ``worldmodel evaluate`` scales the one-step error it adds to the
-        samples by it: the samples' own spread is far narrower than the forecast's error at long horizons."""
+        """(H, M): how much wider this model's errors are at horizons 1..H than at horizon 1, per coordinate: the
+        ratio of the running 90 % quantiles of its absolute open-loop errors on the training split (``error_q90``,
+        at least 1; a bucket never trained on takes the last one trained), 1 for an untrained model."""
         q = self.error_q90.double().cpu().numpy()
         seen = np.flatnonzero(q[1:].sum(1) > 0) + 1
-        out = np.ones((horizon, self.spec.obs_size))
         if not len(seen) or not (q[1] > 0).all():
-            return out
+            return np.ones((horizon, self.M))
         k = np.minimum(horizon_bucket(torch.arange(1, horizon + 1)).numpy(), seen.max())
-        ratio = np.maximum(q[k] / q[1], 1.0)  # (H, M)
-        col = m = 0
-        for _, size, n in self.coordinate_groups:
-            # a column's own, or for a wide group the mean over its components
-            out[:, col:col + size] = ratio[:, m:m + n] if n == size else ratio[:, m:m + n].mean(1, keepdims=True)
-            col, m = col + size, m + n
-        return out
+        return np.maximum(q[k] / q[1], 1.0)
+
+    def grow_errors(self, noise: np.ndarray) -> np.ndarray:
+        """Draws of the one-step error, noise (..., H, O) physical, grown to each horizon (``error_growth``): the
+        part along each coordinate scaled by its ratio, the part of a wide group off its coordinates (the columns'
+        white noise) left as it is. ``worldmodel evaluate`` adds them to the samples, whose own spread is far
+        narrower than the forecast's error at long horizons. A spectrum's error grows along its leading
+        components (the concentrations), so growing every column alike (by their mean) would leave its intervals
+        too narrow there and too wide off them."""
+        ratio = self.error_growth(noise.shape[-2]).astype(noise.dtype)  # (H, M)
+        std = self.obs_std.cpu().numpy().astype(noise.dtype)
+        P = self.proj.cpu().numpy().astype(noise.dtype)  # orthonormal columns: noise = P c + the rest
+        n = noise / std
+        return (n + ((n @ P) * (ratio - 1)) @ P.T) * std
 
     @staticmethod
     def state_after(out: dict, t: int) -> dict[str, torch.Tensor]:
