@@ -59,8 +59,9 @@ def _batch(runs, T=40):
 
 def test_an_untrained_model_forecasts_as_least_squares_arx_in_its_coordinates():
     """The forecast heads start at zero: the one-step forecast is the linear skip, ridge least squares of y_t on
-    [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over the training runs, here refitted with numpy."""
-    m, runs = _model()
+    [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over the training runs, here refitted with numpy (the default Huber
+    fit is the same least squares, reweighted: test_the_huber_skip_fit_ignores_a_burst_that_least_squares_follows)."""
+    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_fit="least_squares"))
     with torch.no_grad():
         ys = [m.coords(torch.as_tensor(o)).double().numpy() for o, _ in runs]
     us = [((a - m.act_mean.numpy()) / m.act_std.numpy()).astype(np.float64) for _, a in runs]
@@ -101,6 +102,12 @@ def test_the_huber_skip_fit_ignores_a_burst_that_least_squares_follows():
     assert fits["huber"] < 0.5 * fits["least_squares"], fits
     with pytest.raises(ValueError, match="anchor_skip_fit"):
         dataclasses.replace(SMALL, anchor_skip_fit="l1")
+    # the burst inflates the residuals' standard deviation; their MAD, the scale of the other steps, it does not
+    scales = {kind: _model(dataclasses.replace(SMALL, anchor_skip_fit="huber", anchor_scale=kind), burst)[0].scale
+              for kind in ("std", "mad")}
+    assert scales["mad"][0] < 0.5 * scales["std"][0], scales
+    with pytest.raises(ValueError, match="anchor_scale"):
+        dataclasses.replace(SMALL, anchor_scale="iqr")
 
 
 def test_persistence_is_a_special_case():
@@ -309,6 +316,12 @@ def test_the_design_flag_and_old_checkpoints():
     assert run_config_from_dict(new).model.anchor_branch_z_grad is False
     del new["model"]["anchor_branch_z_grad"]
     assert run_config_from_dict(new).model.anchor_branch_z_grad is True
+    # and one saved before the Huber skip was the default, or before anchor_scale, had the least-squares skip
+    assert (ModelConfig().anchor_skip_fit, ModelConfig().anchor_scale) == ("huber", "std")
+    new = to_dict(RunConfig())
+    del new["model"]["anchor_skip_fit"], new["model"]["anchor_scale"]
+    old_skip = run_config_from_dict(new).model
+    assert (old_skip.anchor_skip_fit, old_skip.anchor_scale) == ("least_squares", "std")
 
 
 def test_the_one_node_straight_through_sample_is_latents_sample():

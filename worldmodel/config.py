@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 DESIGNS = ("anchored", "dreamer")
 ANCHOR_FEEDBACK = ("forecast", "sample")
 ANCHOR_SKIP_FITS = ("least_squares", "huber")
+ANCHOR_SCALES = ("std", "mad")
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -120,12 +121,20 @@ class ModelConfig:
     its normalised columns on the training split (0: column by column)."""
     anchor_ridge: float = 1e-4
     """anchored: ridge penalty of the linear skip's least squares, per training row (standardised regressors)."""
-    anchor_skip_fit: str = "least_squares"
-    """anchored: how the linear skip is fitted: "least_squares" (ridge), or "huber" (ridge with Huber weights by
-    iteratively reweighted least squares, each reading's residuals scaled by their MAD, c = 1.345: the runaway
-    and fault steps that dominate the squared error weigh less, so the skip fits normal operation)."""
+    anchor_skip_fit: str = "huber"
+    """anchored: how the linear skip is fitted: "huber" (ridge with Huber weights by iteratively reweighted least
+    squares, each reading's residuals scaled by their MAD, c = 1.345: the runaway and fault steps that dominate
+    the squared error weigh less, so the skip fits normal operation), or "least_squares" (ridge; the default
+    before 2026-12-24: on the reactor its pressure row followed the runaways, P_t from the temperatures' lags
+    with P_{t-1} at -0.03, and put the temperature sensor's noise into every pressure forecast, 34 times
+    persistence's error one step ahead in normal operation, docs/results.md)."""
+    anchor_scale: str = "std"
+    """anchored: how s, the scale of the linear skip's one-step residuals on the training split, is measured:
+    "std" (their standard deviation) or "mad" (1.4826 times their median absolute deviation: the residuals of
+    normal operation, which a runaway's hundredfold residuals do not inflate). s is the unit of the forecast's
+    correction and of the innovation the encoder reads."""
     anchor_skip_trainable: bool = False
-    """anchored: the linear skip stays its least-squares fit (True: trained with the rest after it; on the reactor
+    """anchored: the linear skip stays as fitted at set-up (True: trained with the rest after it; on the reactor
     that made the coupled jacket and coolant-inlet readings drift 50 steps out: 0.07 and 0.09 against 0.03 and
     0.05 fixed, the mean of 3 and 2 seeds, docs/results.md)."""
     anchor_huber: float = 3.0
@@ -155,7 +164,8 @@ class ModelConfig:
             object.__setattr__(self, "design", "anchored" if anchored else "dreamer")
         for name, choices in (("design", DESIGNS), ("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS),
                               ("obs_loss", OBS_LOSSES), ("recon_weighting", RECON_WEIGHTINGS),
-                              ("anchor_feedback", ANCHOR_FEEDBACK), ("anchor_skip_fit", ANCHOR_SKIP_FITS)):
+                              ("anchor_feedback", ANCHOR_FEEDBACK), ("anchor_skip_fit", ANCHOR_SKIP_FITS),
+                              ("anchor_scale", ANCHOR_SCALES)):
             _choice(self, name, choices)
         _count(self, 1, "deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units",
                "transformer_layers", "transformer_heads", "transformer_context")
@@ -294,9 +304,12 @@ def _tuples(d: dict) -> dict:
 def run_config_from_dict(d: dict) -> RunConfig:
     """Inverse of ``to_dict(RunConfig)``; raises TypeError / ValueError on unknown or invalid fields. A model
     section without ``design`` comes from before the anchored design existed: it is 'dreamer'; one without
-    ``anchor_branch_z_grad`` from before that option: its branch had the latent gradients (True)."""
+    ``anchor_branch_z_grad`` from before that option: its branch had the latent gradients (True); one without
+    ``anchor_skip_fit`` or ``anchor_scale``: its skip was least squares and s their standard deviation."""
     model = _tuples(d["model"])
     model.setdefault("design", "dreamer")
     model.setdefault("anchor_branch_z_grad", True)
+    model.setdefault("anchor_skip_fit", "least_squares")
+    model.setdefault("anchor_scale", "std")
     return RunConfig(model=ModelConfig(**model), data=DataConfig(**_tuples(d["data"])),
                      train=TrainConfig(**_tuples(d["train"])))

@@ -66,8 +66,8 @@ def add_train(sub) -> None:
                         "the last step; finer reconstructions)")
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of weights and batches (default 0)")
     p.add_argument("--design", choices=DESIGNS, default=None,
-                   help="anchored (default: the last observation enters the recurrence, a least-squares linear "
-                        "skip, the forecast decoded as its correction, open-loop training) or dreamer (DreamerV3's "
+                   help="anchored (default: the last observation enters the recurrence, a linear skip fitted "
+                        "robustly, the forecast decoded as its correction, open-loop training) or dreamer (DreamerV3's "
                         "world model, the default of --model transformer and of non-categorical latents)")
     p.add_argument("--open-loop", type=nonneg_float, default=None, metavar="W",
                    help="anchored: weight of the open-loop imagination term (default 1; 0: none)")

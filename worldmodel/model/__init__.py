@@ -1,6 +1,6 @@
 """The world model, in two designs (``ModelConfig.design``; ``designs`` picks the class).
 
-- ``anchored``: the anchored RSSM (the default): the last observation enters the recurrence, a least-squares
+- ``anchored``: the anchored RSSM (the default): the last observation enters the recurrence, a robustly fitted
   linear skip, the forecast decoded as its correction
 - ``anchored_loss``: its loss: reconstruction, one-step forecast, balanced KL, open-loop imagination, robust
 - ``designs``: which class is which design, and their set-up from the training split

@@ -7,7 +7,7 @@ components on the training split. Everything below lives in these coordinates; `
 
 The step (the action recorded at t is held from t to t + 1, so step t sees a_{t-1}):
 
-    lin_t      = Theta^T [y~_{t-1}, y~_{t-2}, a_{t-1}, a_{t-2}, 1]      linear skip: ARX(2, 2), least squares at set-up
+    lin_t      = Theta^T [y~_{t-1}, y~_{t-2}, a_{t-1}, a_{t-2}, 1]      linear skip: ARX(2, 2), fitted at set-up
     h_t        = GRU(h_{t-1}, [z_{t-1}, a_{t-1}, y~_{t-1}])              the last observation enters the recurrence
     y^_t       = lin_t + s * g(h_t, a_{t-1})                            the forecast of y_t: h_t's correction of lin_t
     prior      p(z_t | h_t)
@@ -74,7 +74,8 @@ class AnchoredWorldModel(nn.Module):
         """Normalised columns minus ``center`` -> coordinates (block diagonal: identity, or a principal basis)."""
         self.register_buffer("center", torch.zeros(O))
         self.register_buffer("scale", torch.ones(M))
-        """s: the standard deviation of the linear skip's one-step residuals on the training split, per coordinate."""
+        """s: the scale of the linear skip's one-step residuals on the training split, per coordinate
+        (``anchor_scale``)."""
         self.register_buffer("reading_weight", torch.ones(M))
         """Weight of each coordinate in the loss: 1 for a column, 1 / k for the k components of a wide group (one
         reading, a spectrum)."""
@@ -124,8 +125,9 @@ class AnchoredWorldModel(nn.Module):
         """Fit what comes from the training split ([(obs (T, O), action (T, A))] physical; call
         ``set_normalisation`` first): the principal bases of wide groups, and the linear skip Theta by ridge least
         squares of y_t on [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over every step t >= 2 of every run (with
-        ``anchor_skip_fit`` 'huber', reweighted from there by :func:`_huber_fit`), with s the standard deviation
-        of its residuals (at least 1e-3: a coordinate the skip predicts exactly still gets a correction scale)."""
+        ``anchor_skip_fit`` 'huber', reweighted from there by :func:`_huber_fit`), with s the scale of its
+        residuals (``anchor_scale``: their standard deviation, or 1.4826 times their median absolute deviation),
+        at least 1e-3: a coordinate the skip predicts exactly still gets a correction scale."""
         mean, std = self.obs_mean.double().cpu().numpy(), self.obs_std.double().cpu().numpy()
         proj, center = np.zeros((self.spec.obs_size, self.M)), np.zeros(self.spec.obs_size)
         weight = np.ones(self.M)
@@ -161,7 +163,9 @@ class AnchoredWorldModel(nn.Module):
                                 rcond=None)[0]
         if self.cfg.anchor_skip_fit == "huber":
             theta = _huber_fit(X, Y, penalty, theta)
-        s = np.maximum((Y - X @ theta).std(0), 1e-3)
+        R = Y - X @ theta
+        s = R.std(0) if self.cfg.anchor_scale == "std" else 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0)
+        s = np.maximum(s, 1e-3)
         self.lin.weight.data.copy_(torch.as_tensor(theta[:-1].T, dtype=torch.float32))
         self.lin.bias.data.copy_(torch.as_tensor(theta[-1], dtype=torch.float32))
         self.scale.copy_(torch.as_tensor(s, dtype=torch.float32))
