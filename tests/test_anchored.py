@@ -126,13 +126,15 @@ def test_persistence_is_a_special_case():
     torch.testing.assert_close(imagined, last[None, :, None].expand_as(imagined), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("skip_trainable, z_grad", [(False, False), (True, False), (False, True)])
-def test_the_fused_branch_is_the_plain_loop(skip_trainable, z_grad):
+@pytest.mark.parametrize("skip_trainable, z_grad, correction", [(False, False, "linear"), (True, False, "linear"),
+                                                                 (False, True, "linear"), (False, False, "symexp")])
+def test_the_fused_branch_is_the_plain_loop(skip_trainable, z_grad, correction):
     """fused_branch.py's kernel and imagine_branch's step-by-step loop: the same forecasts (the same prior draws)
     and the same gradients of every parameter, through the fed-back forecasts (with ``anchor_branch_z_grad``, the
     prior's straight-through samples) and into the filtered state the branch starts from (heads and weights moved
     off their start)."""
-    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_trainable=skip_trainable, anchor_branch_z_grad=z_grad))
+    m, runs = _model(dataclasses.replace(SMALL, anchor_skip_trainable=skip_trainable, anchor_branch_z_grad=z_grad,
+                                         anchor_correction=correction))
     with torch.no_grad():
         g = torch.Generator().manual_seed(3)
         for p in m.parameters():

@@ -15,6 +15,7 @@ DESIGNS = ("anchored", "dreamer")
 ANCHOR_FEEDBACK = ("forecast", "sample")
 ANCHOR_SKIP_FITS = ("least_squares", "huber")
 ANCHOR_SCALES = ("std", "mad")
+ANCHOR_CORRECTIONS = ("linear", "symexp")
 STOCHASTIC_KINDS = ("categorical", "gaussian", "none")
 MODEL_KINDS = ("rssm", "transformer")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -133,6 +134,10 @@ class ModelConfig:
     "std" (their standard deviation) or "mad" (1.4826 times their median absolute deviation: the residuals of
     normal operation, which a runaway's hundredfold residuals do not inflate). s is the unit of the forecast's
     correction and of the innovation the encoder reads."""
+    anchor_correction: str = "linear"
+    """anchored: the forecast's correction of the skip, s * g(h, a) ("linear") or s * symexp(g(h, a))
+    ("symexp": fine near zero, where normal operation is, and still reaching the hundredfold corrections of a
+    runaway; for s from the MAD, ``anchor_scale`` 'mad')."""
     anchor_skip_trainable: bool = False
     """anchored: the linear skip stays as fitted at set-up (True: trained with the rest after it; on the reactor
     that made the coupled jacket and coolant-inlet readings drift 50 steps out: 0.07 and 0.09 against 0.03 and
@@ -165,7 +170,7 @@ class ModelConfig:
         for name, choices in (("design", DESIGNS), ("kind", MODEL_KINDS), ("stochastic", STOCHASTIC_KINDS),
                               ("obs_loss", OBS_LOSSES), ("recon_weighting", RECON_WEIGHTINGS),
                               ("anchor_feedback", ANCHOR_FEEDBACK), ("anchor_skip_fit", ANCHOR_SKIP_FITS),
-                              ("anchor_scale", ANCHOR_SCALES)):
+                              ("anchor_scale", ANCHOR_SCALES), ("anchor_correction", ANCHOR_CORRECTIONS)):
             _choice(self, name, choices)
         _count(self, 1, "deter", "hidden", "stoch", "classes", "embed", "encoder_units", "decoder_units",
                "transformer_layers", "transformer_heads", "transformer_context")

@@ -209,8 +209,12 @@ class AnchoredWorldModel(nn.Module):
         return self.encoder(torch.cat([symlog(y), symlog((y - lin) / self.scale)], -1))
 
     def forecast(self, h, a1, lin) -> torch.Tensor:
-        """y^_t (..., M) = lin_t + s g(h_t, a_{t-1})."""
-        return lin + self.scale * self.forecast_head(torch.cat([h, a1], -1))
+        """y^_t (..., M) = lin_t + s g(h_t, a_{t-1}) (``anchor_correction`` 'symexp': s symexp(g))."""
+        return lin + self.correction(self.forecast_head(torch.cat([h, a1], -1)))
+
+    def correction(self, g: torch.Tensor) -> torch.Tensor:
+        """The forecast head's output g (..., M) as the correction of the skip: s g, or s symexp(g)."""
+        return self.scale * (symexp(g) if self.cfg.anchor_correction == "symexp" else g)
 
     def innovation(self, h, z, a1) -> torch.Tensor:
         """s r(h_t, z_t, a_{t-1}) (..., M): what z_t adds to the forecast. The first layer takes the one-hot z as

@@ -83,7 +83,7 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = 
         z = model.sample(mlp_one_node(model.prior_net, h), mode)
         if not z_grad:
             z = z.detach()
-        y_hat = lin + model.scale * mlp_one_node(model.forecast_head, torch.cat([h, a1], -1))
+        y_hat = lin + model.correction(mlp_one_node(model.forecast_head, torch.cat([h, a1], -1)))
         preds.append(y_hat)
         y2, y1 = y1, y_hat if feedback_forecast else y_hat + model.innovation(h, z, a1).detach()
     return torch.stack(preds, 1)

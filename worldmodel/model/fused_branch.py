@@ -55,7 +55,8 @@ def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2
             head += [layer.weight, layer.bias]
     M = model.M
     W_lin = model.lin.weight
-    sizes = (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, pn.eps, tuple(head_eps), z_grad)
+    sizes = (cfg.stoch, cfg.classes, cfg.unimix, n1.eps, gn.eps, pn.eps, tuple(head_eps), z_grad,
+             cfg.anchor_correction == "symexp")
     return _FusedBranch.apply(sizes, h0.contiguous(), z0.contiguous(), y1, y2, lin_a, a1, uniform,
                               model.img_in[0].weight, n1.weight, n1.bias, model.gru.weight, gn.weight, gn.bias,
                               p1.weight, pn.weight, pn.bias, p2.weight, p2.bias, W_lin[:, :M], W_lin[:, M:2 * M],
@@ -64,7 +65,7 @@ def fused_branch(model, h0: torch.Tensor, z0: torch.Tensor, y1: torch.Tensor, y2
 
 class _FusedBranch(torch.autograd.Function):
     """The branch loop, forward and backward, for the inputs ``fused_branch`` prepares: sizes (S, K, unimix, the
-    eps of the input, GRU and prior norms, the head's norms, z_grad), h0 (B, D), z0 (B, Z), y1, y2 (B, M),
+    eps of the input, GRU and prior norms, the head's norms, z_grad, symexp), h0 (B, D), z0 (B, Z), y1, y2 (B, M),
     lin_a (B, n, M), a1 (B, n, A), uniform (n, B, S, 1), the parameters (W_y1, W_y2 the skip's blocks for
     y~_{t-1}, y~_{t-2}; scale s (M,); the head's [W, norm weight, norm bias] per layer, then [W, b]). Returns
     y^ (B, n, M).
@@ -76,7 +77,7 @@ class _FusedBranch(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sizes, h0, z0, y1, y2, lin_a, a1, uniform, W_in, n1_w, n1_b, W_gru, g_w, g_b, W_p1, np_w,
                 np_b, W_p2, b_p2, W_y1, W_y2, scale, *head):
-        S, K, unimix, eps1, eps_g, eps_p, head_eps, _ = sizes
+        S, K, unimix, eps1, eps_g, eps_p, head_eps, _, use_symexp = sizes
         B, n, M = lin_a.shape
         D, A, Hid, Z = h0.shape[-1], a1.shape[-1], W_in.shape[0], S * K
         L = len(head_eps)
@@ -107,6 +108,7 @@ class _FusedBranch(torch.autograd.Function):
         FP = [new(n, B, W.shape[0]) for W, _, _ in layers]  # each head layer's pre-norm and output
         FS = [new(n, B, W.shape[0]) for W, _, _ in layers]
         PRED, LOGITS = new(n, B, M), new(B, Z)
+        OUT = new(n, B, M) if use_symexp else None  # the head's output g (symexp's derivative exp|g|)
         cdf, drawn = new(B, S, K - 1), torch.empty(B, S, 1, dtype=torch.long, device=dev)
         offsets = latent.class_offsets(S, K, dev)
         xin_, xin_z_, xin_y_, bag_i_, bag_z_, bag_w_, bag_y_, y2_ = (
@@ -140,7 +142,11 @@ class _FusedBranch(torch.autograd.Function):
                 f = silu(fn, out=fs_[i][k])
                 for lst, v in zip(head_saved[i], (fn, m, r)):
                     lst.append(v)
-            y_hat = torch.addcmul(lin, scale, addmm(b_f, f, Wf_t), out=pred_[k])
+            if use_symexp:
+                g_out = addmm(b_f, f, Wf_t, out=OUT[k])
+                y_hat = torch.addcmul(lin, scale, torch.sign(g_out) * torch.expm1(g_out.abs()), out=pred_[k])
+            else:
+                y_hat = torch.addcmul(lin, scale, addmm(b_f, f, Wf_t), out=pred_[k])
             qn = m3 = r3 = None
             if k + 1 < n:  # z_k, the prior's sample, enters step k + 1
                 qn, m3, r3 = native_ln(mm(h, Wp1_t, out=q_[k]), (Hid,), np_w, np_b, eps_p)
@@ -157,7 +163,7 @@ class _FusedBranch(torch.autograd.Function):
             y2c, y1c = y1c, y_hat
         Q[n - 1] = 0.0  # the last step's prior was not computed: its gradients are zero
         QS[n - 1] = 0.0
-        ctx.sizes, ctx.saved, ctx.head_saved = sizes, saved, head_saved
+        ctx.sizes, ctx.saved, ctx.head_saved, ctx.out = sizes, saved, head_saved, OUT
         ctx.save_for_backward(XIN, Y2, XH, G, SIG, RC, C, HS, Q, QS, SM, F0, *FP, *FS, W_in, n1_w, n1_b, W_gru,
                               g_w, g_b, W_p1, np_w, np_b, W_p2, W_y1, W_y2, scale, *head)
         return PRED.transpose(0, 1).contiguous()
@@ -165,7 +171,7 @@ class _FusedBranch(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, d_pred):
-        S, K, unimix, eps1, eps_g, eps_p, head_eps, z_grad = ctx.sizes
+        S, K, unimix, eps1, eps_g, eps_p, head_eps, z_grad, use_symexp = ctx.sizes
         L = len(head_eps)
         saved = ctx.saved_tensors
         XIN, Y2, XH, G, SIG, RC, C, HS, Q, QS, SM, F0 = saved[:12]
@@ -206,7 +212,10 @@ class _FusedBranch(torch.autograd.Function):
         slope = 1.0 - unimix
         for k in reversed(range(n)):
             dy = torch.add(dP[k], carry_[k + 2], out=dlin_[k])
-            df = mm(torch.mul(dy, scale, out=dout_[k]), W_f)
+            dout = torch.mul(dy, scale, out=dout_[k])
+            if use_symexp:
+                dout.mul_(ctx.out[k].abs().exp())
+            df = mm(dout, W_f)
             for i in reversed(range(L)):
                 W, w, b = layers[i]
                 fn, m, rs = hsv[i][0][k], hsv[i][1][k], hsv[i][2][k]
