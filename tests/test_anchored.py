@@ -110,6 +110,24 @@ def test_the_huber_skip_fit_ignores_a_burst_that_least_squares_follows():
         dataclasses.replace(SMALL, anchor_scale="iqr")
 
 
+def test_the_forecast_head_can_read_the_last_coordinates():
+    """anchor_forecast_obs: g reads y~_{t-1} besides (h_t, a_{t-1}), so the forecast moves with it at a fixed h;
+    the open-loop branch then runs the step-by-step loop and trains the head's y~ columns."""
+    m, runs = _model(dataclasses.replace(SMALL, anchor_forecast_obs=True))
+    D, A, M = SMALL.deter, SPEC.action_size, m.M
+    assert m.forecast_head[0][0].weight.shape[1] == D + A + M
+    with torch.no_grad():
+        m.forecast_head[-1].weight.normal_(0, 0.1)
+    h, a1, lin = torch.zeros(2, D), torch.zeros(2, A), torch.zeros(2, M)
+    y1 = torch.stack([torch.zeros(M), torch.ones(M)])
+    f = m.forecast(h, a1, lin, y1)
+    assert not torch.allclose(f[0], f[1])
+    obs, act, first = _batch(runs)
+    branch = imagine_branch(m, m.filter(m.coords(obs), m.norm_action(act)), 9)
+    branch.square().sum().backward()
+    assert m.forecast_head[0][0].weight.grad[:, D + A:].abs().sum() > 0
+
+
 def test_persistence_is_a_special_case():
     """Theta = [I, 0, ...] and zero heads: every imagined step repeats the last observation (in the coordinate
     subspace of the wide group)."""

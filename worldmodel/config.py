@@ -138,6 +138,9 @@ class ModelConfig:
     """anchored: the forecast's correction of the skip, s * g(h, a) ("linear") or s * symexp(g(h, a))
     ("symexp": fine near zero, where normal operation is, and still reaching the hundredfold corrections of a
     runaway; for s from the MAD, ``anchor_scale`` 'mad')."""
+    anchor_forecast_obs: bool = False
+    """anchored: the forecast head also reads the last coordinates y~_{t-1} at full precision, g(h_t, a_{t-1},
+    y~_{t-1}) (a NARX correction of the skip; its branch runs the step-by-step loop, not fused_branch.py)."""
     anchor_skip_trainable: bool = False
     """anchored: the linear skip stays as fitted at set-up (True: trained with the rest after it; on the reactor
     that made the coupled jacket and coolant-inlet readings drift 50 steps out: 0.07 and 0.09 against 0.03 and

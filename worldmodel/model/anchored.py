@@ -93,7 +93,8 @@ class AnchoredWorldModel(nn.Module):
         self.prior_net = nn.Sequential(LinearNormAct(D, Hid), nn.Linear(Hid, Z))
         self.post_net = nn.Sequential(LinearNormAct(D + E, Hid), nn.Linear(Hid, Z))
         self.encoder = mlp(2 * M, E, cfg.encoder_layers, cfg.encoder_units)
-        self.forecast_head = mlp(D + A, M, cfg.decoder_layers, cfg.decoder_units)
+        self.forecast_head = mlp(D + A + (M if cfg.anchor_forecast_obs else 0), M, cfg.decoder_layers,
+                                 cfg.decoder_units)
         self.innovation_head = mlp(D + Z + A, M, cfg.decoder_layers, cfg.decoder_units)
         for head in (self.forecast_head, self.innovation_head):  # start as the linear skip alone
             nn.init.zeros_(head[-1].weight)
@@ -208,9 +209,14 @@ class AnchoredWorldModel(nn.Module):
         """e_t (..., E): the measurement and its innovation over the linear skip."""
         return self.encoder(torch.cat([symlog(y), symlog((y - lin) / self.scale)], -1))
 
-    def forecast(self, h, a1, lin) -> torch.Tensor:
-        """y^_t (..., M) = lin_t + s g(h_t, a_{t-1}) (``anchor_correction`` 'symexp': s symexp(g))."""
-        return lin + self.correction(self.forecast_head(torch.cat([h, a1], -1)))
+    def forecast(self, h, a1, lin, y1) -> torch.Tensor:
+        """y^_t (..., M) = lin_t + s g(h_t, a_{t-1}) (``anchor_correction`` 'symexp': s symexp(g);
+        ``anchor_forecast_obs``: g also reads y~_{t-1})."""
+        return lin + self.correction(self.forecast_head(self.head_input(h, a1, y1)))
+
+    def head_input(self, h, a1, y1) -> torch.Tensor:
+        """The forecast head's input: [h_t, a_{t-1}], with ``anchor_forecast_obs`` [h_t, a_{t-1}, y~_{t-1}]."""
+        return torch.cat([h, a1, y1] if self.cfg.anchor_forecast_obs else [h, a1], -1)
 
     def correction(self, g: torch.Tensor) -> torch.Tensor:
         """The forecast head's output g (..., M) as the correction of the skip: s g, or s symexp(g)."""
@@ -332,7 +338,7 @@ class AnchoredWorldModel(nn.Module):
         f = self.filter(y, a, is_first, state, mode)
         H, Zs, P, A1 = f["h"], f["z"], f["post"], f["inputs"]["a1"]
         prior = self.prior(H)
-        y_hat = self.forecast(H, A1, f["lin"])
+        y_hat = self.forecast(H, A1, f["lin"], f["inputs"]["y1"])
         recon = y_hat + self.innovation(H, Zs, A1)
         kl_dyn, kl_rep = latent.kl_terms(P, prior, self.cfg, f["post_probs"])
         out = {"post": {"h": H, "z": Zs, "post": P}, "prior": prior, "kl_terms": (kl_dyn, kl_rep),
@@ -390,7 +396,7 @@ class AnchoredWorldModel(nn.Module):
             a2, a1 = (a2 if t == 0 else a1), a[:, t]
             lin = self.linear(y1, y2, a1, a2)
             h = cell(self.core_input(z, a1, y1), h)
-            y_hat = self.forecast(h, a1, lin)
+            y_hat = self.forecast(h, a1, lin, y1)
             z = self.sample(self.prior(h), mode)
             fed = y_hat if self.cfg.anchor_feedback == "forecast" else y_hat + self.innovation(h, z, a1)
             y2, y1 = y1, fed

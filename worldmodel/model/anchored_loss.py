@@ -71,7 +71,7 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = 
     M = model.M
     W_lin = model.lin.weight
     lin_a = F.linear(torch.cat([A1[:, start:], A2[:, start:]], -1), W_lin[:, 2 * M:], model.lin.bias)  # (B, n, M)
-    if model.fused and feedback_forecast:  # fused_branch.py: the same loop as one node
+    if model.fused and feedback_forecast and not model.cfg.anchor_forecast_obs:  # fused_branch.py: one node
         return fused_branch(model, h, z, y1, y2, lin_a, A1[:, start:], mode, z_grad)
     W_y1, W_y2 = W_lin[:, :M].t(), W_lin[:, M:2 * M].t()
     preds = []
@@ -83,7 +83,7 @@ def imagine_branch(model: AnchoredWorldModel, f: dict, start: int, mode: bool = 
         z = model.sample(mlp_one_node(model.prior_net, h), mode)
         if not z_grad:
             z = z.detach()
-        y_hat = lin + model.correction(mlp_one_node(model.forecast_head, torch.cat([h, a1], -1)))
+        y_hat = lin + model.correction(mlp_one_node(model.forecast_head, model.head_input(h, a1, y1)))
         preds.append(y_hat)
         y2, y1 = y1, y_hat if feedback_forecast else y_hat + model.innovation(h, z, a1).detach()
     return torch.stack(preds, 1)
@@ -137,7 +137,7 @@ def anchored_loss(model: AnchoredWorldModel, batch: dict[str, torch.Tensor],
     kl_dyn, kl_rep = latent.kl_terms(P, prior, cfg, f["post_probs"])
     terms = {"kl_dyn": torch.clamp(kl_dyn, min=cfg.free_nats).mean(),
              "kl_rep": torch.clamp(kl_rep, min=cfg.free_nats).mean()}
-    y_hat = model.forecast(H, A1, L)
+    y_hat = model.forecast(H, A1, L, f["inputs"]["y1"])
     recon = y_hat + model.innovation(H, Z, A1)
     M = model.M
     rows = B * T
