@@ -208,11 +208,18 @@ def test_cli_train_and_its_errors(reactor_runs, tmp_path):
     res = worldmodel("train", reactor_runs, "--out", out, "--resume", "--steps", 8, "--quiet")
     assert res.returncode == 1 or res.returncode == 0
     # a flag of the other design is one usage line, before any work
-    for other, design in (("--recon-weighting", "dreamer"), ("--open-loop", "anchored")):
-        value = "groups" if other == "--recon-weighting" else "2"
+    for other, design in (("--recon-weighting", "dreamer"), ("--open-loop", "anchored"), ("--skip-fit", "anchored")):
+        value = {"--recon-weighting": "groups", "--open-loop": "2", "--skip-fit": "least_squares"}[other]
         chosen = ["--design", "dreamer"] if design == "anchored" else []
         res = worldmodel("train", reactor_runs, "--out", tmp_path / "o", other, value, *chosen, "--quiet")
         assert res.returncode == 2 and f"applies to --design {design} only" in res.stderr, res.stderr
+    # --skip-fit reaches the anchored configuration (the default is the Huber fit)
+    from worldmodel.cli import build_parser
+    from worldmodel.cli.train import _config
+    parsed = build_parser().parse_args(["train", str(reactor_runs), "--out", str(tmp_path / "s"), "--skip-fit",
+                                        "least_squares"])
+    assert _config(parsed, RunConfig()).model.anchor_skip_fit == "least_squares"
+    assert RunConfig().model.anchor_skip_fit == "huber"
     bad = tmp_path / "junk.pt"
     bad.write_bytes(b"junk")
     for cmd, message in ((["train", tmp_path / "nothing", "--out", tmp_path / "x"], "no such file"),

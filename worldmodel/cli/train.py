@@ -9,15 +9,16 @@ import sys
 from pathlib import Path
 
 from worldmodel import outputs, progress
-from worldmodel.config import (DESIGNS, LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS, RECON_WEIGHTINGS,
-                               STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig)
+from worldmodel.config import (ANCHOR_SKIP_FITS, DESIGNS, LR_SCHEDULES, MODEL_KINDS, OBS_LOSSES, PRECISIONS,
+                               RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig, RunConfig, TrainConfig)
 
 from .args import (DEVICE_HELP, device, nonneg_float, nonneg_int, open_fraction, positive_float, positive_int,
                    usage_error)
 
 # flag -> (config section, field); every one defaults to None so that --resume can tell what was given
 _FLAGS = {
-    "design": ("model", "design"), "open_loop": ("model", "open_loop"), "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
+    "design": ("model", "design"), "open_loop": ("model", "open_loop"), "skip_fit": ("model", "anchor_skip_fit"),
+    "model": ("model", "kind"), "stochastic": ("model", "stochastic"), "deter": ("model", "deter"),
     "hidden": ("model", "hidden"), "stoch": ("model", "stoch"), "classes": ("model", "classes"),
     "obs_loss": ("model", "obs_loss"), "kl_dyn": ("model", "kl_dyn"), "kl_rep": ("model", "kl_rep"),
     "free_nats": ("model", "free_nats"), "recon_weighting": ("model", "recon_weighting"),
@@ -34,7 +35,7 @@ _FLAGS = {
 
 
 _DREAMER_ONLY = ("obs_loss", "recon_weighting", "decoder_action", "decoder_basis", "decoder_symlog", "prior_recon")
-_ANCHORED_ONLY = ("open_loop",)
+_ANCHORED_ONLY = ("open_loop", "skip_fit")
 
 
 def add_train(sub) -> None:
@@ -71,6 +72,9 @@ def add_train(sub) -> None:
                         "world model, the default of --model transformer and of non-categorical latents)")
     p.add_argument("--open-loop", type=nonneg_float, default=None, metavar="W",
                    help="anchored: weight of the open-loop imagination term (default 1; 0: none)")
+    p.add_argument("--skip-fit", choices=ANCHOR_SKIP_FITS, default=None,
+                   help="anchored: how the linear skip is fitted on the training runs: huber (default; runaway and "
+                        "fault steps weigh less, so it fits normal operation) or least_squares")
     p.add_argument("--model", choices=MODEL_KINDS, default=None, help="latent dynamics (default rssm)")
     p.add_argument("--stochastic", choices=STOCHASTIC_KINDS, default=None,
                    help="stochastic state: categorical (default), gaussian, none")
