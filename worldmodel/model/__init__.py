@@ -3,6 +3,7 @@
 - ``anchored``: the anchored RSSM (the default): the last observation enters the recurrence, a robustly fitted
   linear skip, the forecast decoded as its correction
 - ``anchored_loss``: its loss: reconstruction, one-step forecast, balanced KL, open-loop imagination, robust
+- ``skip``: its linear skip's fit on the training runs (ridge regression with Huber weights) and the scale s
 - ``designs``: which class is which design, and their set-up from the training split
 - ``world_model``: the dreamer design (DreamerV3): encoder, decoders, heads, precision
 - ``layers``: Linear -> LayerNorm -> SiLU blocks and MLPs, float32 or bfloat16 operands

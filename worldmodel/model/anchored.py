@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from worldmodel.config import ModelConfig
-from . import latent
+from . import latent, skip
 from .fused import _FusedObserve
 from .gru import GRUCell
 from .layers import LinearNormAct, mlp
@@ -126,7 +126,7 @@ class AnchoredWorldModel(nn.Module):
         """Fit what comes from the training split ([(obs (T, O), action (T, A))] physical; call
         ``set_normalisation`` first): the principal bases of wide groups, and the linear skip Theta by ridge least
         squares of y_t on [y_{t-1}, y_{t-2}, a_{t-1}, a_{t-2}, 1] over every step t >= 2 of every run (with
-        ``anchor_skip_fit`` 'huber', reweighted from there by :func:`_huber_fit`), with s the scale of its
+        ``anchor_skip_fit`` 'huber', reweighted from there: :mod:`.skip`), with s the scale of its
         residuals (``anchor_scale``: their standard deviation, or 1.4826 times their median absolute deviation),
         at least 1e-3: a coordinate the skip predicts exactly still gets a correction scale."""
         mean, std = self.obs_mean.double().cpu().numpy(), self.obs_std.double().cpu().numpy()
@@ -157,16 +157,7 @@ class AnchoredWorldModel(nn.Module):
             Y.append(y[2:])
         if not X:
             raise ValueError("the anchored design needs training runs of at least 3 steps")
-        X, Y = np.concatenate(X), np.concatenate(Y)
-        d = X.shape[1]
-        penalty = np.sqrt(self.cfg.anchor_ridge * len(X)) * np.eye(d)[:-1]  # every coefficient but the bias
-        theta = np.linalg.lstsq(np.concatenate([X, penalty]), np.concatenate([Y, np.zeros((d - 1, Y.shape[1]))]),
-                                rcond=None)[0]
-        if self.cfg.anchor_skip_fit == "huber":
-            theta = _huber_fit(X, Y, penalty, theta)
-        R = Y - X @ theta
-        s = R.std(0) if self.cfg.anchor_scale == "std" else 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0)
-        s = np.maximum(s, 1e-3)
+        theta, s = skip.fit(np.concatenate(X), np.concatenate(Y), self.cfg)
         self.lin.weight.data.copy_(torch.as_tensor(theta[:-1].T, dtype=torch.float32))
         self.lin.bias.data.copy_(torch.as_tensor(theta[-1], dtype=torch.float32))
         self.scale.copy_(torch.as_tensor(s, dtype=torch.float32))
@@ -416,23 +407,3 @@ class AnchoredWorldModel(nn.Module):
         y_hat = self.coords(forecast)
         y = y_hat + self.innovation(h.expand(K, *h.shape), z, a_prev.expand(K, *a_prev.shape))
         return self.norm_obs(forecast), self.norm_obs(self.physical(y)).var(0, unbiased=False)
-
-
-HUBER_C, HUBER_ITERATIONS = 1.345, 8
-"""The robust skip fit's Huber threshold (in MADs scaled to a normal's standard deviation) and its iterations."""
-
-
-def _huber_fit(X: np.ndarray, Y: np.ndarray, penalty: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Ridge regression of each column of Y (n, M) on X (n, d) with Huber weights, by iteratively reweighted least
-    squares from ``theta`` (d, M): a residual beyond HUBER_C robust standard deviations (1.4826 MAD) weighs
-    HUBER_C sigma / |r| of one within them."""
-    theta = theta.copy()
-    zeros = np.zeros((len(penalty), 1))
-    for _ in range(HUBER_ITERATIONS):
-        R = Y - X @ theta
-        sigma = 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0) + 1e-12
-        for j in range(Y.shape[1]):
-            root_w = np.sqrt(np.minimum(1.0, HUBER_C * sigma[j] / np.maximum(np.abs(R[:, j]), 1e-300)))[:, None]
-            theta[:, j] = np.linalg.lstsq(np.concatenate([X * root_w, penalty]),
-                                          np.concatenate([Y[:, j:j + 1] * root_w, zeros]), rcond=None)[0][:, 0]
-    return theta
