@@ -16,8 +16,8 @@ their correlation across dimensions and each column's central 90 % spanning the 
 errors (``one_step_errors``; ``observation_noise`` off: the latent samples alone).
 The anchored design's noise at horizon k is that one-step error grown by the model's own error growth from
 horizon 1 to k, coordinate by coordinate (``AnchoredWorldModel.grow_errors``, from its training on its own
-rollouts; a spectrum's along its principal components): its samples spread less than its forecast errs. ARX samples add its Gaussian one-step residual noise; persistence has no
-distribution.
+rollouts; a spectrum's along its principal components): its samples spread less than its forecast errs. ARX
+samples add its Gaussian one-step residual noise; persistence has no distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
 (:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the

@@ -11,6 +11,7 @@ branch's own forecasts):
     h_k    = GRUCell([x_k, h_{k-1}] W_gru^T)
     z_k    = a one-hot sample of silu(LN(h_k W_p1^T)) W_p2^T + b_p2   (unimix; straight-through gradient)
     y^_k   = lin_k + s * head(h_k, a1_k)                            the forecast head: LN-SiLU layers, then Linear
+                                                                    (s * symexp(head) with anchor_correction symexp)
     y2, y1 = y1, y^_k
 
 As in fused.py's filtering kernel, the backward loop runs only what carries the gradient through time (a forecast
@@ -30,6 +31,7 @@ from . import latent
 from .gru import GRUCell, folded_bias
 from .gru import partials as gru_partials
 from .layers import LinearNormAct
+from .world_model import symexp
 
 aten = torch.ops.aten
 
@@ -144,7 +146,7 @@ class _FusedBranch(torch.autograd.Function):
                     lst.append(v)
             if use_symexp:
                 g_out = addmm(b_f, f, Wf_t, out=OUT[k])
-                y_hat = torch.addcmul(lin, scale, torch.sign(g_out) * torch.expm1(g_out.abs()), out=pred_[k])
+                y_hat = torch.addcmul(lin, scale, symexp(g_out), out=pred_[k])
             else:
                 y_hat = torch.addcmul(lin, scale, addmm(b_f, f, Wf_t), out=pred_[k])
             qn = m3 = r3 = None

@@ -26,12 +26,18 @@ def fit(X: np.ndarray, Y: np.ndarray, cfg: ModelConfig) -> tuple[np.ndarray, np.
     if cfg.anchor_skip_fit == "huber":
         theta = huber_fit(X, Y, penalty, theta)
     R = Y - X @ theta
-    s = R.std(0) if cfg.anchor_scale == "std" else 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0)
+    s = R.std(0) if cfg.anchor_scale == "std" else robust_std(R)
     return theta, np.maximum(s, 1e-3)
 
 
 HUBER_C, HUBER_ITERATIONS = 1.345, 8
 """The robust fit's Huber threshold (in MADs scaled to a normal's standard deviation) and its iterations."""
+
+
+def robust_std(R: np.ndarray) -> np.ndarray:
+    """(M,) 1.4826 times the median absolute deviation of each column of R (n, M): a normal's standard deviation,
+    which a few hundredfold residuals do not move."""
+    return 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0)
 
 
 def huber_fit(X: np.ndarray, Y: np.ndarray, penalty: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -42,7 +48,7 @@ def huber_fit(X: np.ndarray, Y: np.ndarray, penalty: np.ndarray, theta: np.ndarr
     zeros = np.zeros((len(penalty), 1))
     for _ in range(HUBER_ITERATIONS):
         R = Y - X @ theta
-        sigma = 1.4826 * np.median(np.abs(R - np.median(R, 0)), 0) + 1e-12
+        sigma = robust_std(R) + 1e-12
         for j in range(Y.shape[1]):
             root_w = np.sqrt(np.minimum(1.0, HUBER_C * sigma[j] / np.maximum(np.abs(R[:, j]), 1e-300)))[:, None]
             theta[:, j] = np.linalg.lstsq(np.concatenate([X * root_w, penalty]),
