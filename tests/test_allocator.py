@@ -1,5 +1,6 @@
 """keep_freed_memory: training steps stop page-faulting their freed blocks back in (glibc on Linux)."""
 
+import os
 import subprocess
 import sys
 
@@ -37,8 +38,17 @@ print(applied, int(statistics.median(faults)))
 """
 
 
+# glibc's default thresholds are dynamic, so whether untuned steps fault depends on the machine (585 pages per step
+# here, 0 on a CI machine). Both runs start from thresholds that return every freed block to the kernel (glibc reads
+# these variables at start-up; keep_freed_memory's mallopt overrides them), so the untuned run is a control that
+# faults on any glibc.
+ADVERSE_MALLOC = {"MALLOC_TRIM_THRESHOLD_": "0", "MALLOC_MMAP_THRESHOLD_": "65536"}
+
+
 def _faults_per_step(mode: str) -> tuple[str, int]:
-    out = subprocess.run([sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, check=True)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES", "LD_PRELOAD"))}
+    out = subprocess.run([sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, check=True,
+                         env={**env, **ADVERSE_MALLOC})
     applied, faults = out.stdout.split()
     return applied, int(faults)
 
@@ -48,7 +58,7 @@ def test_training_steps_reuse_freed_memory():
     applied, tuned = _faults_per_step("tuned")
     _, plain = _faults_per_step("plain")
     assert applied == "True"
-    # untuned, glibc returns freed blocks to the kernel and faults them in again every step (median 770-3,500 pages
-    # here, also with the machine loaded); tuned, the heap keeps them (median 0; a mean over ten steps reached 138
-    # once in CI)
-    assert plain >= 300 and tuned <= plain // 10, (tuned, plain)
+    # untuned, glibc returns freed blocks to the kernel and faults them in again every step (median ~43,000 pages
+    # here); tuned, the heap keeps them (median 0; a mean over ten steps reached 138 once in CI)
+    assert plain >= 1000, f"the untuned control did not fault ({plain} pages per step): is this glibc?"
+    assert tuned <= plain // 100, (tuned, plain)
