@@ -407,3 +407,31 @@ def test_the_one_node_blocks_are_the_recorded_ones():
     torch.testing.assert_close(got[0][1], got[1][1])
     for a, b in zip(got[0][2], got[1][2]):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_evaluates_noise_is_scaled_along_a_spectrums_components():
+    """evaluate's one-step noise (``observation_noise``) in the model's ``error_basis``: a spectrum's errors that are
+    rare and large along its leading component (a fault's) widen it there no more than their 90 % quantile, where a
+    scale per column (white noise hides them there) leaves it twice too wide."""
+    from worldmodel.evaluation.evaluate import observation_noise
+
+    m, _ = _model()
+    B, P = m.error_basis(), m.proj.numpy().astype(np.float64)
+    np.testing.assert_allclose(B.T @ B, np.eye(SPEC.obs_size), atol=1e-6)
+    np.testing.assert_allclose(B[:, :m.M], P, atol=1e-6)
+    rng = np.random.default_rng(0)
+    n = 4000
+    lead = P[:, 2]  # the spectrum's leading component, in normalised columns
+    size = np.where(rng.random(n) < 0.05, 20.0, 0.3) * rng.standard_normal(n)
+    errors_n = 0.2 * rng.standard_normal((n, SPEC.obs_size)) + size[:, None] * lead
+    std = m.obs_std.numpy().astype(np.float64)
+    q90 = np.quantile(np.abs(errors_n @ lead), 0.9)
+    eps = rng.standard_normal((20000, SPEC.obs_size)).astype(np.float32)
+    along = {}
+    for name, basis in (("components", B), ("columns", np.eye(SPEC.obs_size))):
+        noise = observation_noise(errors_n * std, std, basis, eps)
+        along[name] = np.quantile(np.abs((noise / std) @ lead), 0.9) / q90
+        # a scalar column is scaled alike either way: its 90 % quantile matched
+        assert np.quantile(np.abs(noise[:, 0] / std[0]), 0.9) == pytest.approx(
+            np.quantile(np.abs(errors_n[:, 0]), 0.9), rel=0.05)
+    assert 0.85 < along["components"] < 1.15 and along["columns"] > 2, along

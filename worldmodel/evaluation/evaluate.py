@@ -212,16 +212,32 @@ def one_step_errors(model, obs: np.ndarray, act: np.ndarray, context: int, cfg: 
     return np.concatenate(errors)
 
 
-def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
+def observation_noise(errors: np.ndarray, std: np.ndarray, basis: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """Gaussian draws (..., O) physical shaped like the one-step errors (M, O) physical, from standard normal eps
+    (..., O): the errors' second moment across dimensions (a spectrum's error, correlated over wavelengths, keeps
+    its shape; independent noise per column would be far too narrow on its components), then each coordinate of
+    ``basis`` ((O, O) orthonormal, in columns normalised by std (O,)) scaled so that its central 90 % spans the
+    90 % quantile of its absolute errors. A runaway's few large errors would otherwise widen every window's
+    interval: the second moment is theirs. In a spectrum they lie along its leading component, so the scale is set
+    per component (the anchored design's ``error_basis``), not per column, where the white noise hides them."""
+    c = (errors / std) @ basis
+    w, v = np.linalg.eigh(c.T @ c / len(c))
+    factor = v * np.sqrt(np.clip(w, 0, None))  # factor @ factor.T = C^T C / M
+    rms, q90 = np.sqrt(np.mean(np.square(c), 0)), np.quantile(np.abs(c), 0.9, axis=0) / NORMAL_Q90
+    scale = np.where(rms > 0, q90 / np.where(rms > 0, rms, 1.0), 0.0)
+    return eps @ ((scale[:, None] * factor).T @ basis.T * std).astype(np.float32)
+
+
+def model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     """(point (N, H, O), samples (K, N, H, O) or None, mode rollout (N, H, O), latent samples or None, the
     observation noise (O,) or None).
 
     The point prediction is the predictive mean, the average of the K samples drawn under ``cfg.seed`` (what
     minimises the expected squared error); with K = 1 it is the mode rollout (the most likely latent at every
     step, which is also what training's validation scores). With ``cfg.observation_noise`` the samples returned
-    carry Gaussian noise with the correlation of ``one_step_errors`` across dimensions, each column scaled so that
-    its central 90 % spans the 90 % quantile of its absolute errors (drawn from (seed, 2); the anchored design's
-    grows with the horizon by ``grow_errors``);
+    carry Gaussian noise with the correlation of ``one_step_errors`` across dimensions, each coordinate (the
+    model's ``error_basis``, else each column) scaled so that its central 90 % spans the 90 % quantile of its
+    absolute errors (drawn from (seed, 2); the anchored design's grows with the horizon by ``grow_errors``);
     the latent samples are the model's own.
     """
     H = cfg.horizon
@@ -235,16 +251,10 @@ def _model_predictions(model, obs, act, cfg: EvalConfig, context: int):
     if not cfg.observation_noise or context < 2:
         return latent.mean(0), latent, mode, None, None
     errors = one_step_errors(model, obs, act, context, cfg)  # (M, O)
-    # Gaussian with the errors' second moment E^T E / M across dimensions: a spectrum's error, correlated over
-    # wavelengths, keeps its shape (independent noise per column would be far too narrow on its components);
-    # each column's scale then set so that its central 90 % spans the 90 % quantile of its absolute errors (a
-    # runaway's few large errors would otherwise widen every window's interval: the second moment is theirs)
-    w, v = np.linalg.eigh(errors.T @ errors / len(errors))
-    factor = (v * np.sqrt(np.clip(w, 0, None))).astype(np.float32)  # factor @ factor.T = E^T E / M
-    rms = np.sqrt(np.mean(np.square(errors), 0))
-    noise = np.quantile(np.abs(errors), 0.9, axis=0) / NORMAL_Q90
+    basis = model.error_basis() if hasattr(model, "error_basis") else np.eye(errors.shape[1])
     eps = np.random.default_rng([cfg.seed, 2]).standard_normal(latent.shape, dtype=np.float32)
-    added = (eps @ factor.T) * np.where(rms > 0, noise / np.where(rms > 0, rms, 1.0), 0.0).astype(np.float32)
+    added = observation_noise(errors, model.obs_std.cpu().numpy().astype(np.float64), basis, eps)
+    noise = np.quantile(np.abs(errors), 0.9, axis=0) / NORMAL_Q90
     if hasattr(model, "grow_errors"):  # the anchored design: its error grows with the horizon beyond its spread
         added = model.grow_errors(added)
     return latent.mean(0), latent + added, mode, latent, noise
@@ -334,7 +344,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
     entries["persistence"] = {"kind": "persistence", **score(points["persistence"], None, truth, std, runs,
                                                              channels, cfg.lab_threshold, fitted)}
     bar.update(1)
-    arx, lag_scores = _fit_arx(data, cfg, context)
+    arx, lag_scores = fit_arx(data, cfg, context)
     arx_name = f"arx({arx.p},{arx.q})"
     points[arx_name] = arx.predict(obs, act, context, cfg.horizon)
     if cfg.samples >= 2:
@@ -347,7 +357,7 @@ def evaluate(checkpoints: list[tuple[str | None, Path]], data_paths: list, cfg: 
                          "lag_scores": {str(k): json_numbers(v) for k, v in lag_scores.items()} if lag_scores else None}
     bar.update(1)
     for ck in [main, *others]:
-        point, smp, mode, latent, noise = _model_predictions(ck.model, obs, act, cfg, context)
+        point, smp, mode, latent, noise = model_predictions(ck.model, obs, act, cfg, context)
         points[ck.name] = point
         if smp is not None:
             samples[ck.name] = smp
@@ -395,7 +405,7 @@ def _names(checkpoints) -> list[str]:
     return out
 
 
-def _fit_arx(data: Dataset, cfg: EvalConfig, context: int) -> tuple[ARX, dict]:
+def fit_arx(data: Dataset, cfg: EvalConfig, context: int) -> tuple[ARX, dict]:
     stats = dict(obs_mean=data.obs_mean, obs_std=data.obs_std, act_mean=data.act_mean, act_std=data.act_std)
     lag_scores = {}
     p, q = cfg.arx_p, cfg.arx_q

@@ -350,6 +350,16 @@ class AnchoredWorldModel(nn.Module):
         k = np.minimum(horizon_bucket(torch.arange(1, horizon + 1)).numpy(), seen.max())
         return np.maximum(q[k] / q[1], 1.0)
 
+    def error_basis(self) -> np.ndarray:
+        """(O, O) orthonormal, in normalised columns: the coordinates (``proj``'s columns) first, then a basis of
+        what they leave out (a wide group's columns off its components). ``worldmodel evaluate`` sets its one-step
+        noise's scale coordinate by coordinate in this basis: a spectrum's errors off normal operation lie along its
+        leading component, whose second moment they would otherwise keep (three times too wide a typical error)."""
+        P = self.proj.double().cpu().numpy()
+        O, M = P.shape
+        u = np.linalg.svd(np.eye(O) - P @ P.T)[0]  # a projector of rank O - M: its first O - M singular vectors
+        return np.concatenate([P, u[:, :O - M]], 1)
+
     def grow_errors(self, noise: np.ndarray) -> np.ndarray:
         """Draws of the one-step error, noise (..., H, O) physical, grown to each horizon (``error_growth``): the
         part along each coordinate scaled by its ratio, the part of a wide group off its coordinates (the columns'
