@@ -54,9 +54,10 @@ sys.path.insert(0, str(ROOT / "examples"))  # prediction_floor's physics forecas
 HORIZON, SAMPLES, NOISE_LEVEL, SLACK, SHORT, SHORT_SLACK = 50, 16, 0.5, 1.05, 4, 1.1
 SUITES = {
     "reactor": {"plant": "cstr", "campaigns": [("mixed", 48, 0)], "steps": 600, "context": 16, "splits": (0,),
-                "first": 1},
+                "first": 1, "fresh": [("mixed", 48, 7)]},
     "reactor-b": {"plant": "cstr", "campaigns": [("prbs", 16, 101), ("pi", 16, 102), ("sine", 16, 103)],
-                  "steps": 600, "context": 16, "splits": (0,), "first": 1},
+                  "steps": 600, "context": 16, "splits": (0,), "first": 1,
+                  "fresh": [("prbs", 16, 201), ("pi", 16, 202), ("sine", 16, 203)]},
     "cartpole": {"plant": "dmc:cartpole-swingup", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
                  "splits": (0, 1), "first": 1},
     "walker": {"plant": "dmc:walker-walk", "campaigns": [("ou", 40, 0)], "steps": 500, "context": 5,
@@ -64,11 +65,12 @@ SUITES = {
 }
 
 
-def simulate(suite: dict, out: Path, quiet: bool) -> list[Path]:
+def simulate(suite: dict, out: Path, quiet: bool, key: str = "campaigns") -> list[Path]:
+    """The suite's campaigns (``key`` 'fresh': its fresh ones) simulated into OUT, each once; their folders."""
     from worldmodel.cli import main
 
     folders = []
-    for policy, runs, seed in suite["campaigns"]:
+    for policy, runs, seed in suite[key]:
         folder = out / f"{policy}-{seed}"
         if len(list(folder.glob("*.mcap"))) != runs:
             extra = ["--fault", "random"] if suite["plant"] == "cstr" else []
@@ -170,18 +172,20 @@ def noise_free(report: dict, recs: dict, columns, context: int) -> np.ndarray | 
     return np.stack(out)
 
 
-SCORES, SCORES_VERSION = "scores.json", 4
+SCORES, SCORES_VERSION = "scores.json", 5
 """The figures of one model, kept beside its checkpoint; bump the version when what score_one computes changes."""
 
 
-def scored(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
-    """:func:`score_one`, or the figures it wrote beside this same checkpoint (its size and time, the horizon, samples,
-    context, seed and ``SCORES_VERSION`` all equal)."""
+def scored(ck: Path, data: list[Path], suite: dict, seed: int, fresh: list[Path] | None = None) -> dict:
+    """:func:`score_one` (and with ``fresh`` campaigns, :func:`score_fresh` under "fresh"), or the figures it wrote
+    beside this same checkpoint (its size and time, the horizon, samples, context, seed, the fresh campaigns and
+    ``SCORES_VERSION`` all equal)."""
     from plants.files import write_json
 
     st = ck.stat()
     key = {"version": SCORES_VERSION, "checkpoint": [st.st_size, st.st_mtime_ns], "horizon": HORIZON,
-           "samples": SAMPLES, "context": suite["context"], "seed": seed}
+           "samples": SAMPLES, "context": suite["context"], "seed": seed,
+           "fresh": [list(c) for c in suite.get("fresh", [])] if fresh else None}
     path = ck.parent / SCORES
     try:
         kept = json.loads(path.read_text())
@@ -190,6 +194,8 @@ def scored(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
     except (OSError, ValueError):
         pass
     scores = score_one(ck, data, suite, seed)
+    if fresh:
+        scores["fresh"] = score_fresh(ck, data, fresh, suite, seed)
     write_json(path, {"key": key, "scores": scores})
     return scores
 
@@ -241,6 +247,49 @@ def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
                 e = per_run(readings.squared_error(arrays["points"][m][normal], arrays["truth"][normal], fitted, std),
                             runs[normal]).mean(0)  # (H, R)
                 out["nmse_normal"][m] = {n: e[:, j].tolist() for j, n in enumerate(names)}
+    return out
+
+
+def score_fresh(ck: Path, data: list[Path], fresh: list[Path], suite: dict, seed: int) -> dict:
+    """The model on campaigns of its suite's recipe under other seeds, every run held out (4 windows per run, as
+    ``evaluate``): {"runs", "windows", "nmse" {model: {reading: (H,)}} for the model, persistence and ARX (fitted
+    on the model's own training split, as ``evaluate`` fits it), "coverage_90" {reading: (H,)}}, each the mean
+    over runs. Seven held-out runs decide a verdict by two or three fault windows; these campaigns have 48."""
+    from plants.recording import Columns
+    from worldmodel.evaluation import readings
+    from worldmodel.evaluation.baselines import persistence
+    from worldmodel.evaluation.evaluate import EvalConfig, fit_arx, model_predictions
+    from worldmodel.evaluation.metrics import per_run
+    from worldmodel.evaluation.openloop import window_arrays, windows
+    from worldmodel.training import checkpoint
+    from worldmodel.training.data import load
+    from worldmodel.training.trainer import load_model
+
+    model, state = load_model(ck)
+    run_cfg = checkpoint.run_config(state, ck)
+    own = load(data, run_cfg.data, run_cfg.train.seq)
+    other = load(fresh, run_cfg.data, run_cfg.train.seq)
+    runs_ = other.train + other.val
+    C = suite["context"]
+    cfg = EvalConfig(context=C, horizon=HORIZON, samples=SAMPLES, seed=seed)
+    std = model.obs_std.cpu().numpy().astype(np.float64)
+    fitted = readings.fit(Columns.of(state["data"]["columns"]), [ep.obs for ep in own.train],
+                          model.obs_mean.cpu().numpy(), std)
+    arx, _ = fit_arx(own, cfg, C)
+    wins = windows(runs_, C + HORIZON, cfg.windows_per_run)
+    runs = np.array([i for i, _ in wins])
+    obs, act = window_arrays(runs_, wins, C + HORIZON)
+    truth = obs[:, C:].astype(np.float64)
+    point, samples, *_ = model_predictions(model, obs, act, cfg, C)
+    points = {"persistence": persistence(obs, C, HORIZON), f"arx({arx.p},{arx.q})": arx.predict(obs, act, C, HORIZON),
+              "model": point}
+    names = [r.name for r in fitted]
+    out = {"runs": len(runs_), "windows": len(wins), "nmse": {}}
+    for m, p in points.items():
+        e = per_run(readings.squared_error(np.asarray(p, np.float64), truth, fitted, std), runs).mean(0)  # (H, R)
+        out["nmse"][m] = {n: e[:, j].tolist() for j, n in enumerate(names)}
+    cov = per_run(readings.coverage(samples, truth, fitted, std, 0.9), runs).mean(0)
+    out["coverage_90"] = {n: cov[:, j].tolist() for j, n in enumerate(names)}
     return out
 
 
@@ -303,6 +352,24 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
                          f"beats best baseline, {n.rsplit('.', 1)[-1]}: " + ("PASS" if not bad else
                          f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs "
                          f"{best[bad[0] - 1]:.4g}); h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
+    if all("fresh" in s for s in seeds):  # the same targets on a fresh campaign, 48 runs held out
+        fr = [s["fresh"] for s in seeds]
+        where = f"on a fresh campaign ({fr[0]['runs']} runs, {fr[0]['windows']} windows)"
+        for n in names:
+            model = np.mean([f["nmse"]["model"][n] for f in fr], 0)
+            best = np.minimum(np.mean([f["nmse"]["persistence"][n] for f in fr], 0),
+                              np.mean([f["nmse"][arx][n] for f in fr], 0))
+            slack = lambda h: SLACK if best[0] >= NOISE_LEVEL else (SHORT_SLACK if h <= SHORT else 1.0)  # noqa: E731
+            bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
+            short = n.rsplit(".", 1)[-1]
+            lines.append(f"(not a target) {where}, beats best baseline, {short}: " + ("PASS" if not bad else
+                         f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs "
+                         f"{best[bad[0] - 1]:.4g}); h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
+            cov = np.mean([f["coverage_90"][n] for f in fr], 0)
+            at = [cov[h - 1] for h in (1, 10, 50)]
+            lines.append(f"(not a target) {where}, calibration 90 %, {short}: "
+                         f"{'PASS' if all(0.85 <= c <= 0.95 for c in at) else 'FAIL'} (h1/10/50: "
+                         + "/".join(f"{c:.2f}" for c in at) + ")")
     if "floor" in seeds[0]:  # issue 17's target, not issue 26's: reported, not counted
         floor = np.mean([s["floor"] for s in seeds], 0)
         model, linear = np.mean([s["mean"]["model"] for s in seeds], 0), np.mean([s["mean"][arx] for s in seeds], 0)
@@ -371,20 +438,21 @@ def main() -> int:
     for name in args.suites.split(","):
         suite = SUITES[name]
         data = simulate(suite, args.out / name / "data", args.quiet)
+        fresh = simulate(suite, args.out / name / "fresh", args.quiet, "fresh") if suite.get("fresh") else None
         for split in suite["splits"]:
-            seeds, wall, fresh = [], [], []
+            seeds, wall, trained = [], [], []
             for seed in range(args.seeds):
                 cfg = run_config(args.budget, seed, split, suite["context"], args.train_steps, overrides)
                 run = args.out / name / f"split-{split}" / f"{variant}-seed-{seed}"
                 w, now = train_one(data, run, cfg, args.again, args.quiet)
                 wall.append(w)
-                fresh.append(now)
-                seeds.append(scored(run / "checkpoint.pt", data, suite, seed))
+                trained.append(now)
+                seeds.append(scored(run / "checkpoint.pt", data, suite, seed, fresh))
             lines, ok = targets(suite, seeds)
             all_ok &= ok
             key = f"{name} split {split}"
             results[key] = {"seeds": seeds, "targets": lines, "pass": ok, "train_wall_s": wall,
-                            "trained_now": fresh}
+                            "trained_now": trained}
             text = f"{key}: normalised MSE, mean ± std over {args.seeds} seeds\n{table(seeds)}\n" + "\n".join(lines)
             print(text, flush=True)
             sections.append(f"#### {key}\n\n" + code(text))

@@ -42,3 +42,17 @@ def test_calibration_and_plausibility_verdicts():
     lines, ok = bench.targets(suite, [_seed([0.009] * H, 0.83, step=(2.0, 1.0))])
     assert not ok and any("plausibility, T: FAIL" in line and "2.00 x" in line for line in lines)
     assert not any("plausibility, flow" in line for line in lines)  # no noise-free truth: not scored
+
+
+def test_fresh_campaign_is_scored_beside_the_targets_but_not_counted():
+    suite = {"first": 1}
+    good, worse_once = _seed([0.009] * H, 0.83), [0.009] * H
+    worse_once[9] = 0.02
+    fresh = _seed(worse_once, 0.83, cov=0.97)
+    good["fresh"] = {"runs": 48, "windows": 192, "nmse": fresh["nmse"], "coverage_90": fresh["coverage_90"]}
+    lines, ok = bench.targets(suite, [good])
+    assert ok, lines  # the held-out split decides the verdict
+    assert any(line.startswith("(not a target) on a fresh campaign (48 runs, 192 windows), beats best baseline, T: "
+                               "FAIL at 1 horizons (first h10") for line in lines), lines
+    assert any("fresh campaign" in line and "calibration 90 %, T: FAIL (h1/10/50: 0.97/0.97/0.97)" in line
+               for line in lines), lines
