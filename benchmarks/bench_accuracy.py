@@ -26,9 +26,10 @@ dm_control). The targets, on the mean over seeds (each seed is reported too):
   observations, which carry no noise);
 - calibration: the 90 % interval covers 85-95 % of each reading at horizons 1, 10 and 50.
 
-The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py) and
-the comparison with the baselines on the windows without a fault or runaway up to h50 are printed beside them,
-not counted.
+The reactor's physics floor (the gap to the forecast with known disturbances, examples/prediction_floor.py), the
+comparison with the baselines on the windows without a fault or runaway up to h50, and for the reactor suites the
+beats and calibration targets on a fresh campaign of the suite's recipe under other seeds (48 runs, every one held
+out: OUT/SUITE/fresh) are printed beside them, not counted.
 
 Runs that finished are kept, and their figures (``scores.json`` beside each checkpoint): a second call only
 scores what changed (``--again`` retrains). ``--budget demo`` trains the demo's small model (``worldmodel demo``'s
