@@ -345,27 +345,14 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
     if all("nmse_normal" in s for s in seeds):  # the windows that are not decided by a fault or a runaway
         k, n_all = seeds[0]["normal_windows"]
         for n in names:
-            model = mean("nmse_normal", "model", n)
-            best = np.minimum(mean("nmse_normal", "persistence", n), mean("nmse_normal", arx, n))
-            slack = lambda h: SLACK if best[0] >= NOISE_LEVEL else (SHORT_SLACK if h <= SHORT else 1.0)  # noqa: E731
-            bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
-            lines.append(f"(not a target) on the {k} of {n_all} windows without a fault or runaway up to h{HORIZON}, "
-                         f"beats best baseline, {n.rsplit('.', 1)[-1]}: " + ("PASS" if not bad else
-                         f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs "
-                         f"{best[bad[0] - 1]:.4g}); h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
+            lines.append(_beats_aside(f"on the {k} of {n_all} windows without a fault or runaway up to h{HORIZON}",
+                                      n, [s["nmse_normal"] for s in seeds], arx, first))
     if all("fresh" in s for s in seeds):  # the same targets on a fresh campaign, 48 runs held out
         fr = [s["fresh"] for s in seeds]
         where = f"on a fresh campaign ({fr[0]['runs']} runs, {fr[0]['windows']} windows)"
         for n in names:
-            model = np.mean([f["nmse"]["model"][n] for f in fr], 0)
-            best = np.minimum(np.mean([f["nmse"]["persistence"][n] for f in fr], 0),
-                              np.mean([f["nmse"][arx][n] for f in fr], 0))
-            slack = lambda h: SLACK if best[0] >= NOISE_LEVEL else (SHORT_SLACK if h <= SHORT else 1.0)  # noqa: E731
-            bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
+            lines.append(_beats_aside(where, n, [f["nmse"] for f in fr], arx, first))
             short = n.rsplit(".", 1)[-1]
-            lines.append(f"(not a target) {where}, beats best baseline, {short}: " + ("PASS" if not bad else
-                         f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs "
-                         f"{best[bad[0] - 1]:.4g}); h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
             cov = np.mean([f["coverage_90"][n] for f in fr], 0)
             at = [cov[h - 1] for h in (1, 10, 50)]
             lines.append(f"(not a target) {where}, calibration 90 %, {short}: "
@@ -379,6 +366,18 @@ def targets(suite: dict, seeds: list[dict]) -> tuple[list[str], bool]:
             lines.append(f"(not a target) floor gap closed at h{h}: {100 * closed:.0f} % (ARX "
                          f"{linear[h - 1]:.4f}, model {model[h - 1]:.4f}, physics {floor[h - 1]:.4f})")
     return lines, ok
+
+
+def _beats_aside(where: str, n: str, curves: list[dict], arx: str, first: int) -> str:
+    """The "beats best baseline" line of reading n, not counted, on other windows than the targets': curves, per
+    seed, {model: {reading: (H,)}} of the model, persistence and ARX."""
+    mean = lambda m: np.mean([c[m][n] for c in curves], 0)  # noqa: E731
+    model, best = mean("model"), np.minimum(mean("persistence"), mean(arx))
+    slack = lambda h: SLACK if best[0] >= NOISE_LEVEL else (SHORT_SLACK if h <= SHORT else 1.0)  # noqa: E731
+    bad = [h for h in range(first, HORIZON + 1) if not model[h - 1] <= slack(h) * best[h - 1]]
+    return (f"(not a target) {where}, beats best baseline, {n.rsplit('.', 1)[-1]}: " + ("PASS" if not bad else
+            f"FAIL at {len(bad)} horizons (first h{bad[0]}: {model[bad[0] - 1]:.4g} vs {best[bad[0] - 1]:.4g}); "
+            f"h{HORIZON} {model[-1]:.4g} vs {best[-1]:.4g}"))
 
 
 def table(seeds: list[dict], shown=(1, 5, 20, 50)) -> str:
