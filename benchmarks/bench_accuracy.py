@@ -86,8 +86,7 @@ def simulate(suite: dict, out: Path, quiet: bool, key: str = "campaigns") -> lis
 
 def run_config(budget: str, seed: int, split: int, context: int, steps: int | None, overrides: dict):
     """The budget's configuration for one seed and split; ``overrides`` {"model.FIELD": value, ...} on top."""
-    from worldmodel.cli.demo import demo_config
-    from worldmodel.config import RunConfig
+    from worldmodel.config import RunConfig, demo_config
 
     design = overrides.get("model.design", "anchored")  # the dreamer design keeps its own demo recipe
     cfg = demo_config(steps or 2000, seed, design) if budget == "demo" else RunConfig()
@@ -126,8 +125,8 @@ def train_one(data: list[Path], out: Path, cfg, again: bool, quiet: bool) -> tup
     trained now)."""
     from plants.files import write_json
     from worldmodel.results import cpu_model
-    from worldmodel.training import checkpoint
-    from worldmodel.training.data import load
+    from worldmodel import checkpoint
+    from worldmodel.data.loader import load
     from worldmodel.training.trainer import train
 
     ck = out / "checkpoint.pt"
@@ -204,9 +203,9 @@ def scored(ck: Path, data: list[Path], suite: dict, seed: int, fresh: list[Path]
 def score_one(ck: Path, data: list[Path], suite: dict, seed: int) -> dict:
     """One model's figures: per reading NMSE curves of it and the baselines, coverage, plausibility, floor."""
     from plants.recording import Columns
-    from worldmodel.evaluation import readings
+    from worldmodel.data import readings
     from worldmodel.evaluation.evaluate import EvalConfig, evaluate
-    from worldmodel.training import checkpoint
+    from worldmodel import checkpoint
 
     cfg = EvalConfig(context=suite["context"], horizon=HORIZON, samples=SAMPLES, seed=seed)
     report, arrays = evaluate([("model", ck)], data, cfg, progress=False, warn=lambda s: None)
@@ -257,14 +256,14 @@ def score_fresh(ck: Path, data: list[Path], fresh: list[Path], suite: dict, seed
     on the model's own training split, as ``evaluate`` fits it), "coverage_90" {reading: (H,)}}, each the mean
     over runs. Seven held-out runs decide a verdict by two or three fault windows; these campaigns have 48."""
     from plants.recording import Columns
-    from worldmodel.evaluation import readings
+    from worldmodel.data import readings
     from worldmodel.evaluation.baselines import persistence
     from worldmodel.evaluation.evaluate import EvalConfig, fit_arx, model_predictions
-    from worldmodel.evaluation.metrics import per_run
+    from worldmodel import checkpoint
+    from worldmodel.checkpoint import load_model
+    from worldmodel.data.loader import load
+    from worldmodel.evaluation.metrics import per_run, reading_coverage
     from worldmodel.evaluation.openloop import window_arrays, windows
-    from worldmodel.training import checkpoint
-    from worldmodel.training.data import load
-    from worldmodel.training.trainer import load_model
 
     model, state = load_model(ck)
     run_cfg = checkpoint.run_config(state, ck)
@@ -289,7 +288,7 @@ def score_fresh(ck: Path, data: list[Path], fresh: list[Path], suite: dict, seed
     for m, p in points.items():
         e = per_run(readings.squared_error(np.asarray(p, np.float64), truth, fitted, std), runs).mean(0)  # (H, R)
         out["nmse"][m] = {n: e[:, j].tolist() for j, n in enumerate(names)}
-    cov = per_run(readings.coverage(samples, truth, fitted, std, 0.9), runs).mean(0)
+    cov = per_run(reading_coverage(samples, truth, fitted, std, 0.9), runs).mean(0)
     out["coverage_90"] = {n: cov[:, j].tolist() for j, n in enumerate(names)}
     return out
 

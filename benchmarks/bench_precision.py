@@ -20,7 +20,8 @@ import torch
 from worldmodel.training.allocator import keep_freed_memory
 from worldmodel.config import ModelConfig
 from worldmodel.model.loss import world_model_loss
-from worldmodel.model.world_model import AUTO_BFLOAT16_WIDTH, DataSpec, WorldModel, resolve_precision
+from worldmodel.model.precision import AUTO_BFLOAT16_WIDTH, resolve_precision
+from worldmodel.model.world_model import DataSpec, WorldModel
 from worldmodel.training.trainer import make_optimizer
 
 SIZES = {32: dict(stoch=4, classes=4), 128: dict(stoch=16, classes=16), 256: dict(stoch=32, classes=32)}

@@ -28,7 +28,7 @@ import torch
 
 from worldmodel.rerun import rollout, writer
 from worldmodel.config import DataConfig, RunConfig
-from worldmodel.training.data import load
+from worldmodel.data.loader import load
 from worldmodel.training.trainer import build_model
 
 TARGET_S = 5.0

@@ -62,15 +62,17 @@ from plants.recording import RecordingError, read
 from worldmodel import progress
 from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCHASTIC_KINDS, DataConfig, ModelConfig,
                                RunConfig, TrainConfig)
-from worldmodel.training.data import load
+from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
 from worldmodel.monitoring import detection, detectors as B, episodes as E, shift as S, tradeoff
-from worldmodel.monitoring.calibration import VERSIONS, calibrate_model, run_hours, store_calibration
+from worldmodel.checkpoint import VERSIONS
+from worldmodel.monitoring.calibration import calibrate_model, run_hours, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
 from worldmodel.monitoring.batch import trace_runs
 from worldmodel.monitoring.score import corrected, score_run, smooth, standardised
 from worldmodel.monitoring.threshold import threshold
-from worldmodel.training.trainer import load_model, train
+from worldmodel.checkpoint import load_model
+from worldmodel.training.trainer import train
 
 from fault_runs import arrays, campaign_config, fault_effect, more_normal, simulate_all
 
@@ -324,7 +326,7 @@ def main() -> None:
         trace = trace_run(model, obs, act, mcfg)
         stats = statistics(obs, act, trace)
         for d, stat in stats.items():
-            results[d].append(detection.run_metrics(detection.flags(stat, thresholds[d], args.warmup), sc,
+            results[d].append(detection.run_metrics(E.flagged(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
         if not args.no_curve:
             judged.append(curve_run(path, rec, describe, stats_of(stats, trace)))

@@ -29,6 +29,7 @@ import numpy as np
 from plants.files import write_json
 from plants.recording import RecordingError, read
 from worldmodel.monitoring import detection
+from worldmodel.monitoring.episodes import flagged
 from worldmodel.monitoring.threshold import threshold
 
 FACTORS = {"catalyst_decay": "k_factor", "fouling": "UA_factor"}
@@ -48,7 +49,7 @@ def reference(normal: list[np.ndarray], faults: list[tuple[detection.Scenario, n
     persistent deficit over windows of m samples; normal: factors of normal runs [(T,)], faults: (scenario,
     factor) of fault runs."""
     thr = threshold([persistent_deficit(x, m) for x in normal], rate, warmup)
-    rows = [detection.run_metrics(detection.flags(persistent_deficit(x, m), thr, warmup), sc, warmup)
+    rows = [detection.run_metrics(flagged(persistent_deficit(x, m), thr, warmup), sc, warmup)
             for sc, x in faults]
     out = {"threshold": thr, **detection.summarise(rows)}
     out["by_magnitude"] = {str(mag): detection.summarise([r for r in rows if r["magnitude"] == mag])["fdr"]

@@ -28,10 +28,10 @@ import common
 from plants.reactor.forecast import DISTURBANCES, forecast
 from plants.recording import Columns, RecordingError, read
 from plants.files import write_text_atomic
-from worldmodel.training.checkpoint import CheckpointError
-from worldmodel.evaluation import readings
+from worldmodel.checkpoint import CheckpointError
+from worldmodel.data import readings
 from worldmodel.evaluation.evaluate import score
-from worldmodel.training.trainer import load_model
+from worldmodel.checkpoint import load_model
 
 NAMES = {"known": "physics, known disturbances", "held": "physics, held disturbances"}
 

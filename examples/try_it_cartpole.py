@@ -22,9 +22,9 @@ import torch
 
 import common
 from worldmodel.config import run_config_from_dict
-from worldmodel.training.data import load
+from worldmodel.data.loader import load
 from worldmodel.evaluation.openloop import rollout
-from worldmodel.training.trainer import load_model
+from worldmodel.checkpoint import load_model
 
 CONTEXT, HORIZON = 5, 40
 

@@ -26,7 +26,7 @@ from plants.reactor import campaign, sensors, simulate  # noqa: E402
 from plants.recording import read  # noqa: E402
 from worldmodel.cli import main  # noqa: E402
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig  # noqa: E402
-from worldmodel.training.data import load  # noqa: E402
+from worldmodel.data.loader import load  # noqa: E402
 from worldmodel.training.trainer import train  # noqa: E402
 
 

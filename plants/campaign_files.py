@@ -59,7 +59,7 @@ def _complete(path: Path, expected: dict) -> bool:
     """Whether the run file at ``path`` belongs to the campaign (``expected``: its metadata as this campaign writes
     it) and is finished; FileExistsError when it belongs to another campaign or cannot be read."""
     from .recording import RecordingError
-    from .recording.peek import peek
+    from .recording.own.peek import peek
 
     try:
         seen = peek(path)

@@ -12,7 +12,7 @@ from worldmodel.evaluation.baselines import ARX
 from worldmodel.model.anchored import AnchoredWorldModel, horizon_bucket
 from worldmodel.model.anchored_loss import anchored_loss, imagine_branch
 from worldmodel.model.world_model import DataSpec, WorldModel
-from worldmodel.training.data import Episode
+from worldmodel.data.loader import Episode
 
 SMALL = ModelConfig(deter=24, hidden=24, embed=24, stoch=4, classes=5, encoder_units=24, decoder_units=24,
                     anchor_basis=3)
@@ -366,8 +366,8 @@ def test_a_checkpoint_from_before_the_designs_loads_as_the_dreamer_design(tmp_pa
     """A checkpoint whose configuration has no design (and none of the anchored fields) was made by the DreamerV3
     model: it loads as it and predicts what it predicted."""
     from worldmodel.config import DataConfig
-    from worldmodel.training import checkpoint
-    from worldmodel.training.trainer import load_model
+    from worldmodel import checkpoint
+    from worldmodel.checkpoint import load_model
 
     m = WorldModel(dataclasses.replace(SMALL, design="dreamer"), SPEC)
     cfg = to_dict(RunConfig(model=dataclasses.replace(SMALL, design="dreamer"), data=DataConfig()))

@@ -8,7 +8,7 @@ import pytest
 
 from worldmodel.evaluation import metrics
 from worldmodel.evaluation.baselines import ARX, persistence, select_lags
-from worldmodel.training.data import Episode
+from worldmodel.data.loader import Episode
 
 O, A = 3, 2
 

@@ -57,7 +57,7 @@ def _alive_after(pids: list[int], seconds: float) -> list[int]:
 
 
 def _seed_of(path: Path) -> int:
-    from plants.recording.peek import peek
+    from plants.recording.own.peek import peek
 
     return peek(path).metadata["seed"]
 

@@ -10,7 +10,8 @@ from plants.recording import ChannelSpec, Column, Columns, FieldSpec, RecordingW
 from plants.recording.columns import group_name
 
 from worldmodel.config import DataConfig
-from worldmodel.training import checkpoint, data
+from worldmodel import checkpoint
+from worldmodel.data import loader as data
 
 
 @pytest.fixture(scope="module")

@@ -20,10 +20,10 @@ from conftest import worldmodel
 from plants.reactor import campaign, sensors, simulate
 from plants.recording import (FORMAT_VERSION, ChannelSpec, FieldSpec, RecordingError, RecordingWriter, cache_dir,
                               codec, read, read_many)
-from plants.recording.follow import Follower
+from plants.recording.own.follow import Follower
 from worldmodel.config import DataConfig
 from worldmodel.errors import DataError
-from worldmodel.training import data as D
+from worldmodel.data import loader as D
 
 DAMAGED = 1
 """The chunk the tests damage: one with chunks before and after it."""

@@ -113,8 +113,9 @@ def test_basis_decoding_reconstructs_within_the_principal_subspace():
 def test_options_train_and_survive_the_checkpoint(tmp_path):
     """A tiny real campaign: both options on, trained, reloaded; the basis is the training split's."""
     from plants.reactor import campaign, sensors, simulate
-    from worldmodel.training.data import load
-    from worldmodel.training.trainer import load_model, train
+    from worldmodel.data.loader import load
+    from worldmodel.checkpoint import load_model
+    from worldmodel.training.trainer import train
 
     data = tmp_path / "reactor"
     campaign.run_campaign(simulate.ReactorCampaign(steps=60, sensors=sensors.SensorConfig(n_wavelengths=64)), data,

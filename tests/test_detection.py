@@ -7,6 +7,7 @@ import pytest
 def test_baselines_and_detection_metrics_against_hand_computations():
     from worldmodel.monitoring import detection as det
     from worldmodel.monitoring import detectors as B
+    from worldmodel.monitoring import episodes as E
 
     rng = np.random.default_rng(1)
     latent = rng.normal(size=(2000, 2))
@@ -43,7 +44,7 @@ def test_baselines_and_detection_metrics_against_hand_computations():
     tab = det.table({"d": [m, normal]}, 0.01)
     assert tab["false_alarm_rate"]["d"] == pytest.approx(10 / 95)
     assert tab["faults"]["fouling"]["d"]["fdr"] == pytest.approx(4 / 49)
-    assert det.flags(np.arange(10.0), 4.5, warmup=7).tolist() == [False] * 7 + [True] * 3
+    assert E.flagged(np.arange(10.0), 4.5, warmup=7).tolist() == [False] * 7 + [True] * 3
 
 
 def test_threshold_is_the_quantile_of_the_normal_steps_after_the_warmup():

@@ -13,12 +13,13 @@ import torch
 from conftest import worldmodel
 from plants.reactor import campaign, sensors, simulate
 from plants.recording import read
-from worldmodel.training import checkpoint
+from worldmodel import checkpoint
 from worldmodel.cli import main
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.training.data import load
+from worldmodel.data.loader import load
 from worldmodel.evaluation.openloop import horizon_nmse
-from worldmodel.training.trainer import load_model, train
+from worldmodel.checkpoint import load_model
+from worldmodel.training.trainer import train
 
 C, H, K, STEPS = 12, 30, 8, 100
 SENSOR_FIELDS = ["T_K", "Tj_K", "P_kPa", "coolant_flow_L_per_min", "coolant_inlet_K"]

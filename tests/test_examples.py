@@ -93,8 +93,9 @@ def test_prediction_floor_scores_the_physics_forecast_beside_an_evaluation(tmp_p
     from plants.reactor import campaign, sensors, simulate
     from worldmodel.cli import main
     from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-    from worldmodel.training.data import load
-    from worldmodel.training.trainer import load_model, train
+    from worldmodel.data.loader import load
+    from worldmodel.checkpoint import load_model
+    from worldmodel.training.trainer import train
 
     data = tmp_path / "reactor"
     scfg = sensors.SensorConfig(n_wavelengths=64)

@@ -17,7 +17,9 @@ from plants.recording import read
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 from worldmodel.monitoring import detection as D, episodes as E, filter as M, score as MS
 from worldmodel.monitoring.batch import trace_runs
-from worldmodel.training import checkpoint, data as TD, trainer as T
+from worldmodel import checkpoint
+from worldmodel.data import loader as TD
+from worldmodel.training import trainer as T
 
 TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32,
                    prior_recon=0.0)
@@ -223,7 +225,7 @@ def test_dm_control_recording_is_monitored_on_its_own_clock(tmp_path):
                          tmp_path / name, "--quiet")
         assert res.returncode == 0, res.stderr
     ckpt = _train(tmp_path / "train", tmp_path / "run", seq=16)
-    model, state = T.load_model(ckpt)  # the batched calibration filter gives every run its own trace
+    model, state = checkpoint.load_model(ckpt)  # the batched calibration filter gives every run its own trace
     ds = TD.load([tmp_path / "normal"], DataConfig(), seq=16)
     cfg = M.MonitorConfig(samples=4)
     runs = [(e.obs, e.action) for e in ds.train + ds.val]

@@ -8,7 +8,7 @@ import pytest
 
 from plants.reactor import campaign, recording, simulate, sensors
 from plants.recording import ChannelSpec, FieldSpec, RecordingError, RecordingWriter, read
-from plants.recording.follow import Follower
+from plants.recording.own.follow import Follower
 
 
 def _collect(updates) -> dict:

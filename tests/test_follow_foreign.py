@@ -25,8 +25,8 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as BagWriter
 from rosbags.typesys import Stores, get_typestore
 
-from plants.recording.follow_foreign import ForeignFollower
-from plants.recording.resample import AGE, Source, read_source
+from plants.recording.foreign.follow import ForeignFollower
+from plants.recording.foreign.resample import AGE, Source, read_source
 
 from conftest import worldmodel
 

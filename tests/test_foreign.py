@@ -11,7 +11,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from plants.recording import FieldPathError, RecordingError, decode, list_topics
-from plants.recording import cdr, mcapscan
+from plants.recording.foreign import cdr, mcapscan
 from plants.recording.foreign import survey
 from plants.recording.schema import message_class_from_schema
 

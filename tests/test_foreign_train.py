@@ -11,7 +11,7 @@ from mcap.writer import Writer
 from scipy.integrate import solve_ivp
 
 from plants.recording import foreign
-from plants.recording.resample import read_foreign
+from plants.recording.foreign.resample import read_foreign
 
 from conftest import worldmodel
 
@@ -178,9 +178,9 @@ def test_a_gap_in_a_real_file_gives_segments_with_their_own_names(tmp_path):
     from mcap.reader import make_reader
 
     from plants.recording import read_many
-    from plants.recording.resample import Source
+    from plants.recording.foreign.resample import Source
     from worldmodel.config import DataConfig
-    from worldmodel.training.data import read_run, read_runs
+    from worldmodel.data.loader import read_run, read_runs
 
     whole, gapped = tmp_path / "whole.mcap", tmp_path / "gapped.mcap"
     write_json_mcap(whole, seed=5)

@@ -18,7 +18,7 @@ import pytest
 
 from conftest import default_sigint
 from plants.reactor import campaign, simulate, sensors
-from worldmodel.training import checkpoint
+from worldmodel import checkpoint
 
 TINY = ["--batch", "2", "--seq", "16", "--deter", "16", "--hidden", "16", "--stoch", "4", "--classes", "4",
         "--context", "4", "--quiet"]

@@ -1,7 +1,7 @@
 """The fast path computes the model of the plain reference, to rounding: forward, every gradient, imagination.
 
 fused.py's kernels (``_FusedObserve`` and its hand-written backward, ``imagine_categorical``) against the plain
-per-step autograd loops of rssm.py (``RSSM.fused = False``), and world_model.py's ``_LatentLinear`` (one-hot z as
+per-step autograd loops of rssm.py (``RSSM.fused = False``), and fused.py's ``LatentLinear`` (one-hot z as
 row sums, its own backward) against the dense first layer; small random float32 models, batch 1 and more, restarts
 inside the sequences. Agreement is measured per tensor as max |fast - plain| / max |plain|.
 """
@@ -117,7 +117,7 @@ def test_fused_imagination_matches_the_plain_loop(monkeypatch, B, T, stoch, clas
 
 @pytest.mark.parametrize("rows", [1, 5])
 def test_latent_linear_matches_the_dense_first_layer(rows):
-    """``_on_latent`` with z's hot rows (``_LatentLinear``, and the chunked path without gradients) against the
+    """``_on_latent`` with z's hot rows (``fused.LatentLinear``, and the chunked path without gradients) against the
     dense cat([h, z]) through the same mlp."""
     m = _model(4, 5)
     net = m.decoders["a"]

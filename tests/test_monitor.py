@@ -17,7 +17,9 @@ from scipy import stats
 from conftest import rerun_cli, worldmodel
 from plants.reactor import campaign, policies, recording, sensors, simulate
 from plants.recording import RecordingWriter, read
-from worldmodel.training import checkpoint, data as D, trainer as T
+from worldmodel import checkpoint
+from worldmodel.data import loader as D
+from worldmodel.training import trainer as T
 from worldmodel.monitoring import filter as M, score as MS, shift as S
 from worldmodel.monitoring.align import Aligner
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
@@ -57,7 +59,7 @@ def _arrays(rec, state):
 
 
 def test_online_filtering_in_any_chunks_equals_one_pass(trained):
-    model, state = T.load_model(trained["ckpt"])
+    model, state = checkpoint.load_model(trained["ckpt"])
     obs, act = _arrays(read(trained["fault"]), state)
     cfg = M.MonitorConfig(samples=8)
     whole = M.trace_run(model, obs, act, cfg)
@@ -74,7 +76,7 @@ def test_online_filtering_in_any_chunks_equals_one_pass(trained):
 
 
 def test_prior_samples_follow_the_prior_and_the_likelihood_is_gaussian(trained):
-    model, state = T.load_model(trained["ckpt"])
+    model, state = checkpoint.load_model(trained["ckpt"])
     obs, act = _arrays(read(trained["fault"]), state)
     with torch.no_grad():
         out = model.observe(torch.as_tensor(obs[None, :20], dtype=torch.float32),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from plants.recording.resample import read_source
+from plants.recording.foreign.resample import read_source
 
 from conftest import worldmodel
 from test_follow_foreign import ACTION, OBS, SOURCE, STORE, TINY, TYPES, messages, write_rosbags

@@ -74,12 +74,12 @@ def test_precision_is_checked():
 
 
 def test_auto_is_bfloat16_only_on_a_cpu_with_amx():
-    from worldmodel.model.world_model import _cpu_has_amx, resolve_precision
+    from worldmodel.model.precision import cpu_has_amx, resolve_precision
 
     assert TrainConfig().precision == "auto"
     assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("auto", "cuda:1") == "float32"
     dreamer = ModelConfig(design="dreamer")  # the default size; the anchored design computes in float32
-    assert resolve_precision("auto", "cpu", dreamer) == ("bfloat16" if _cpu_has_amx() else "float32")
+    assert resolve_precision("auto", "cpu", dreamer) == ("bfloat16" if cpu_has_amx() else "float32")
     assert resolve_precision("auto", "cpu") == "float32"
     assert resolve_precision("auto", "cpu", ModelConfig(**SIZES)) == "float32"  # too small to gain
     assert resolve_precision("float32", "cpu") == "float32" and resolve_precision("bfloat16", "cuda") == "bfloat16"
@@ -96,9 +96,10 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
 
     from plants.reactor import campaign, sensors, simulate
     from worldmodel.config import DataConfig, RunConfig
-    from worldmodel.training.data import load
-    from worldmodel.model.world_model import resolve_precision
-    from worldmodel.training.trainer import load_model, train
+    from worldmodel.data.loader import load
+    from worldmodel.model.precision import resolve_precision
+    from worldmodel.checkpoint import load_model
+    from worldmodel.training.trainer import train
 
     data = tmp_path / "reactor"
     campaign.run_campaign(simulate.ReactorCampaign(steps=40, sensors=sensors.SensorConfig(n_wavelengths=64)), data,
@@ -113,7 +114,7 @@ def test_a_trained_model_loads_with_its_training_precision(tmp_path, precision):
     assert state["matmul_precision"] == used and model.precision == used
     assert model.matmul_dtype == getattr(torch, used)
     if precision == "float32":  # the stored precision wins over the configured one (auto resolves per machine)
-        from worldmodel.training import checkpoint
+        from worldmodel import checkpoint
 
         checkpoint.save(tmp_path / "other.pt", {**state, "matmul_precision": "bfloat16"})
         assert load_model(tmp_path / "other.pt")[0].precision == "bfloat16"

@@ -1,11 +1,11 @@
-"""Aligning topics at their own rates to one clock (plants.recording.resample), on constructed Decoded values."""
+"""Aligning topics at their own rates to one clock (plants.recording.foreign.resample), on constructed Decoded values."""
 
 import numpy as np
 import pytest
 
 from plants.recording import RecordingError
 from plants.recording.foreign import Decoded
-from plants.recording.resample import AGE, SEGMENT, Source, align, ages, recordings, split_segment
+from plants.recording.foreign.resample import AGE, SEGMENT, Source, align, ages, recordings, split_segment
 
 MS = 1_000_000
 

@@ -13,8 +13,9 @@ from plants.reactor import campaign, recording, simulate
 from plants.mujoco import plants as mujoco_plants
 from plants.recording import read
 from plants.reactor.sensors import SensorConfig
-from worldmodel import cli
-from worldmodel.training import data as D, trainer as T
+from worldmodel import checkpoint, cli
+from worldmodel.data import loader as D
+from worldmodel.training import trainer as T
 from worldmodel.rerun import alarms as A, rollout, writer as W
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
@@ -43,7 +44,7 @@ def reactor(tmp_path_factory):
     res = worldmodel("rollout", ckpt, root / "data", "--out", out, "--context", C, "--every", R, "--horizon", H,
                      "--samples", K, "--quiet")
     assert res.returncode == 0, res.stderr
-    model, state = T.load_model(ckpt)
+    model, state = checkpoint.load_model(ckpt)
     ds = D.load([root / "data"], DataConfig(validation_fraction=0.25), seq=24)
     return {"root": root, "ckpt": ckpt, "out": out, "stdout": res.stdout, "model": model, "state": state,
             "run": read(ds.val[0].name), "val": ds.val, "ds": ds}

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from plants.recording import decode, list_topics, read
-from worldmodel.training import checkpoint
+from worldmodel import checkpoint
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -16,7 +16,9 @@ import torch
 
 from conftest import default_sigint, worldmodel
 from plants.reactor import campaign, simulate, sensors
-from worldmodel.training import checkpoint, data as D, trainer as T
+from worldmodel import checkpoint
+from worldmodel.data import loader as D
+from worldmodel.training import trainer as T
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 from worldmodel.errors import CheckpointError, DataError, TrainError
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from worldmodel.config import ModelConfig
-from worldmodel.training.data import Episode
+from worldmodel.data.loader import Episode
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.world_model import DataSpec, WorldModel
 from worldmodel.evaluation.openloop import predict

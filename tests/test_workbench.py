@@ -11,9 +11,9 @@ from conftest import worldmodel
 from plants.reactor import campaign, sensors, simulate
 from plants.recording import read
 from worldmodel.training import trainer as T
-from worldmodel import workbench as W
+from worldmodel import checkpoint, workbench as W
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.training.data import load
+from worldmodel.data.loader import load
 
 TINY = ModelConfig(deter=32, hidden=32, embed=32, stoch=4, classes=4, encoder_units=32, decoder_units=32)
 SMALL = ["--candidates", 5, "--horizon", 12, "--context", 8, "--samples", 4, "--policy", "open-loop", "--quiet"]
@@ -83,7 +83,7 @@ def test_decision_matches_uncertainty_and_accepted_error_is_recomputed(setup, ex
     assert _files(out / "real") == {f"run-{c['index']:05d}.mcap" for c in cands if c["real"]}
     assert _files(out / "scoring") == {f"run-{c['index']:05d}.mcap" for c in cands if not c["real"]}
 
-    model, state = T.load_model(setup["ckpt"])
+    model, state = checkpoint.load_model(setup["ckpt"])
     std = model.obs_std.numpy().astype(np.float64)
     columns = state["data"]["columns"]
     start = read(out / "start" / "run-00000.mcap").channel("/cstr/state").data
@@ -175,8 +175,8 @@ def test_reference_recording_and_ensemble(setup, tmp_path):
         assert first["initial_state"][k] == pytest.approx(state[k][7], rel=1e-12)
     assert report["start"]["source"] == str(ref) and not (tmp_path / "ens" / "start").exists()
     # an ensemble pools its members' samples: the first member's are those it imagines alone
-    models = [T.load_model(p)[0] for p in (setup["ckpt"], second)]
-    _, st = T.load_model(setup["ckpt"])
+    models = [checkpoint.load_model(p)[0] for p in (setup["ckpt"], second)]
+    _, st = checkpoint.load_model(setup["ckpt"])
     start = W.start_from_recording(ref, [tuple(c) for c in st["data"]["columns"]], st["data"]["action_topics"], 8)
     action = np.full((12, 1), 290.0, dtype=np.float32)
     both = W.imagine(models, start, action, 4, (0, 1))

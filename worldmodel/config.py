@@ -211,7 +211,7 @@ class DataConfig:
     action: tuple[str, ...] = ()
     """Action channels or field paths; empty: the recordings' action_channels metadata."""
     rate_hz: float | None = None
-    """The sample clock (Hz) that foreign files' topics (``plants.recording.resample``) are aligned to; None: the
+    """The sample clock (Hz) that foreign files' topics (``plants.recording.foreign.resample``) are aligned to; None: the
     slowest observation topic's median rate. A checkpoint stores the rate its training used. Set, or with field
     paths, or for files without this project's metadata record, the files are read by field path."""
     gap_periods: float = 3.0
@@ -299,6 +299,19 @@ class RunConfig:
         if self.model.design == "anchored" and self.train.precision == "bfloat16":
             raise ValueError("precision bfloat16 is implemented for the dreamer design only; the anchored design "
                              "computes in float32 (use --precision auto or float32, or --design dreamer)")
+
+
+def demo_config(train_steps: int, seed: int, design: str = "anchored") -> RunConfig:
+    """The demo's recipe (``worldmodel demo``, ``benchmarks/bench_accuracy.py``): a small model that learns the reactor
+    in minutes on a laptop CPU, the anchored design (its learning rate 3e-4) or the dreamer design with the recipe it
+    had before (5e-4)."""
+    model = ModelConfig(design=design, deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
+                        decoder_units=128)
+    lr = 3e-4 if design == "anchored" else 5e-4
+    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=lr, warmup=100, seed=seed,
+                        validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
+                        horizons=(1, 5, 10, 20))
+    return RunConfig(model, DataConfig(validation_fraction=0.15), train)
 
 
 def to_dict(cfg) -> dict:

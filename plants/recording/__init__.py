@@ -1,28 +1,39 @@
-"""The recording format: one run per MCAP file, protobuf-encoded, schemas embedded (docs/recording-format.md).
+"""The recordings: one run per MCAP file, protobuf-encoded, schemas embedded (docs/recording-format.md), and other
+programs' MCAP files read by field path.
 
 This package is the only code that knows the MCAP byte layout. Writers use :class:`RecordingWriter` with
 :class:`ChannelSpec` channel layouts; readers use :func:`read` / :func:`read_many`.
 
+At the bottom, what both wings share (no module here imports a wing):
+
+- ``base``: RecordingError, the MCAP magic bytes, this format's metadata record
+- ``integrity``: checked reading of MCAP bytes, the record walker (chunk, summary and data CRCs), damaged spans
+  located
 - ``schema``: channel layouts and protobuf schemas
 - ``codec``: columnar protobuf encoding and decoding
-- ``foxglove``: Foxglove's well-known schemas, column-wise
 - ``columns``: the column and sample-clock value objects (Column, Columns)
-- ``writer``: one run to one MCAP file, atomically
-- ``reader``: read, read_many, the decoded-column cache
-- ``integrity``: checked reading of MCAP bytes (chunk, summary and data CRCs), damaged spans located
-- ``follow``: reading a file still being written
-- ``peek``: a file's metadata record and message count, without decoding its messages
-- ``foreign``: other writers' MCAP files (ROS 2 bags, protobuf and JSON logs) by topic and field path, with
-  ``fieldtree`` (field paths against a schema), ``cdr``, ``protofields``, ``jsonfields`` (one per encoding) and
-  ``mcapscan`` (their records, checked, or from the summary and message indexes)
+- ``run``: one decoded run (Recording, Channel)
+
+The two wings, the own never importing the foreign:
+
+- ``own``: this format: writer, reader, follow, peek, foxglove
+- ``foreign``: other writers' files by field path: topics, fieldtree, cdr, protofields, jsonfields, mcapscan,
+  resample, follow
+
+At the top:
+
+- ``load``: read_many over files and folders of either wing, with the decoded-column cache
 """
 
-from . import foxglove
 from .columns import Column, Columns
+from .base import METADATA_NAME, RecordingError
 from .foreign import Decoded, FieldPathError, NumericField, TopicInfo, decode, list_topics, split_field_path
-from .reader import Channel, Recording, RecordingError, cache_dir, find, read, read_many
+from .load import cache_dir, find, read_many
+from .own import foxglove
+from .own.reader import read
+from .own.writer import FORMAT_VERSION, RecordingWriter
+from .run import Channel, Recording
 from .schema import ROLES, ChannelSpec, FieldSpec
-from .writer import FORMAT_VERSION, METADATA_NAME, RecordingWriter
 
 __all__ = ["foxglove", "Channel", "Column", "Columns", "ChannelSpec", "Decoded", "FieldPathError", "FieldSpec",
            "FORMAT_VERSION", "METADATA_NAME", "NumericField", "Recording", "RecordingError", "RecordingWriter", "ROLES",

@@ -7,7 +7,7 @@ uncompressed size or CRC differs from its header, or whose records do not parse;
 the data section; a summary or data section whose CRC differs from the footer's or the DataEnd record's. The walk
 goes on after a damaged chunk (the record lengths frame the file; where a length is damaged, the summary's chunk
 index says where the next chunk starts). A file without its footer and closing magic is truncated, not damaged:
-it is read up to its last complete record. :func:`chunk_records` opens one chunk record (also for :mod:`.follow`).
+it is read up to its last complete record. :func:`chunk_records` opens one chunk record (also for :mod:`.own.follow`).
 """
 
 from __future__ import annotations

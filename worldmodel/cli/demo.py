@@ -40,22 +40,9 @@ def add_demo(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def demo_config(train_steps: int, seed: int, design: str = "anchored"):
-    """A small model that learns the reactor in minutes on a laptop CPU: the anchored design (its learning rate
-    3e-4), or the dreamer design with the recipe it had before (5e-4)."""
-    from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-
-    model = ModelConfig(design=design, deter=128, hidden=128, embed=128, stoch=16, classes=16, encoder_units=128,
-                        decoder_units=128)
-    lr = 3e-4 if design == "anchored" else 5e-4
-    train = TrainConfig(steps=train_steps, batch=16, seq=64, lr=lr, warmup=100, seed=seed,
-                        validate_every=max(1, train_steps // 3), checkpoint_every=train_steps, context=16,
-                        horizons=(1, 5, 10, 20))
-    return RunConfig(model, DataConfig(validation_fraction=0.15), train)
-
-
 def cmd_demo(args) -> int:
-    from worldmodel.training.data import load
+    from worldmodel.config import demo_config
+    from worldmodel.data.loader import load
     from worldmodel.errors import DataError
     from worldmodel.training.trainer import train
 

@@ -32,7 +32,7 @@ def _lags(text: str) -> tuple[int | None, int | None]:
 
 def _named_checkpoint(text: str) -> tuple[str | None, Path]:
     """'NAME=PATH' or 'PATH' (a checkpoint file or its run folder) -> (NAME or None, checkpoint file)."""
-    from worldmodel.training import checkpoint
+    from worldmodel import checkpoint
 
     name, sep, rest = text.partition("=")
     if sep and name and "/" not in name and os.sep not in name:
@@ -169,7 +169,7 @@ def table(report: dict) -> str:
 
 
 def _reading_names(report: dict) -> dict[str, str]:
-    from worldmodel.evaluation.readings import short_name
+    from worldmodel.data.readings import short_name
 
     names = list(report["data"]["readings"])
     return {n: short_name(n, names) for n in names}

@@ -202,7 +202,7 @@ def _campaign(path: Path, runs: list[dict]) -> dict | None:
     from plants.campaign_files import missing_runs
     from plants.lock import describe, holders
     from plants.recording import RecordingError
-    from plants.recording.peek import peek
+    from plants.recording.own.peek import peek
 
     try:
         gaps = missing_runs([peek(r["path"]).metadata for r in runs])
@@ -264,9 +264,9 @@ def _print_folder(path, runs, errors, show_all) -> None:
 
 def cmd_alignment(args) -> int:
     """``info FILE --obs ... --action ... [--rate HZ]``: how the topics of each file align to one clock
-    (``plants.recording.resample.alignment_summary``), as text or JSON."""
+    (``plants.recording.foreign.resample.alignment_summary``), as text or JSON."""
     from plants.recording import find
-    from plants.recording.resample import alignment_summary
+    from plants.recording.foreign.resample import alignment_summary
 
     from .args import usage_error
 

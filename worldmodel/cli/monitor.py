@@ -112,6 +112,7 @@ def _usage(message: str) -> UsageError:
 
 
 def _calibration(args, ckpt: Path, model, state: dict, files):
+    from worldmodel import checkpoint
     from worldmodel.errors import DataError
     from worldmodel.monitoring import calibration as C
 
@@ -140,7 +141,7 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
         if not args.allow_short_calibration:
             raise DataError(f"{_short(cal, ckpt)}; the calibration was not stored")
         print(f"worldmodel monitor: warning: {_short(cal, ckpt, used=True)}", file=sys.stderr)
-    C.store_calibration(ckpt, state, cal, versions(*C.VERSIONS), {"kl_threshold": kl_threshold})
+    C.store_calibration(ckpt, state, cal, versions(*checkpoint.VERSIONS), {"kl_threshold": kl_threshold})
     fa = cal.false_alarms
     lo, hi = fa["per_day_ci"]
     target = (f"{cfg.false_alarms_per_day:g} false alarm(s) per day" if cfg.per_day else
@@ -169,7 +170,7 @@ def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
     """(episodes, warnings, what they are): fresh fault-free runs of the plant of the first readable recording of
     --training-data (else of the monitored ones)."""
     from plants.recording import RecordingError, find
-    from plants.recording.peek import peek
+    from plants.recording.own.peek import peek
 
     from worldmodel.errors import DataError
 
@@ -232,14 +233,14 @@ def cmd_monitor(args) -> int:
 
 def _monitor(args) -> int:
     from plants.recording import find
-    from plants.recording.reader import check_magic
+    from plants.recording.base import check_magic
 
-    from worldmodel.monitoring import calibration as C
-    from worldmodel.monitoring.stream import ReadConfig, monitor_runs
+    from worldmodel.monitoring.runs import monitor_runs
+    from worldmodel.monitoring.stream import ReadConfig
     from worldmodel.outputs import NoSpaceError
     from worldmodel.rerun.alarms import write_monitor
-    from worldmodel.training import checkpoint
-    from worldmodel.training.trainer import load_model
+    from worldmodel import checkpoint
+    from worldmodel.checkpoint import load_model
 
     if args.follow and len(args.data) != 1:
         raise _usage("--follow takes exactly one DATA file")
@@ -260,7 +261,7 @@ def _monitor(args) -> int:
               "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
                                                               "achieved_rate": cal.achieved_rate,
                                                               "false_alarms": cal.false_alarms},
-              "versions": versions(*C.VERSIONS), "runs": []}
+              "versions": versions(*checkpoint.VERSIONS), "runs": []}
 
     def save(summaries) -> None:
         report["runs"] = list(summaries)
@@ -301,14 +302,14 @@ def _monitor(args) -> int:
 
 def _runs(args, files, data_cfg) -> list:
     """What to monitor: the files, or, where the model was trained on files read by field path (its DataConfig
-    has field paths or a clock), their aligned runs read whole (``training.data.read_runs``)."""
-    from plants.recording.resample import is_field_path
-    from worldmodel.training.data import read_runs, source_of
+    has field paths or a clock), their aligned runs read whole (``data.loader.read_runs``)."""
+    from plants.recording.foreign.resample import is_field_path
+    from worldmodel.data.loader import read_runs, source_of
 
     by_path = data_cfg.rate_hz is not None or any(is_field_path(n) for n in (*data_cfg.obs, *data_cfg.action))
     if args.follow:
         if by_path:  # followed as it grows, aligned by the stored field paths and clock, a run per segment
-            from plants.recording.resample import Source
+            from plants.recording.foreign.resample import Source
             from worldmodel.errors import DataError
             from worldmodel.monitoring.follow_segments import FieldPathFile
 

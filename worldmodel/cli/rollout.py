@@ -90,8 +90,8 @@ def _check_out(cmd: str, args) -> None:
 
 
 def _load(path: Path, device: str):
-    from worldmodel.training import checkpoint
-    from worldmodel.training.trainer import load_model
+    from worldmodel import checkpoint
+    from worldmodel.checkpoint import load_model
 
     path = checkpoint.resolve(path)
     model, state = load_model(path, device)
@@ -139,8 +139,8 @@ def _rollout(args) -> int:
     from plants.recording import find
 
     from worldmodel.rerun import rollout, writer
-    from worldmodel.training import checkpoint
-    from worldmodel.training.data import read_run
+    from worldmodel import checkpoint
+    from worldmodel.data.loader import read_run
 
     _check_out("rollout", args)
     start = time.perf_counter()
@@ -187,8 +187,8 @@ def cmd_whatif(args) -> int:
 
 def _whatif(args) -> int:
     from worldmodel.rerun import rollout, whatif, writer
-    from worldmodel.training import checkpoint
-    from worldmodel.training.data import read_run
+    from worldmodel import checkpoint
+    from worldmodel.data.loader import read_run
 
     _check_out("whatif", args)
     specs = args.actions or ["recorded", "hold"]

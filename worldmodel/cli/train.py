@@ -154,9 +154,9 @@ def cmd_train(args) -> int:
 
 
 def _train(args) -> int:
-    from worldmodel.model.world_model import resolve_precision
-    from worldmodel.training import checkpoint
-    from worldmodel.training.data import load
+    from worldmodel.model.precision import resolve_precision
+    from worldmodel import checkpoint
+    from worldmodel.data.loader import load
     from worldmodel.training.trainer import check_out, train
 
     base = RunConfig(ModelConfig(), DataConfig(), TrainConfig())

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from worldmodel.training.data import Episode
+from worldmodel.data.loader import Episode
 from .openloop import window_arrays, windows
 
 

@@ -20,7 +20,7 @@ rollouts; a spectrum's along its principal components): its samples spread less 
 samples add its Gaussian one-step residual noise; persistence has no distribution.
 
 Every physical reading (one field of an observation channel: a temperature, a spectrum) is scored on its own
-(:mod:`worldmodel.evaluation.readings`: a vector field in the space of its leading principal components on the
+(:mod:`worldmodel.data.readings`: a vector field in the space of its leading principal components on the
 training split), and the headline ``nmse`` is the mean over readings, each weighted alike.
 
 ``metrics.json`` (schema ``worldmodel-evaluation`` version 5: coverage from the truth's rank among the samples,
@@ -85,10 +85,11 @@ from plants.provenance import versions
 from plants.recording import Columns
 from worldmodel.errors import DataError
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
-from worldmodel.training import checkpoint
-from worldmodel.training.data import Dataset, load
+from worldmodel import checkpoint
+from worldmodel.data import readings
+from worldmodel.data.loader import Dataset, load
 
-from . import metrics, readings
+from . import metrics
 from .baselines import ARX, persistence, select_lags
 from .openloop import rollout, window_arrays, windows
 from .scoring import json_numbers, json_spread, score
@@ -142,7 +143,7 @@ class Loaded:
 
 
 def _load_checkpoint(name: str, path: Path, device: str) -> Loaded:
-    from worldmodel.training.trainer import load_model
+    from worldmodel.checkpoint import load_model
 
     model, state = load_model(path, device)  # its run configuration is read there (checkpoint.run_config)
     try:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from worldmodel.data.readings import coords
+
 LAB_THRESHOLD = 0.1
 """The seed chapter's Lab criterion: a prediction stops being useful where its mean normalised MSE exceeds 0.1."""
 
@@ -98,3 +100,14 @@ def crps(samples: np.ndarray, truth: np.ndarray, fair: bool = True) -> np.ndarra
     pairs = K * (K - 1) if fair else K * K
     return to_truth - 0.5 * pair_sum / pairs
 
+
+def reading_coverage(samples: np.ndarray, truth: np.ndarray, readings: list, obs_std: np.ndarray,
+                     level: float) -> np.ndarray:
+    """Share of each reading's coordinates (:mod:`worldmodel.data.readings`) inside the central ``level`` interval
+    of the samples (:func:`coverage`): samples (K, N, H, O), truth (N, H, O) physical -> (N, H, R), a vector
+    field's the variance-weighted share over its components."""
+    out = []
+    for r in readings:
+        c = coverage(coords(samples, r, obs_std), coords(truth, r, obs_std), level)
+        out.append(c[..., 0] if r.basis is None else (c * r.variance).sum(-1) / r.variance.sum())
+    return np.stack(out, -1)

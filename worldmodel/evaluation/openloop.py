@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from worldmodel.training.data import Episode
+from worldmodel.data.loader import Episode
 from worldmodel.model.world_model import WorldModel
 
 
@@ -93,9 +93,9 @@ def horizon_nmse(model: WorldModel, episodes: list[Episode], context: int, horiz
 
 def horizon_readings(model: WorldModel, episodes: list[Episode], context: int, horizons, obs_std: np.ndarray,
                      readings: list, device: str = "cpu", samples: int = 1) -> dict[str, dict[int, float]]:
-    """``horizon_nmse`` per reading (:mod:`worldmodel.evaluation.readings`): {"dims": the mean over dimensions,
+    """``horizon_nmse`` per reading (:mod:`worldmodel.data.readings`): {"dims": the mean over dimensions,
     "readings": the mean over readings, each alike, and one entry per reading name} -> {h: value}."""
-    from .readings import squared_error
+    from worldmodel.data.readings import squared_error
 
     pred, truth = predict(model, episodes, context, max(horizons), samples=samples, device=device,
                           mode=samples == 1, per_sample_posterior=samples > 1)

@@ -36,7 +36,7 @@ def _curve(values) -> np.ndarray:
 def nmse_vs_horizon(report: dict, path: Path) -> None:
     """Normalised MSE (log scale) against horizon 1..H for every entry of ``report["models"]``: the mean over
     readings, then one panel per reading (at most 4 panels a row)."""
-    from .readings import short_name
+    from worldmodel.data.readings import short_name
 
     readings = list(report["data"]["readings"])
     panels = [("mean of readings", None)] + ([(short_name(r, readings), r) for r in readings]

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from worldmodel.data import readings as readings_mod
+
 from . import metrics
-from . import readings as readings_mod
 
 
 def json_numbers(x) -> list | float | None:
@@ -75,7 +76,7 @@ def _score(point, samples, truth, std, runs, channels, threshold, readings, late
             "channels": {t: {"crps": json_numbers(crps[..., lo:hi].mean((0, 2))),
                              "coverage_90": json_numbers(cov90[..., lo:hi].mean((0, 2)))}
                          for t, (lo, hi) in channels.items()}}
-        rcov = {level: metrics.per_run(readings_mod.coverage(samples, truth, readings, std, level / 100), runs)
+        rcov = {level: metrics.per_run(metrics.reading_coverage(samples, truth, readings, std, level / 100), runs)
                 for level in (50, 90)}  # (R, H, Rd)
         entry["samples"]["readings"] = {r.name: {f"coverage_{level}": json_numbers(c[..., j].mean(0))
                                                  for level, c in rcov.items()} for j, r in enumerate(readings)}

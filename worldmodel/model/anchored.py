@@ -34,11 +34,12 @@ import torch
 from torch import nn
 
 from worldmodel.config import ModelConfig
+from worldmodel.pca import principal_axes
 from . import latent, skip
-from .fused import _FusedObserve
+from .fused import LatentLinear, _FusedObserve
 from .gru import GRUCell
 from .layers import LinearNormAct, mlp
-from .world_model import BASIS_MIN_COLUMNS, DataSpec, _LatentLinear, principal_axes, symexp, symlog
+from .world_model import BASIS_MIN_COLUMNS, DataSpec, symexp, symlog
 
 LOSS_BUCKETS = 8
 """Horizon buckets of the loss's running error scales: 0 the reconstruction, then horizons 1, 2-3, 4-7, ...,
@@ -215,7 +216,7 @@ class AnchoredWorldModel(nn.Module):
 
     def innovation(self, h, z, a1) -> torch.Tensor:
         """s r(h_t, z_t, a_{t-1}) (..., M): what z_t adds to the forecast. The first layer takes the one-hot z as
-        a sum of its hot rows (``world_model._LatentLinear``: no dense matmul over the one-hot part)."""
+        a sum of its hot rows (``fused.LatentLinear``: no dense matmul over the one-hot part)."""
         net = self.innovation_head
         if len(net) < 2:
             return self.scale * net(torch.cat([h, z, a1], -1))
@@ -226,7 +227,7 @@ class AnchoredWorldModel(nn.Module):
         ha = torch.cat([h, a1], -1).reshape(-1, D + a1.shape[-1])
         z2 = z.reshape(-1, Z)
         index = latent.one_hot_index(z2.detach(), self.cfg.stoch, self.cfg.classes)
-        x = _LatentLinear.apply(ha, z2, index, W_haz, torch.float32)
+        x = LatentLinear.apply(ha, z2, index, W_haz, torch.float32)
         return self.scale * net[1:](net[0][2](net[0][1](x))).unflatten(0, lead)
 
     def prior(self, h: torch.Tensor) -> torch.Tensor:

@@ -31,6 +31,40 @@ from .gru import partials as gru_partials
 aten = torch.ops.aten
 
 
+class LatentLinear(torch.autograd.Function):
+    """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
+    ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
+
+    Backward: the gradient to z is the dense dy @ W_z (the straight-through estimator needs all of it), the weight's
+    [dy^T h, dy^T z] is written into one tensor (no zero-filled slice gradients to add up).
+    """
+
+    @staticmethod
+    def forward(ctx, h, z, index, weight, lo):
+        ctx.save_for_backward(h, z, weight)
+        ctx.lo = lo
+        D = h.shape[-1]
+        x = latent.bag(index, weight[:, D:].t().contiguous())
+        if lo == h.dtype:
+            return x.addmm_(h, weight[:, :D].t())
+        return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        h, z, weight = ctx.saved_tensors
+        lo, D = ctx.lo, h.shape[-1]
+        mm = torch.mm if lo == dy.dtype else lambda a, b: torch.mm(a.to(lo), b.to(lo)).float()
+        dh = mm(dy, weight[:, :D]) if ctx.needs_input_grad[0] else None
+        dz = mm(dy, weight[:, D:]) if ctx.needs_input_grad[1] else None
+        dw = None
+        if ctx.needs_input_grad[3]:
+            dyt = dy.t()
+            dw = torch.cat([mm(dyt, h), mm(dyt, z)], 1)
+        return dh, dz, None, dw, None
+
+
+
 def _mm_as(dtype: torch.dtype):
     """a @ b with operands of type ``dtype``, the result float32 (plain ``torch.matmul`` for float32)."""
     if dtype == torch.float32:

@@ -14,43 +14,13 @@ from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import nn
-from torch.autograd.function import once_differentiable
-
-from worldmodel.config import PRECISIONS, ModelConfig
+from worldmodel.config import ModelConfig
+from worldmodel.pca import principal_axes
 from . import latent
+from .fused import LatentLinear
 from .layers import mlp, mlp_apply
+from .precision import resolve_precision
 from .rssm import RSSM
-
-
-AUTO_BFLOAT16_WIDTH = 256
-"""'auto' picks bfloat16 for models at least this wide (deter or hidden units)."""
-
-
-def resolve_precision(name: str, device: str | torch.device = "cpu", cfg: ModelConfig | None = None) -> str:
-    """'auto' -> 'bfloat16' on a CPU with AMX tile units for a model of ``cfg`` with deter or hidden >=
-    AUTO_BFLOAT16_WIDTH (None: the default size), else 'float32' (CUDA included, where the mixed precision has not
-    been measured); 'float32' and 'bfloat16' stay. Raises ValueError for any other name.
-
-    The width is where bfloat16 pays: below it the casts cost more than the small matmuls save
-    (benchmarks/bench_precision.py times a reactor-sized training step both ways at widths 32, 128 and 256; the
-    figures, and the accuracy of models trained either way, are in docs/results.md)."""
-    if name not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {name!r}")
-    if name != "auto":
-        return name
-    cfg = cfg or ModelConfig()
-    if cfg.design == "anchored":  # computes in float32
-        return "float32"
-    wide = max(cfg.deter, cfg.hidden) >= AUTO_BFLOAT16_WIDTH
-    return "bfloat16" if wide and torch.device(device).type == "cpu" and _cpu_has_amx() else "float32"
-
-
-def _cpu_has_amx() -> bool:
-    """Whether this CPU's AMX tile units are usable (torch enables them on first use; Linux needs a permission)."""
-    try:
-        return bool(torch._C._cpu._init_amx())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
@@ -59,54 +29,6 @@ def symlog(x: torch.Tensor) -> torch.Tensor:
 
 def symexp(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.expm1(x.abs())
-
-
-class _LatentLinear(torch.autograd.Function):
-    """cat([h, z]) @ W^T for a one-hot z (N, Z), W = [W_h, W_z] (U, D + Z): h @ W_h^T plus a sum of the rows
-    ``index`` (N, S) of W_z^T, without the concatenation and without the dense matmul over the one-hot part.
-
-    Backward: the gradient to z is the dense dy @ W_z (the straight-through estimator needs all of it), the weight's
-    [dy^T h, dy^T z] is written into one tensor (no zero-filled slice gradients to add up).
-    """
-
-    @staticmethod
-    def forward(ctx, h, z, index, weight, lo):
-        ctx.save_for_backward(h, z, weight)
-        ctx.lo = lo
-        D = h.shape[-1]
-        x = latent.bag(index, weight[:, D:].t().contiguous())
-        if lo == h.dtype:
-            return x.addmm_(h, weight[:, :D].t())
-        return x.add_(torch.mm(h.to(lo), weight[:, :D].t().to(lo)))
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, dy):
-        h, z, weight = ctx.saved_tensors
-        lo, D = ctx.lo, h.shape[-1]
-        mm = torch.mm if lo == dy.dtype else lambda a, b: torch.mm(a.to(lo), b.to(lo)).float()
-        dh = mm(dy, weight[:, :D]) if ctx.needs_input_grad[0] else None
-        dz = mm(dy, weight[:, D:]) if ctx.needs_input_grad[1] else None
-        dw = None
-        if ctx.needs_input_grad[3]:
-            dyt = dy.t()
-            dw = torch.cat([mm(dyt, h), mm(dyt, z)], 1)
-        return dh, dz, None, dw, None
-
-
-def principal_axes(x):
-    """Principal axes of rows x (N, n) numpy: (mean (n,), variances (n,) descending and >= 0, eigenvectors (n, n)
-    as columns in the same order, each signed so that its largest entry is positive: the same data, the same
-    axes). The covariance is the sample one (ddof 1); a single row gives zero variances and the unit axes."""
-    import numpy as np
-
-    x = np.asarray(x, np.float64)
-    center = x.mean(0)
-    if len(x) < 2:
-        return center, np.zeros(x.shape[1]), np.eye(x.shape[1])
-    w, v = np.linalg.eigh(np.cov((x - center).T).reshape(x.shape[1], x.shape[1]))
-    w, v = np.clip(w[::-1], 0, None), v[:, ::-1]
-    return center, w, v * np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
 
 
 BASIS_MIN_COLUMNS = 32
@@ -132,7 +54,7 @@ def _on_latent(net: nn.Sequential, h: torch.Tensor, z: torch.Tensor, index: torc
     if torch.is_grad_enabled():
         if i2 is None:
             return mlp_apply(net, torch.cat([h, z], -1), lo)
-        x = _LatentLinear.apply(h2, z2, i2, W, lo)
+        x = LatentLinear.apply(h2, z2, i2, W, lo)
         return mlp_apply(net, net[0][2](net[0][1](x)), lo, first=1).unflatten(0, lead)
     if i2 is not None:
         table, W_h = W[:, D:].t().contiguous(), W[:, :D].t().to(lo)

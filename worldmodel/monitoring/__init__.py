@@ -9,8 +9,12 @@
 - ``normal_runs``: fresh fault-free runs simulated from a recording's metadata (calibration)
 - ``clock``: the recording's own clock (seconds; the reactor's minutes beside)
 - ``calibration``: the monitor's calibration, kept in the checkpoint
+- ``online``: the online scorer: one run's steps scored as they come, the history kept for the alarms
 - ``stream``: one run through the online monitor
+- ``follow_segments``: a foreign file followed as it grows, each segment one run
+- ``runs``: every recording of a ``monitor`` call through the monitor, one after the other
 - ``align``: a followed recording's channels aligned into time steps
 - ``detectors``: PCA, DPCA, residual detectors
 - ``detection``: fault-scenario figures of merit
+- ``tradeoff``: the false-alarm / detection trade-off curve of every detector
 """

@@ -1,6 +1,6 @@
 """Aligning a followed recording's channels into time steps for the monitor.
 
-The follower (:class:`plants.recording.follow.Follower`) delivers each channel's new samples as they arrive; an
+The follower (:class:`plants.recording.own.follow.Follower`) delivers each channel's new samples as they arrive; an
 :class:`Aligner` turns them into time steps: step ``t`` is ready when every channel it waits for has a sample at
 ``t``, or has stopped (other channels are ``stall_steps`` samples ahead and it delivered nothing for
 ``stall_seconds``), or the stream ended. Channels that stop or come back are reported as events.

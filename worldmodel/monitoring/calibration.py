@@ -22,10 +22,6 @@ from .filter import MonitorConfig
 from .score import CALIBRATION_VERSION, Calibration, calibrate
 from .threshold import threshold
 
-VERSIONS = ("worldmodel", "torch", "numpy", "python")
-"""The packages whose versions (``plants.provenance.versions``) a calibration and the monitor's outputs record."""
-
-
 def stored_entry(state: dict) -> dict | None:
     """The checkpoint's ``"monitor"`` entry, None where it holds none (or something that is not one)."""
     return state.get("monitor") if isinstance(state.get("monitor"), dict) else None
@@ -65,7 +61,7 @@ def stored_calibration(state: dict, cfg: MonitorConfig, recalibrate: bool = Fals
 
 
 def run_hours(episodes, warmup: int) -> list[float]:
-    """Hours of normal operation after the warm-up of every episode (``training.data.Episode``: its stamps and
+    """Hours of normal operation after the warm-up of every episode (``data.loader.Episode``: its stamps and
     sample period, the recording's clock)."""
     out = []
     for ep in episodes:
@@ -82,7 +78,7 @@ def normal_runs(paths, state: dict):
     checkpoint's normalisation), only their validation runs, as training split them (the model fit the others)."""
     from worldmodel.config import run_config_from_dict
     from worldmodel.errors import CheckpointError, DataError
-    from worldmodel.training.data import load, read_runs
+    from worldmodel.data.loader import load, read_runs
 
     run_cfg = run_config_from_dict(state["config"])
     ds = load(paths, run_cfg.data, run_cfg.train.seq)
@@ -112,7 +108,7 @@ def simulated_runs(metadata: dict, hours: float, state: dict, warmup: int = 0, w
 
     from worldmodel.config import run_config_from_dict
     from worldmodel.errors import CheckpointError
-    from worldmodel.training.data import load
+    from worldmodel.data.loader import load
     from . import normal_runs as N
 
     run_cfg = run_config_from_dict(state["config"])
@@ -143,7 +139,7 @@ def store_calibration(ckpt_path: Path, state: dict, cal: Calibration, versions: 
                       extra: dict | None = None) -> dict:
     """Write the calibration (with ``versions``, the packages that made it, and ``extra``) into the checkpoint
     under "monitor" (atomically); returns that entry."""
-    from worldmodel.training import checkpoint
+    from worldmodel import checkpoint
 
     entry = {**cal.to_dict(), "versions": versions, **(extra or {})}
     state["monitor"] = entry

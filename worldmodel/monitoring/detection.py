@@ -87,14 +87,6 @@ def scenario_of(rec) -> Scenario:
     return Scenario(rec.path, str(f["name"]), float(f["magnitude"]), float(f["t_s"]) / 60, steps, dt)
 
 
-def flags(stat: np.ndarray, thr: float, warmup: int) -> np.ndarray:
-    """(T,) bool: statistic above the threshold, never within the warm-up, never where it is NaN."""
-    s = np.asarray(stat, np.float64)
-    out = np.isfinite(s) & (s > thr)
-    out[:warmup] = False
-    return out
-
-
 def run_metrics(flag: np.ndarray, sc: Scenario, warmup: int, merge_gap: int = 0, min_duration: int = 1) -> dict:
     """Counts of one run: normal samples and alarms before the onset, post-onset samples and alarms, the alarm
     episodes (``episodes``, of the flags after the warm-up) that start before the onset ("false_episodes"), and

@@ -1,7 +1,7 @@
 """Following a foreign file (a ROS 2 bag, another writer's MCAP) that is still being recorded, for a model trained
-on such files by field path: :class:`plants.recording.follow_foreign.ForeignFollower` reads and aligns it as it
+on such files by field path: :class:`plants.recording.foreign.follow.ForeignFollower` reads and aligns it as it
 grows, and each of its segments goes through the monitor (:class:`.stream.RunMonitor`, its CSV and summary) as
-one run, named as the file mode names the segments of the finished file (``.stream.monitor_runs`` with a
+one run, named as the file mode names the segments of the finished file (``.runs.monitor_runs`` with a
 :class:`FieldPathFile`).
 """
 
@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from plants.recording import RecordingError
-from plants.recording.follow_foreign import ForeignFollower
-from plants.recording.resample import Source
+from plants.recording.foreign.follow import ForeignFollower
+from plants.recording.foreign.resample import Source
 
 from worldmodel.errors import DataError
 from .score import Calibration
@@ -23,7 +23,7 @@ from .stream import ReadConfig, RunMonitor, run_through, scores_path
 @dataclass(frozen=True)
 class FieldPathFile:
     """A file to follow that is read by field path (a model trained on foreign files): its path and the
-    :class:`plants.recording.resample.Source` (field paths and clock) stored with the model."""
+    :class:`plants.recording.foreign.resample.Source` (field paths and clock) stored with the model."""
 
     path: Path
     source: Source
@@ -31,7 +31,7 @@ class FieldPathFile:
 
 def follow_segments(item: FieldPathFile, model, cal: Calibration, describe: dict, scores_dir: Path,
                     cfg: ReadConfig, device: str = "cpu", save=None, summaries: list[dict] | None = None):
-    """Follow a foreign file as it grows (:class:`plants.recording.follow_foreign.ForeignFollower`), each of its
+    """Follow a foreign file as it grows (:class:`plants.recording.foreign.follow.ForeignFollower`), each of its
     segments one run, as the file mode reads it: the first named after the file, and renamed
     ``FILE#segment-1`` (its CSV ``<run>-segment-1.scores.csv``) when a second one begins; it is yielded once its
     name is final (the second began, or the stream ended), the later ones when they end. Between segments, and

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldmodel.pca import principal_axes
+
 WIDE = 8
 """Fields with more columns than this enter by their principal directions."""
 TRIM = 0.01
@@ -113,16 +115,6 @@ class ShiftTracker:
         return self.model.statistic(self.states(resid))
 
 
-def _principal_directions(x: np.ndarray, k: int) -> np.ndarray:
-    """(k, C) the leading principal directions of rows x (N, C), largest variance first, each signed so that its
-    largest entry is positive: eigenvectors of the C x C scatter matrix, which for N >> C (200 h of a spectrum) takes
-    a tenth of a second where the SVD of x takes seconds."""
-    xc = x - x.mean(0)
-    w, v = np.linalg.eigh(xc.T @ xc)
-    top = v[:, np.argsort(w)[::-1][:k]].T
-    return top * np.sign(top[np.arange(len(top)), np.abs(top).argmax(1)])[:, None]
-
-
 def _basis(resid: np.ndarray, signal: np.ndarray | None, fields: list[tuple[str, slice]],
            components: int) -> tuple[np.ndarray, np.ndarray]:
     """(O, d): identity columns for narrow fields; for wide ones, the top principal directions of ``signal`` (N', O)
@@ -136,7 +128,7 @@ def _basis(resid: np.ndarray, signal: np.ndarray | None, fields: list[tuple[str,
             directions = np.eye(len(idx))
         else:
             part = signal[:, idx] if signal is not None and np.ptp(signal[:, idx], 0).max() > 0 else resid[:, idx]
-            directions = _principal_directions(part, components)
+            directions = principal_axes(part)[2][:, :components].T
         for v in directions:
             e = np.zeros(O)
             e[idx] = v

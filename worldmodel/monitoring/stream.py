@@ -1,13 +1,13 @@
 """One run through the online monitor, from the bytes of its recording to scored steps and events.
 
-:class:`RunMonitor` reads what arrived (:class:`plants.recording.follow.Follower`, also for a finished file), checks
+:class:`RunMonitor` reads what arrived (:class:`plants.recording.own.follow.Follower`, also for a finished file), checks
 the channels against the model's, aligns them into steps (:class:`worldmodel.monitoring.align.Aligner`), notes gaps
 as events (a channel that stops or comes back, NaN readings, a file that ends mid-record, damage), holds the last
 action where one is missing, scores the steps (:class:`.online.OnlineMonitor`, which fills missing readings from the
 prior's prediction) and appends one line per step to a CSV file (whole lines only, also on a full disk:
-``outputs.append``). :func:`monitor_runs` takes a list of recordings through it one after the other (or follows one
-growing file, :func:`follow`; a foreign one read by field path segment by segment, :mod:`.follow_segments`); a run
-of which not one step could be scored (nothing decodes) is a DataError.
+``outputs.append``). :func:`run_through` reads one to its end, or follows a growing file (:func:`follow`);
+:func:`.runs.monitor_runs` takes a list of recordings through it one after the other; a run of which not one step
+could be scored (nothing decodes) is a DataError.
 """
 
 from __future__ import annotations
@@ -21,16 +21,15 @@ import numpy as np
 
 from plants.recording import Columns, Recording, RecordingError
 from plants.recording.columns import sample_period_s
-from plants.recording.follow import Follower, Update
-from plants.recording.reader import matrix
-from plants.recording.resample import split_segment
+from plants.recording.own.follow import Follower, Update
+from plants.recording.run import matrix
+from plants.recording.foreign.resample import split_segment
 
 from worldmodel.errors import DataError
 from worldmodel.outputs import NoSpaceError, append, writing
 from . import clock
 from .align import Aligner
 from .online import OnlineMonitor
-from .score import Calibration
 
 
 CSV_HEADER = "step,t_s,kl,score,smoothed,threshold,flag\n"
@@ -50,8 +49,8 @@ def scores_path(scores_dir, recording) -> Path:
 
 
 class RecordedFollower:
-    """A recording read whole (a foreign file's aligned run, :mod:`plants.recording.resample`) as a finished
-    stream: its first poll gives every channel, sample and event, as :class:`plants.recording.follow.Follower`'s
+    """A recording read whole (a foreign file's aligned run, :mod:`plants.recording.foreign.resample`) as a finished
+    stream: its first poll gives every channel, sample and event, as :class:`plants.recording.own.follow.Follower`'s
     would for a closed file."""
 
     def __init__(self, rec: Recording):
@@ -73,7 +72,7 @@ class RecordedFollower:
 
 
 class RunMonitor:
-    """One run through the monitor: read what arrived (:class:`plants.recording.follow.Follower`), align the
+    """One run through the monitor: read what arrived (:class:`plants.recording.own.follow.Follower`), align the
     channels into steps, fill gaps and note them as events, score, and append the scores to a CSV file."""
 
     def __init__(self, path, model, cal, describe: dict, device: str = "cpu", stall_steps: int = 20,
@@ -308,30 +307,6 @@ def follow(run: RunMonitor, cfg: ReadConfig, changed=None) -> None:
             run.stop(f"no new data for {cfg.idle_timeout:g} s")
             return
         time.sleep(cfg.poll_seconds)
-
-
-def monitor_runs(paths, model, cal: Calibration, describe: dict, scores_dir: Path, cfg: ReadConfig = ReadConfig(),
-                 device: str = "cpu", save=None):
-    """Monitor the recordings ``paths`` one after the other (``cfg.follow``: the one path as it grows), each run's
-    scores into ``scores_dir/<run>.scores.csv``; yields each run (a :class:`RunMonitor`, closed) when it is done.
-    An item of ``paths`` may be a Recording read whole (a foreign file's aligned run, ``training.data.read_runs``),
-    or, with ``cfg.follow``, a :class:`.follow_segments.FieldPathFile`: a foreign file followed as it grows, each
-    of its segments one run (:func:`.follow_segments.follow_segments`).
-
-    save(summaries): the summaries of the runs so far (``RunMonitor.summary``, the last one as it stands) after
-    every change and when a run ends, also when it ends with an error (but a full disk: nothing more is written).
-    A run of which not one step could be scored is a DataError, after its summary is saved.
-    """
-    from .follow_segments import FieldPathFile, follow_segments
-
-    summaries: list[dict] = []
-    for path in paths:
-        if isinstance(path, FieldPathFile):
-            yield from follow_segments(path, model, cal, describe, scores_dir, cfg, device, save, summaries)
-            continue
-        run = RunMonitor(path, model, cal, describe, device, cfg.stall_steps, cfg.stall_seconds,
-                         csv_path=scores_path(scores_dir, path), damaged="skip" if cfg.follow else "error")
-        yield run_through(run, cfg, save, summaries)
 
 
 def run_through(run: RunMonitor, cfg: ReadConfig, save, summaries: list[dict]) -> RunMonitor:

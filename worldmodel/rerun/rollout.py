@@ -318,7 +318,7 @@ def validation_threshold(model, state: dict, checkpoint, data, files, kl: float 
     """
     from worldmodel.config import run_config_from_dict
     from worldmodel.errors import CheckpointError
-    from worldmodel.training.data import load
+    from worldmodel.data.loader import load
 
     monitor = state.get("monitor")
     if kl is None and isinstance(monitor, dict) and "kl_threshold" in monitor:

@@ -1,8 +1,7 @@
 """Training on recordings.
 
-- ``data``: recordings -> split, normalisation, batches
-- ``trainer``: the training loop
-- ``checkpoint``: checkpoints, resume
+- ``trainer``: the training loop (validation by :mod:`worldmodel.evaluation.openloop`)
 - ``allocator``: glibc malloc tuning for training loops
 - ``bench``: the timed standard work
+- ``tensorboard``: the training curves, for TensorBoard
 """

@@ -21,7 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from worldmodel.errors import TrainError
-from worldmodel.evaluation.readings import short_name
+from worldmodel.data.readings import short_name
 
 FLUSH_S = 15
 """Seconds between flushes of the event file (curves a watcher sees lag by at most this)."""

@@ -27,22 +27,21 @@ import torch.distributed as dist
 
 from plants.files import write_json, write_text_atomic
 from plants.provenance import versions
-from worldmodel.config import RunConfig, TrainConfig, run_config_from_dict, to_dict
+from worldmodel import checkpoint
+from worldmodel.config import RunConfig, TrainConfig, to_dict
 from worldmodel.device import require_device
+from worldmodel.data.loader import Dataset, SequenceSampler
+from worldmodel.data.readings import short_name
 from worldmodel.errors import TrainError  # noqa: F401 - raised here, importable from here
 from worldmodel.evaluation.openloop import horizon_readings
-from worldmodel.evaluation.readings import short_name
 from worldmodel.model.loss import world_model_loss
 from worldmodel.model.designs import make_model, prepare
-from worldmodel.model.world_model import DataSpec, WorldModel
+from worldmodel.model.world_model import WorldModel
 from worldmodel.outputs import append, writing
 from worldmodel.progress import bar as progress_bar  # 'bar' and 'progress' are local names here
 
-from . import checkpoint
 from .allocator import keep_freed_memory
-from .data import Dataset, SequenceSampler
 
-VERSIONS = ("worldmodel", "torch", "numpy", "python")
 """Packages whose versions a run folder's config.json and checkpoints record."""
 METRICS = "metrics.jsonl"
 SIGINT_AT_STEP = "WORLDMODEL_TEST_SIGINT_AT_STEP"
@@ -158,7 +157,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             curves = Curves(out if logdir is None else logdir, start_step=step)
         with writing(out / "config.json"):
             write_json(out / "config.json", {"config": to_dict(cfg), "data": data.describe(),
-                                              "versions": versions(*VERSIONS), "matmul_precision": model.precision})
+                                              "versions": versions(*checkpoint.VERSIONS), "matmul_precision": model.precision})
 
     def save() -> None:
         samplers = [sampler.state_dict()]
@@ -170,7 +169,7 @@ def train(data: Dataset, out: str | os.PathLike, cfg: RunConfig, resume: bool = 
             checkpoint.save(ckpt_path, {
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "sampler": samplers, "torch_rng": torch.get_rng_state(), "step": step, "config": to_dict(cfg),
-                "data": data.describe(), "versions": versions(*VERSIONS), "matmul_precision": model.precision,
+                "data": data.describe(), "versions": versions(*checkpoint.VERSIONS), "matmul_precision": model.precision,
                 "normalisation": {k: getattr(data, k).tolist() for k in ("obs_mean", "obs_std", "act_mean",
                                                                           "act_std")}})
 
@@ -382,18 +381,3 @@ def _trim_metrics(path: Path, step: int) -> None:
 
 def _append(path: Path, record: dict) -> None:
     append(path, json.dumps(record) + "\n")
-
-
-def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
-    """A trained model and its checkpoint dict (config, data description, normalisation)."""
-    state = checkpoint.load(path, map_location=device)
-    try:
-        cfg = run_config_from_dict(state["config"])
-        spec = DataSpec.from_dict(state["data"]["spec"])
-        # the precision it was trained under (checkpoints before it was stored: the configured one)
-        model = make_model(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
-        model.load_state_dict(state["model"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise checkpoint.CheckpointError(f"{path}: checkpoint does not match this model code "
-                                         f"({type(exc).__name__})") from None
-    return model.to(device).eval(), state

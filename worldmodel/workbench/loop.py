@@ -68,7 +68,7 @@ class WorkbenchConfig:
 def load_ensemble(paths, device: str):
     """(models, first checkpoint's state) for one or more checkpoints trained on the same channels, with one
     action (the coolant input the candidates plan)."""
-    from worldmodel.training.trainer import load_model
+    from worldmodel.checkpoint import load_model
 
     models, states = zip(*(load_model(p, device) for p in paths))
     for p, s in zip(paths[1:], states[1:]):

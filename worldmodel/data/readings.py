@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plants.recording import Columns
-from worldmodel.model.world_model import principal_axes
+from worldmodel.pca import principal_axes
 
 EXPLAINED = 0.99
 """Share of a vector field's normalised variance its leading components must explain."""
@@ -90,7 +90,7 @@ def fit(columns: Columns, train_obs: list[np.ndarray], obs_mean: np.ndarray, obs
     return out
 
 
-def _coords(x: np.ndarray, reading: Reading, obs_std: np.ndarray) -> np.ndarray:
+def coords(x: np.ndarray, reading: Reading, obs_std: np.ndarray) -> np.ndarray:
     """A reading's coordinates up to a constant offset (which differences, intervals and step changes do not
     see): x (..., O) physical -> (..., k), the normalised column of a scalar, a vector field's principal component
     scores, each divided by its training standard deviation."""
@@ -105,24 +105,11 @@ def squared_error(pred: np.ndarray, truth: np.ndarray, readings: list[Reading], 
     A vector field's is the variance-weighted mean over its components (see the module docstring)."""
     out = []
     for r in readings:
-        d2 = (_coords(pred, r, obs_std) - _coords(truth, r, obs_std)) ** 2
+        d2 = (coords(pred, r, obs_std) - coords(truth, r, obs_std)) ** 2
         if r.basis is None:
             out.append(d2[..., 0])
         else:
             out.append((d2 * r.variance).sum(-1) / r.variance.sum())
-    return np.stack(out, -1)
-
-
-def coverage(samples: np.ndarray, truth: np.ndarray, readings: list[Reading], obs_std: np.ndarray,
-             level: float) -> np.ndarray:
-    """Share of each reading's coordinates inside the central ``level`` interval of the samples: samples (K, N, H,
-    O), truth (N, H, O) physical -> (N, H, R), a vector field's the variance-weighted share over its components."""
-    from .metrics import coverage as inside
-
-    out = []
-    for r in readings:
-        c = inside(_coords(samples, r, obs_std), _coords(truth, r, obs_std), level)
-        out.append(c[..., 0] if r.basis is None else (c * r.variance).sum(-1) / r.variance.sum())
     return np.stack(out, -1)
 
 
@@ -131,7 +118,7 @@ def step_change(x: np.ndarray, readings: list[Reading], obs_std: np.ndarray) -> 
     normalised units (a vector field's: the root of its variance-weighted squared change, the same units)."""
     out = []
     for r in readings:
-        d = np.diff(_coords(x, r, obs_std), axis=-2)
+        d = np.diff(coords(x, r, obs_std), axis=-2)
         if r.basis is None:
             out.append(np.abs(d[..., 0]).mean(-1))
         else:

@@ -1,10 +1,10 @@
 """Follow a foreign MCAP file (a ROS 2 bag, another writer's log) while it is being recorded, aligned to one
 clock as :mod:`.resample` aligns a finished one.
 
-:class:`ForeignFollower` reads the file as :class:`.follow.Follower` reads this project's (at each poll the
+:class:`ForeignFollower` reads the file as :class:`..own.follow.Follower` reads this project's (at each poll the
 complete records and chunks past the last offset, every chunk's CRC checked, a writer's ``NAME.tmp-PID`` file
 while ``NAME`` does not exist, a tail that is not complete yet left for the next poll, damage reported), decodes
-the chosen field paths of the new messages (:class:`.foreign.TopicDecoder`) and aligns them as they come
+the chosen field paths of the new messages (:class:`.topics.TopicDecoder`) and aligns them as they come
 (:class:`LiveAlignment`) by :func:`.resample.align`'s rules:
 
 - the ticks are ``start + k / rate_hz``, ``start`` the latest first stamp of the chosen topics (the first tick at
@@ -38,16 +38,16 @@ import numpy as np
 from mcap.records import Channel as McapChannel
 from mcap.records import Message, Schema
 
-from .follow import Follower, Update
-from .foreign import Decoded, FieldPathError, TopicDecoder
-from .reader import RecordingError
+from ..base import RecordingError
+from ..own.follow import Follower, Update
+from .topics import Decoded, FieldPathError, TopicDecoder
 from .resample import AGE, SEGMENT, Source, aligned_spec, gap_limit_ns, held_data, median_period_ns, stamps_of, \
     topics
 
 
 class _Reader(Follower):
-    """:class:`.follow.Follower`'s reading of records, for the chosen topics of any writer: each poll's new
-    messages of a topic are decoded into one :class:`.foreign.Decoded` (collected in ``decoded``)."""
+    """:class:`..own.follow.Follower`'s reading of records, for the chosen topics of any writer: each poll's new
+    messages of a topic are decoded into one :class:`.topics.Decoded` (collected in ``decoded``)."""
 
     def __init__(self, path, selection: dict[str, list[str]], damaged: str):
         super().__init__(path, damaged)
@@ -322,7 +322,7 @@ class ForeignFollower:
 
 
 class SegmentFollower:
-    """One segment of a :class:`ForeignFollower`'s file, with :class:`.follow.Follower`'s interface: each
+    """One segment of a :class:`ForeignFollower`'s file, with :class:`..own.follow.Follower`'s interface: each
     :meth:`poll` reads the file (while the segment is open) and gives the segment's new ticks as samples of the
     aligned channels; the update that ends the segment (a gap, or the end of the stream) is ``finished``. Its
     ``path``: the file for the first segment, ``FILE#segment-K`` (K from 1) for the later ones."""

@@ -28,9 +28,10 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from . import foreign
-from .reader import Channel, Recording, RecordingError
-from .schema import ChannelSpec, FieldSpec
+from ..base import RecordingError
+from ..run import Channel, Recording
+from ..schema import ChannelSpec, FieldSpec
+from . import topics as foreign
 
 AGE = "__age_s__"
 """The key of an aligned channel's data that holds, per tick, the age (s) of the message held there. Not a field
@@ -341,17 +342,3 @@ def alignment_summary(path, obs, action, rate_hz: float | None = None, gap_perio
     each, and per topic its messages, those used, the share of ticks that repeat the previous tick's message
     (``held_share``), and the median and largest age of the values held (``worldmodel info --obs ...``)."""
     return read_foreign(path, obs, action, rate_hz, gap_periods)[0].metadata["alignment"]
-
-
-def has_metadata_record(path) -> bool:
-    """Whether the MCAP file at ``path`` carries this project's ``worldmodel`` metadata record (then it is read
-    as a recording of this format, else through field paths). RecordingError for a file that is not MCAP."""
-    from .peek import peek
-    from .reader import check_magic
-
-    check_magic(path)
-    try:
-        peek(path)
-    except RecordingError:
-        return False
-    return True

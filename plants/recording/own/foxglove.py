@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .codec import _varint
+from ..codec import _varint
 
 # --- foxglove.FrameTransforms, column-wise -------------------------------------------------------------------
 # FrameTransforms { repeated FrameTransform transforms = 1; }

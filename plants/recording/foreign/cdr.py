@@ -19,7 +19,7 @@ from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_typestore, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.msg import normalize_msgtype
 
-from .codec import same_length_blocks
+from ..codec import same_length_blocks
 from .fieldtree import FieldPathError, Leaf, Tree, Unreadable
 
 MAX_LAYOUTS = 32

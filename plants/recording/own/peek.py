@@ -13,8 +13,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Header, Metadata
 from mcap.stream_reader import StreamReader
 
-from .reader import MAGIC, RecordingError, check_magic, decode_metadata
-from .writer import METADATA_NAME
+from ..base import MAGIC, METADATA_NAME, RecordingError, check_magic, decode_metadata
 
 
 @dataclass
@@ -62,3 +61,14 @@ def peek(path: str | os.PathLike) -> Peek:
     if raw is None:
         raise RecordingError(f"{path}: no readable '{METADATA_NAME}' metadata record")
     return Peek(decode_metadata(raw), finished, most)
+
+
+def has_metadata_record(path) -> bool:
+    """Whether the MCAP file at ``path`` carries this project's ``worldmodel`` metadata record (then it is read
+    as a recording of this format, else through field paths). RecordingError for a file that is not MCAP."""
+    check_magic(path)
+    try:
+        peek(path)
+    except RecordingError:
+        return False
+    return True

@@ -1,4 +1,5 @@
-"""Checkpoints: model, optimiser, schedule, RNG and sampler state plus the full configuration, written atomically.
+"""Checkpoints: model, optimiser, schedule, RNG and sampler state plus the full configuration, written atomically;
+:func:`load_model` builds the trained model from one.
 
 A checkpoint is a ``torch.save`` dict loaded with ``weights_only=True`` (no code runs on load). ``FORMAT`` and
 ``VERSION`` mark it; anything else is reported as a foreign or corrupt file.
@@ -15,9 +16,14 @@ import torch
 from plants.files import replacing
 from worldmodel.config import RunConfig, run_config_from_dict
 from worldmodel.errors import CheckpointError  # noqa: F401 - raised here, importable from here
+from worldmodel.model.designs import make_model
+from worldmodel.model.world_model import DataSpec, WorldModel
 from worldmodel.outputs import writing
 
 FORMAT = "worldmodel-checkpoint"
+VERSIONS = ("worldmodel", "torch", "numpy", "python")
+"""The packages whose versions (``plants.provenance.versions``) a checkpoint records, and what is stored into one
+later (the monitor's calibration) and the monitor's outputs."""
 VERSION = 1
 FILENAME = "checkpoint.pt"
 """A run folder's checkpoint (the latest; see :mod:`worldmodel.training.trainer`)."""
@@ -68,3 +74,18 @@ def run_config(state: dict, path: str | os.PathLike) -> RunConfig:
         return run_config_from_dict(state["config"])
     except (KeyError, TypeError, ValueError):
         raise unreadable(path) from None
+
+
+def load_model(path: str | os.PathLike, device: str = "cpu") -> tuple[WorldModel, dict]:
+    """A trained model and its checkpoint dict (config, data description, normalisation)."""
+    state = load(path, map_location=device)
+    try:
+        cfg = run_config_from_dict(state["config"])
+        spec = DataSpec.from_dict(state["data"]["spec"])
+        # the precision it was trained under (checkpoints before it was stored: the configured one)
+        model = make_model(cfg.model, spec).set_precision(state.get("matmul_precision", cfg.train.precision), device)
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: checkpoint does not match this model code "
+                              f"({type(exc).__name__})") from None
+    return model.to(device).eval(), state

@@ -17,13 +17,12 @@ from mcap.writer import CompressionType, Writer
 
 from plants.files import replacing
 
-from . import codec
-from .schema import ChannelSpec
+from .. import codec
+from ..base import METADATA_NAME
+from ..schema import ChannelSpec
 
 FORMAT_VERSION = "2.1"
 """Version of the recording layout (docs/recording-format.md). Readers accept the same major version."""
-METADATA_NAME = "worldmodel"
-"""Name of the MCAP metadata record that holds the run's description."""
 CHUNK_BYTES = 64 * 1024
 """Chunk size: small enough that a truncated file loses little, large enough to compress well."""
 

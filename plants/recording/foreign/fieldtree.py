@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .reader import RecordingError
+from ..base import RecordingError
 
 
 class FieldPathError(RecordingError, ValueError):

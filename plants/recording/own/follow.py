@@ -24,10 +24,10 @@ from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
 from mcap.records import Message, Metadata, Schema
 
-from . import codec, integrity
-from .reader import DAMAGED, MAGIC, RecordingError, check_magic, check_version, decode_metadata
-from .schema import ChannelSpec, message_class_from_schema
-from .writer import METADATA_NAME
+from .. import codec, integrity
+from ..base import MAGIC, METADATA_NAME, RecordingError, check_magic, decode_metadata, unsupported_compression
+from ..schema import ChannelSpec, message_class_from_schema
+from .reader import DAMAGED, check_version
 
 READ_BLOCK = 16 * 1024 * 1024
 """Most bytes read per poll, so that following a large finished file keeps its memory bounded."""
@@ -147,8 +147,7 @@ class Follower:
             except RecordingError:
                 raise
             except integrity.UnsupportedCompression as exc:
-                raise RecordingError(f"{self.file}: its chunks use {exc} compression, which this installation "
-                                     f"cannot decompress") from None
+                raise unsupported_compression(self.file, exc) from None
             except Exception as exc:  # noqa: BLE001 - damaged bytes of any kind end the stream, data so far kept
                 self._damage(up, f"{self.file}: damaged record at byte {self._offset - len(buf) + pos} "
                                  f"({type(exc).__name__}); stopped reading there")

@@ -8,7 +8,7 @@ never by time; normalisation statistics come from the training split only.
 
 Files without this project's metadata record (ROS 2 bags, other writers' MCAP), or any file when the
 configuration names field paths (``/joint_states.position``) or a rate, are read by field path and aligned to one
-sample clock (:mod:`plants.recording.resample`), one run per segment: :func:`read_runs` is the one place that
+sample clock (:mod:`plants.recording.foreign.resample`), one run per segment: :func:`read_runs` is the one place that
 decides, for training and for every command that reads data with a checkpoint's ``DataConfig``.
 """
 
@@ -22,7 +22,8 @@ import numpy as np
 
 from plants.recording import Columns, Recording, RecordingError, find, read, read_many
 from plants.recording.columns import group_name
-from plants.recording.resample import Source, has_metadata_record, is_field_path, split_segment, topics
+from plants.recording.foreign.resample import Source, is_field_path, split_segment, topics
+from plants.recording.own.peek import has_metadata_record
 
 from worldmodel.config import DataConfig
 from worldmodel.model.world_model import DataSpec
@@ -69,9 +70,9 @@ class Dataset:
 
     @functools.cached_property
     def readings(self) -> list:
-        """The physical readings (:mod:`worldmodel.evaluation.readings`), vector fields' bases fitted on the
+        """The physical readings (:mod:`worldmodel.data.readings`), vector fields' bases fitted on the
         training runs."""
-        from worldmodel.evaluation.readings import fit
+        from worldmodel.data.readings import fit
 
         return fit(self.columns, [ep.obs for ep in self.train], self.obs_mean, self.obs_std)
 

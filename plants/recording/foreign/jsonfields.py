@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-from .fieldtree import FieldPathError, Leaf, Tree
+from .fieldtree import FieldPathError, Leaf, Tree, leaves
 
 _NUMERIC = {"number", "integer", "boolean"}
 _NUMBER = (int, float, bool)
@@ -66,7 +66,7 @@ class JsonSchema:
         except ValueError:
             return {}
         out = {}
-        for leaf in _walk(self.tree):
+        for leaf in leaves(self.tree):
             if leaf.array and leaf.numeric:
                 value = _get(obj, leaf.path)
                 if isinstance(value, list):
@@ -116,11 +116,6 @@ class JsonSchema:
 def _types(node: dict) -> set[str]:
     t = node.get("type", [])
     return {x for x in ([t] if isinstance(t, str) else t) if isinstance(x, str) and x != "null"}
-
-
-def _walk(tree: Tree):
-    for node in tree.values():
-        yield from (_walk(node) if isinstance(node, dict) else [node])
 
 
 def _get(obj, path: str):

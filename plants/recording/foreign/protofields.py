@@ -1,7 +1,7 @@
 """Protobuf topics of other writers (schema encoding ``protobuf``: a FileDescriptorSet) by field path.
 
 Where every field of the message is a ``double`` or ``float`` (scalar or packed repeated) at its root, the
-messages go through :mod:`.codec`'s batch decoder (one numpy view per layout); otherwise each message goes
+messages go through :mod:`..codec`'s batch decoder (one numpy view per layout); otherwise each message goes
 through the protobuf parser and the chosen fields are read from it by name. Integers, booleans and enums are
 numeric; strings, bytes, maps and repeated messages are not.
 """
@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 from google.protobuf import descriptor_pb2
 
-from . import codec
-from .fieldtree import FieldPathError, Leaf, Tree
-from .schema import ChannelSpec, FieldSpec, message_class_from_schema
+from .. import codec
+from ..schema import ChannelSpec, FieldSpec, message_class_from_schema
+from .fieldtree import FieldPathError, Leaf, Tree, leaves
 
 _F = descriptor_pb2.FieldDescriptorProto
 _NAMES = {_F.TYPE_DOUBLE: "double", _F.TYPE_FLOAT: "float", _F.TYPE_INT32: "int32", _F.TYPE_INT64: "int64",
@@ -56,7 +56,7 @@ class ProtoSchema:
         except Exception:  # noqa: BLE001 - a damaged first message: no sizes
             return {}
         out = {}
-        for leaf in _walk(self.tree):
+        for leaf in leaves(self.tree):
             if leaf.array and leaf.numeric:
                 out[leaf.path] = len(_get(msg, leaf.path))
         return out
@@ -103,11 +103,6 @@ class ProtoSchema:
         except Exception:  # noqa: BLE001 - lengths that change, damage: the parser says which message
             return None
         return {leaf.path: data[leaf.path].reshape(len(datas), -1).astype(np.float64) for leaf in leaves}
-
-
-def _walk(tree: Tree):
-    for node in tree.values():
-        yield from (_walk(node) if isinstance(node, dict) else [node])
 
 
 def _get(msg, path: str):

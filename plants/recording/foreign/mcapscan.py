@@ -1,7 +1,7 @@
 """The records of an MCAP file of any writer, by channel: every record read and checked, or only the summary and
 message indexes (for describing a large file quickly).
 
-:func:`walk` reads every record through :func:`.integrity.walk` (chunk, summary and data CRCs; damaged spans
+:func:`walk` reads every record through :func:`..integrity.walk` (chunk, summary and data CRCs; damaged spans
 left out and described). :func:`indexed` reads the summary (checked against the footer's CRC), the message index
 records behind each chunk (log times of every message) and each channel's first chunk (its first message), and
 gives up (None) where the file lacks any of them or they disagree with the summary's statistics.
@@ -18,8 +18,8 @@ import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 
-from . import integrity
-from .reader import MAGIC, RecordingError, check_magic
+from .. import integrity
+from ..base import MAGIC, RecordingError, check_magic, unsupported_compression
 
 _RECORD = struct.Struct("<BQ")
 _FOOTER = struct.Struct("<BQQQI")
@@ -70,12 +70,11 @@ def _header(f, head: bytes) -> tuple[str, str]:
 
 
 def walk(path: Path, f, size: int) -> Scan:
-    """Every record of the file, checked (:func:`.integrity.walk`); damaged spans left out and listed."""
+    """Every record of the file, checked (:func:`..integrity.walk`); damaged spans left out and listed."""
     try:
         walked = integrity.walk(f, size)
     except integrity.UnsupportedCompression as exc:
-        raise RecordingError(f"{path}: its chunks use {exc} compression, which this installation cannot "
-                             f"decompress") from None
+        raise unsupported_compression(path, exc) from None
     out = Scan({}, {}, {}, {}, truncated=walked.truncated)
     for record in walked.summary_records + walked.records:
         if isinstance(record, Message):

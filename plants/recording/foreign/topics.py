@@ -17,12 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..base import METADATA_NAME, RecordingError
 from .fieldtree import FieldPathError, Unreadable, column_names, leaves, resolve
 from .jsonfields import JsonSchema
 from .mcapscan import indexed, opened, walk
 from .protofields import ProtoSchema
-from .reader import RecordingError
-from .writer import METADATA_NAME
 
 __all__ = ["Decoded", "FieldPathError", "NumericField", "Survey", "TopicInfo", "decode", "list_topics",
            "TopicDecoder", "split_field_path", "survey"]
@@ -118,7 +117,7 @@ def survey(path) -> Survey:
     """Describe one MCAP file by topic without decoding it whole: where its summary (checked against its CRC)
     has chunk indexes, message indexes and statistics that agree, the counts and rates come from the message
     indexes and only each topic's first chunk is read (for array lengths); otherwise every record is read and
-    checked (:func:`.integrity.walk`). Array sizes are those of each topic's first message."""
+    checked (:func:`..integrity.walk`). Array sizes are those of each topic's first message."""
     path = Path(path)
     with opened(path) as (f, size, header):
         scan = indexed(f, size)
