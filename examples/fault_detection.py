@@ -29,7 +29,7 @@ excursions. What each of these choices measured, and the detection tables (``--r
    writes OUT/fault_detection.json and OUT/fault_detection.png. The table's last column is the detectability
    bound (``detection.detectability``): from each fault run and its twin, the share of post-onset samples that
    even a detector knowing the fault-free readings could flag at the same false-alarm rate.
-4. The trade-off (``monitoring.tradeoff``, the ARL curve; ``--no-curve`` skips it): the world model's monitor,
+4. The trade-off (``monitoring.study.tradeoff``, the ARL curve; ``--no-curve`` skips it): the world model's monitor,
    PCA T^2 / SPE and dynamic PCA T^2 / SPE, each calibrated in alarm episodes per day (the monitor's episodes:
    merge gap, minimum duration, hours on the recordings' clock) to every budget of ``--budgets`` on the
    calibration runs and enough more fault-free runs (OUT/normal-curve) for ``--curve-hours`` of normal operation,
@@ -64,7 +64,8 @@ from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCH
                                RunConfig, TrainConfig)
 from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitoring import detection, detectors as B, episodes as E, shift as S, tradeoff
+from worldmodel.monitoring import episodes as E, outcomes, shift as S
+from worldmodel.monitoring.study import detection, detectors as B, tradeoff
 from worldmodel.checkpoint import VERSIONS
 from worldmodel.monitoring.calibration import calibrate_model, run_hours, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
@@ -132,7 +133,7 @@ def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], 
     for kind in {d["kind"] for d in day_bound.values()}:
         these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
-                                         <= detection.DEADLINE_S.get(kind, math.inf) for d in these]))
+                                         <= outcomes.DEADLINE_S.get(kind, math.inf) for d in these]))
     return tradeoff.targets(rows, at, "wm_surprise", list(CURVE[1:]), 200.0, detectable, reachable)
 
 
@@ -162,7 +163,7 @@ def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, st
                 else:
                     judged.append(curve_run(p, r, describe, st))
     stats = {d: [[s[d][k] for s in cal_stats] for k in range(len(cal_stats[0][d]))] for d in CURVE}
-    cals = tradeoff.calibrate(stats, hours, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
+    cals = tradeoff.calibrate_detectors(stats, hours, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
     rows = tradeoff.judge(judged, cals, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
     held = sum(normal_hours(r, w) for r in judged)
     faults = sum(r.onset_s is not None for r in judged)

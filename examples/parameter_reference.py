@@ -28,7 +28,7 @@ import numpy as np
 
 from plants.files import write_json
 from plants.recording import RecordingError, read
-from worldmodel.monitoring import detection
+from worldmodel.monitoring.study import detection
 from worldmodel.monitoring.episodes import flagged
 from worldmodel.monitoring.threshold import threshold
 

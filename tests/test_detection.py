@@ -5,8 +5,8 @@ import pytest
 
 
 def test_baselines_and_detection_metrics_against_hand_computations():
-    from worldmodel.monitoring import detection as det
-    from worldmodel.monitoring import detectors as B
+    from worldmodel.monitoring.study import detection as det
+    from worldmodel.monitoring.study import detectors as B
     from worldmodel.monitoring import episodes as E
 
     rng = np.random.default_rng(1)
@@ -65,7 +65,7 @@ def test_threshold_is_the_quantile_of_the_normal_steps_after_the_warmup():
 def test_detectability_bound_is_the_neyman_pearson_power_of_the_fault_effect_since_onset():
     from scipy.stats import norm
 
-    from worldmodel.monitoring import detection as det
+    from worldmodel.monitoring.study import detection as det
 
     sc = det.Scenario("f", "sensor_drift", 0.05, 5.0, 100, 0.1)  # onset at sample 50
     none = det.detectability(np.zeros((100, 3)), sc, warmup=5, rate=0.01)

@@ -15,7 +15,8 @@ from conftest import worldmodel
 from plants.reactor import campaign, policies, sensors, simulate
 from plants.recording import read
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
-from worldmodel.monitoring import detection as D, episodes as E, filter as M, score as MS
+from worldmodel.monitoring import episodes as E, filter as M, outcomes as O, score as MS
+from worldmodel.monitoring.study import detection as D
 from worldmodel.monitoring.batch import trace_runs
 from worldmodel import checkpoint
 from worldmodel.data import loader as TD
@@ -99,8 +100,8 @@ def test_calibration_per_day_on_constructed_traces():
     cfg = M.MonitorConfig(warmup=10, false_alarms_per_day=24.0, terms=("kl", "nll", "shift"), merge_gap=5)
     hours = [E.operation_hours(600, 6.0, 10)] * 30  # 29.5 h
     with pytest.raises(ValueError, match="hours"):
-        MS.calibrate(traces, cols, cfg)
-    cal = MS.calibrate(traces, cols, cfg, hours=hours)
+        MS.fit_calibration(traces, cols, cfg)
+    cal = MS.fit_calibration(traces, cols, cfg, hours=hours)
     fields = M.fields_of(cols)
     flags = [E.flagged(MS.score_run(t, cal, fields)["smoothed"], cal.threshold, 10) for t in traces]
     count = sum(len(E.episodes(f, 5)) for f in flags)
@@ -135,18 +136,18 @@ def test_detection_is_scored_honestly_an_episode_before_onset_is_a_false_alarm()
     def alarm(a, b, dur=1):
         return {"start_step": a, "start_s": t[a], "raised_s": t[a + dur - 1], "end_s": t[b]}
 
-    rows = [D.score_episodes("n1", "normal", None, None, t, 6.0, [alarm(100, 110)], 30),
-            D.score_episodes("n2", "normal", None, None, t, 6.0, [], 30),
-            D.score_episodes("c1", "cooling_failure", 5.0, 1800.0, t, 6.0, [alarm(290, 310), alarm(320, 330)], 30),
-            D.score_episodes("c2", "cooling_failure", 5.0, 1800.0, t, 6.0, [alarm(300, 400, 3)], 30),
-            D.score_episodes("c3", "cooling_failure", 10.0, 1800.0, t, 6.0, [alarm(290, 400)], 30),
-            D.score_episodes("d1", "sensor_drift", 0.1, 600.0, t, 6.0, [alarm(250, 260)], 30)]
+    rows = [O.score_episodes("n1", "normal", None, None, t, 6.0, [alarm(100, 110)], 30),
+            O.score_episodes("n2", "normal", None, None, t, 6.0, [], 30),
+            O.score_episodes("c1", "cooling_failure", 5.0, 1800.0, t, 6.0, [alarm(290, 310), alarm(320, 330)], 30),
+            O.score_episodes("c2", "cooling_failure", 5.0, 1800.0, t, 6.0, [alarm(300, 400, 3)], 30),
+            O.score_episodes("c3", "cooling_failure", 10.0, 1800.0, t, 6.0, [alarm(290, 400)], 30),
+            O.score_episodes("d1", "sensor_drift", 0.1, 600.0, t, 6.0, [alarm(250, 260)], 30)]
     assert rows[2]["false_alarms_s"] == [1740.0] and rows[2]["delay_s"] == pytest.approx(120.0)
     assert rows[3]["delay_s"] == pytest.approx(12.0) and rows[3]["verdict"] == "detected"  # raised 2 steps late
     assert rows[4]["verdict"] == "missed" and rows[4]["false_alarms_s"] == [1740.0]
     assert rows[0]["normal_hours"] == pytest.approx(570 * 6 / 3600)
     assert rows[2]["normal_hours"] == pytest.approx((1800 - 180) / 3600)
-    summary = D.summarise_episodes(rows)
+    summary = O.summarise_episodes(rows)
     fa = summary["false_alarms"]
     hours = (2 * 570 * 6 + 3 * (1800 - 180) + (600 - 180)) / 3600
     assert fa["episodes"] == 3 and fa["hours"] == pytest.approx(hours)

@@ -144,6 +144,15 @@ def test_the_recording_wings_stand_on_the_shared_bottom():
     assert wrong == []
 
 
+def test_the_monitor_never_runs_the_fault_detection_study():
+    """``worldmodel monitor``'s modules (the monitoring package outside ``study``, the CLI) never import the study."""
+    study = "worldmodel.monitoring.study"
+    wrong = [(a, b) for a, ts in GRAPH.items() for b in ts
+             if a.startswith(("worldmodel.monitoring", "worldmodel.cli")) and not a.startswith(study)
+             and b.startswith(study)]
+    assert wrong == []
+
+
 def _library_paths() -> set[str]:
     """Every package folder ("plants/reactor/") and module file ("plants/reactor/cstr.py") but ``__init__.py``."""
     out = set()

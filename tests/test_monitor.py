@@ -131,7 +131,7 @@ def test_smoothing_calibration_and_alarms():
     traces = [M.Trace(rng.gamma(2.0, 1.0, 500), rng.normal(0, 0.3, (500, 4)), np.full((500, 4), 0.01),
                       np.zeros((500, 4)), np.zeros((500, 1)), np.zeros((500, 4))) for _ in range(4)]
     cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.05, terms=("kl", "nll"))
-    cal = MS.calibrate(traces, cols, cfg)
+    cal = MS.fit_calibration(traces, cols, cfg)
     np.testing.assert_allclose(cal.floor, np.sqrt(0.3 ** 2 - 0.01), rtol=0.05)
     raw = np.concatenate([np.c_[MS.field_nll(t, cal.floor, M.fields_of(cols)), t.kl][10:] for t in traces])
     np.testing.assert_allclose(cal.term_mean, np.median(raw, 0))
@@ -171,14 +171,14 @@ def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
     fields = M.fields_of(cols)
     for terms in (("kl", "nll", "shift"), ("kl", "nll"), ("shift",)):
         cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.02, terms=terms)
-        cal = MS.calibrate(normal, cols, cfg)
+        cal = MS.fit_calibration(normal, cols, cfg)
         assert (cal.shift is not None) == ("shift" in terms)
         flagged = np.concatenate([MS.score_run(t, cal, fields)["smoothed"][10:] > cal.threshold for t in normal])
         assert cal.achieved_rate == pytest.approx(flagged.mean()) and 0.015 <= cal.achieved_rate <= 0.02
         faulty = trace(offset_from=300)
         hit = np.mean(MS.score_run(faulty, cal, fields)["smoothed"][330:] > cal.threshold)
         assert hit > 0.9 if "shift" in terms else hit < 0.2, (terms, hit)
-    cal = MS.calibrate(normal, cols, M.MonitorConfig(warmup=10, false_alarm_rate=0.02))
+    cal = MS.fit_calibration(normal, cols, M.MonitorConfig(warmup=10, false_alarm_rate=0.02))
     assert cal.shift.basis.shape == (14, 2 + cal.config.shift_components)  # x, y whole; the spectrum's top ones
     back = MS.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
     np.testing.assert_array_equal(MS.score_run(faulty, back, fields)["smoothed"],

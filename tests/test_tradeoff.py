@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from worldmodel.monitoring import tradeoff
+from worldmodel.monitoring.study import tradeoff
 
 DT = 6.0  # seconds per sample, the reactor's clock
 
@@ -16,7 +16,7 @@ def test_budgets_calibrate_on_the_normal_runs_and_a_pre_onset_episode_is_no_dete
     rng = np.random.default_rng(0)
     normal = [rng.normal(size=600) for _ in range(40)]  # 40 runs of an hour
     hours = sum((len(s) - 10) * DT / 3600 for s in normal)
-    cals = tradeoff.calibrate({"d": [normal]}, hours, (1.0, 100.0), 10, merge_gap=2)
+    cals = tradeoff.calibrate_detectors({"d": [normal]}, hours, (1.0, 100.0), 10, merge_gap=2)
     low, high = cals["d"]
     assert low["per_day"] <= 1.0 and high["per_day"] <= 100.0 and high["per_day"] > 10
     assert high["thresholds"][0] < low["thresholds"][0]
@@ -30,7 +30,7 @@ def test_budgets_calibrate_on_the_normal_runs_and_a_pre_onset_episode_is_no_dete
     rows = tradeoff.judge(runs, cals, (1.0, 100.0), 10, merge_gap=2)
     assert not any(r["saturated"] for r in rows)  # not at 1 a day either, where 40 hours allow one episode
     flat = [np.r_[np.zeros(10), np.full(590, 5.0)] for _ in range(40)]  # one value: one alarm a run, 24 a day
-    always = tradeoff.calibrate({"d": [flat]}, hours, (100.0,), 10, merge_gap=2)
+    always = tradeoff.calibrate_detectors({"d": [flat]}, hours, (100.0,), 10, merge_gap=2)
     assert tradeoff.judge(runs, always, (100.0,), 10, merge_gap=2)[0]["saturated"]
     assert [(r["budget_per_day"], r["kind"]) for r in rows] == [(1.0, "sensor_bias"), (100.0, "sensor_bias")]
     for r in rows:

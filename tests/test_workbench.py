@@ -140,11 +140,12 @@ def test_auto_threshold_is_calibrated_on_counted_real_runs(setup):
 
 def test_calibrate_and_tradeoff_rules():
     u, err = np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.05, 0.05, 0.5, 0.05])
-    assert W.calibrate(u, err, 0.1, 0.0) == 2.0
-    assert W.calibrate(u, err, 0.1, 0.25) == 4.0
-    assert W.calibrate(u, err, 0.1, 0.2) == 2.0
-    assert W.calibrate(np.array([1.0, 1.0, 2.0]), np.array([0.5, 0.05, 0.05]), 0.1, 0.0) == 0.0  # ties go together
-    assert W.calibrate(np.array([1.0]), np.array([0.5]), 0.1, 0.0) == 0.0
+    assert W.calibrate_uncertainty(u, err, 0.1, 0.0) == 2.0
+    assert W.calibrate_uncertainty(u, err, 0.1, 0.25) == 4.0
+    assert W.calibrate_uncertainty(u, err, 0.1, 0.2) == 2.0
+    # ties go together
+    assert W.calibrate_uncertainty(np.array([1.0, 1.0, 2.0]), np.array([0.5, 0.05, 0.05]), 0.1, 0.0) == 0.0
+    assert W.calibrate_uncertainty(np.array([1.0]), np.array([0.5]), 0.1, 0.0) == 0.0
     curve = W.tradeoff(u, err, 0.1)
     assert [p["real_runs"] for p in curve] == [4, 3, 2, 1, 0]
     assert curve[0]["accepted_nmse_mean"] is None and curve[3]["accepted_nmse_mean"] == pytest.approx(0.2)

@@ -8,7 +8,6 @@ and a Rerun recording with the alarms (``--rrd``, worldmodel/rerun/alarms.py).
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -112,94 +111,43 @@ def _usage(message: str) -> UsageError:
 
 
 def _calibration(args, ckpt: Path, model, state: dict, files):
+    """The calibration to monitor with (``monitoring.calibration.obtain``), its notes on stderr and, for a fresh
+    one, what it rests on."""
+    from plants.recording import find
+
     from worldmodel import checkpoint
-    from worldmodel.errors import DataError
     from worldmodel.monitoring import calibration as C
 
     try:  # the flags given, else the stored calibration's settings, else the defaults
         cfg = C.monitor_config(C.stored_entry(state), {name: getattr(args, f, None) for f, name in _FLAGS.items()})
     except (TypeError, ValueError) as exc:
         raise _usage(str(exc)) from None
-    cal, why = C.stored_calibration(state, cfg, recalibrate=args.calibrate)
-    if cal is not None:
-        if cal.false_alarms.get("enough") is False:
-            print(f"worldmodel monitor: warning: {_short(cal, ckpt, used=True)}", file=sys.stderr)
-        return cal
-    if C.stored_entry(state) and not args.calibrate:
-        print(f"worldmodel monitor: note: {ckpt}: {why}: calibrating again", file=sys.stderr)
-    if args.calibration_data is not None:
-        episodes, warnings = C.normal_runs(args.calibration_data, state)
-        source = f"{len(episodes)} held-out normal runs"
-    else:
-        episodes, warnings, source = _simulated(args, ckpt, cfg, state, files, why)
-    for w in warnings:
-        print(f"worldmodel monitor: warning: {w}", file=sys.stderr)
-    bar = progress.bar(total=len(episodes), desc="calibrate", unit="run", quiet=args.quiet)
-    cal, kl_threshold, _ = C.calibrate_model(model, state, episodes, cfg, args.device, bar.update)
-    bar.close()
-    if cal.false_alarms.get("enough") is False:
-        if not args.allow_short_calibration:
-            raise DataError(f"{_short(cal, ckpt)}; the calibration was not stored")
-        print(f"worldmodel monitor: warning: {_short(cal, ckpt, used=True)}", file=sys.stderr)
-    C.store_calibration(ckpt, state, cal, versions(*checkpoint.VERSIONS), {"kl_threshold": kl_threshold})
-    fa = cal.false_alarms
-    lo, hi = fa["per_day_ci"]
-    target = (f"{cfg.false_alarms_per_day:g} false alarm(s) per day" if cfg.per_day else
-              f"a {cfg.false_alarm_rate:.2%} per-sample false-alarm rate ({cal.achieved_rate:.2%} there)")
-    print(f"calibrated on {source} ({fa['hours']:.4g} h of normal operation, {cal.steps} steps): threshold "
-          f"{cal.threshold:.4g} for {target}; {fa['episodes']} alarm episode(s) there, {fa['per_day']:.3g} a day "
-          f"(95 % interval {lo:.3g}-{hi:.3g}); stored in {ckpt}")
-    return cal
+    def reference() -> list:  # only where fresh runs are simulated: the training recordings, else the monitored
+        return list(find(args.training_data)) if args.training_data else [f for f in files if Path(f).is_file()]
 
+    request = C.Request(args.calibrate, args.calibration_data, reference, args.calibration_hours,
+                        args.allow_short_calibration)
 
-def _short(cal, ckpt: Path, used: bool = False) -> str:
-    """The line about a threshold that rests on too little normal operation, with what to do (``used``: that it
-    is used all the same)."""
-    from worldmodel.monitoring import episodes as E
+    def say(kind: str, line: str) -> None:
+        print(f"worldmodel monitor: {kind}: {line}", file=sys.stderr)
 
-    fa = cal.false_alarms
-    need = E.hours_needed(fa["target_per_day"])
-    return (f"{ckpt}: the monitor's threshold rests on {fa['hours']:.3g} h of normal operation ({fa['episodes']} "
-            f"alarm episodes): the rate's upper 95 % bound, {fa['per_day_ci'][1]:.3g} a day, is above twice the "
-            f"target {fa['target_per_day']:g} a day; pass --calibration-hours {math.ceil(need)} or more (or "
-            f"--calibration-data with more normal recordings)" + ("; used all the same" if used else
-                                                                    ", or --allow-short-calibration to use it anyway"))
+    def bar(total: int, desc: str, unit: str):
+        return progress.bar(total=total, desc=desc, unit=unit, quiet=args.quiet)
 
-
-def _simulated(args, ckpt: Path, cfg, state: dict, files, why: str):
-    """(episodes, warnings, what they are): fresh fault-free runs of the plant of the first readable recording of
-    --training-data (else of the monitored ones)."""
-    from plants.recording import RecordingError, find
-    from plants.recording.own.peek import peek
-
-    from worldmodel.errors import DataError
-
-    from worldmodel.monitoring import calibration as C, normal_runs as N
-
-    given = args.training_data
-    candidates = list(find(given)) if given else [f for f in files if Path(f).is_file()]
-    meta, path = None, None
-    for f in candidates:
-        try:
-            meta, path = peek(f).metadata, f
-            break
-        except (RecordingError, OSError):
-            continue
-    if meta is None:
-        raise _usage(f"{ckpt}: {why}; pass --calibration-data with held-out normal recordings (or --training-data "
-                     f"with the reactor recordings the model was trained on)")
-    not_here = N.why_not(meta)
-    if not_here:
-        raise _usage(f"{path}: {not_here}: pass --calibration-data with held-out normal recordings to calibrate on")
-    hours = args.calibration_hours or (200.0 / cfg.false_alarms_per_day if cfg.per_day else 20.0)
     try:
-        runs = N.runs_for(meta, hours, cfg.warmup)
-    except ValueError as exc:
-        raise DataError(f"{path}: {exc}") from None
-    bar = progress.bar(total=runs, desc="simulate", unit="run", quiet=args.quiet)
-    episodes = C.simulated_runs(meta, hours, state, cfg.warmup, progress=bar.update)
-    bar.close()
-    return episodes, [], f"{len(episodes)} fresh fault-free runs simulated from {path}'s metadata"
+        got = C.obtain(model, state, ckpt, cfg, request, versions(*checkpoint.VERSIONS), args.device, say, bar)
+    except C.SourceError as exc:
+        raise _usage(str(exc)) from None
+    cal = got.calibration
+    if got.fresh:
+        fa = cal.false_alarms
+        lo, hi = fa.per_day_ci
+        target = (f"{cfg.false_alarms_per_day:g} false alarm(s) per day" if cfg.per_day else
+                  f"a {cfg.false_alarm_rate:.2%} per-sample false-alarm rate ({cal.achieved_rate:.2%} there)")
+        print(f"calibrated on {got.source} ({fa.hours:.4g} h of normal operation, {cal.steps} steps): threshold "
+              f"{cal.threshold:.4g} for {target}; {fa.episodes} alarm episode(s) there, {fa.per_day:.3g} a day "
+              f"(95 % interval {lo:.3g}-{hi:.3g}); stored in {ckpt}")
+    return cal
 
 
 def _check_outputs(args, files) -> None:
@@ -235,7 +183,8 @@ def _monitor(args) -> int:
     from plants.recording import find
     from plants.recording.base import check_magic
 
-    from worldmodel.monitoring.runs import monitor_runs
+    from worldmodel.monitoring.outcomes import judge_run
+    from worldmodel.monitoring.runs import monitor_runs, to_monitor
     from worldmodel.monitoring.stream import ReadConfig
     from worldmodel.outputs import NoSpaceError
     from worldmodel.rerun.alarms import write_monitor
@@ -254,13 +203,14 @@ def _monitor(args) -> int:
     read_cfg = ReadConfig(args.follow, args.poll_seconds, args.idle_timeout, args.stall_steps, args.stall_seconds)
     ckpt = checkpoint.resolve(args.checkpoint)
     model, state = load_model(ckpt, args.device)
-    runs = _runs(args, files, checkpoint.run_config(state, ckpt).data)
+    runs = to_monitor(files, checkpoint.run_config(state, ckpt).data, args.follow, args.checkpoint)
     cal = _calibration(args, ckpt, model, state, files)
     args.out.mkdir(parents=True, exist_ok=True)
+    rests_on = {} if cal.false_alarms is None else cal.false_alarms.to_dict()
     report = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)), "threshold": cal.threshold,
               "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
                                                               "achieved_rate": cal.achieved_rate,
-                                                              "false_alarms": cal.false_alarms},
+                                                              "false_alarms": rests_on},
               "versions": versions(*checkpoint.VERSIONS), "runs": []}
 
     def save(summaries) -> None:
@@ -273,7 +223,7 @@ def _monitor(args) -> int:
     try:
         for run in monitor_runs(runs, model, cal, state["data"], args.out, read_cfg, args.device, save):
             done.append(run)
-            rows.append(_judged(run, cal.config.warmup))
+            rows.append(judge_run(run, cal.config.warmup))
             _print_run(run, rows[-1])
             bar.update(1)
     except NoSpaceError:
@@ -286,7 +236,7 @@ def _monitor(args) -> int:
             props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
                      "config": report["config"], "versions": report["versions"]}
             write_monitor(rrd, done, props, add=args.rrd is not None and rrd.exists())
-    from worldmodel.monitoring.detection import summarise_episodes
+    from worldmodel.monitoring.outcomes import summarise_episodes
 
     report["scoring"] = {**summarise_episodes(rows), "runs": rows}
     save(report["runs"])
@@ -298,45 +248,6 @@ def _monitor(args) -> int:
     print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
           f"{cal.threshold:.4g}{rate}")
     return 0
-
-
-def _runs(args, files, data_cfg) -> list:
-    """What to monitor: the files, or, where the model was trained on files read by field path (its DataConfig
-    has field paths or a clock), their aligned runs read whole (``data.loader.read_runs``)."""
-    from plants.recording.foreign.resample import is_field_path
-    from worldmodel.data.loader import read_runs, source_of
-
-    by_path = data_cfg.rate_hz is not None or any(is_field_path(n) for n in (*data_cfg.obs, *data_cfg.action))
-    if args.follow:
-        if by_path:  # followed as it grows, aligned by the stored field paths and clock, a run per segment
-            from plants.recording.foreign.resample import Source
-            from worldmodel.errors import DataError
-            from worldmodel.monitoring.follow_segments import FieldPathFile
-
-            if data_cfg.rate_hz is None:
-                raise DataError(f"{args.checkpoint}: the model stores no clock rate for its field paths; monitor the "
-                                f"finished file without --follow")
-            try:
-                source = Source(tuple(data_cfg.obs), tuple(data_cfg.action), data_cfg.rate_hz, data_cfg.gap_periods)
-            except ValueError as exc:
-                raise DataError(f"{args.checkpoint}: {exc}") from None
-            return [FieldPathFile(Path(files[0]), source)]
-        return files
-    if not by_path and source_of(files, data_cfg) is None:
-        return files
-    return read_runs(files, data_cfg)
-
-
-def _judged(run, warmup: int) -> dict:
-    """The run judged by its ground truth (``detection.score_episodes``): its first fault event, if any."""
-    from worldmodel.monitoring.detection import score_episodes
-
-    s = run.summary()
-    faults = sorted((g for g in s["ground_truth"] if g.get("kind") == "fault"), key=lambda g: g["t_s"])
-    f = faults[0] if faults else None
-    mag = None if f is None or f.get("magnitude") is None else float(f["magnitude"])
-    return score_episodes(s["name"], "normal" if f is None else str(f.get("name")), mag,
-                          None if f is None else float(f["t_s"]), run.series("t_s"), run.dt_s, s["alarms"], warmup)
 
 
 def _print_run(run, judged: dict) -> None:

@@ -14,7 +14,6 @@
 - ``follow_segments``: a foreign file followed as it grows, each segment one run
 - ``runs``: every recording of a ``monitor`` call through the monitor, one after the other
 - ``align``: a followed recording's channels aligned into time steps
-- ``detectors``: PCA, DPCA, residual detectors
-- ``detection``: fault-scenario figures of merit
-- ``tradeoff``: the false-alarm / detection trade-off curve of every detector
+- ``outcomes``: each monitored run's alarms judged against its recorded fault (alarms.json's scoring)
+- ``study``: the fault-detection study: classical detectors, scenario figures of merit, the trade-off curve
 """

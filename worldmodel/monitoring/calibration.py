@@ -8,10 +8,20 @@ Rerun rollout; the calibration's own ``threshold`` is on the smoothed monitor sc
 of another version (an older monitor's) is not used: the monitor calibrates again. It is made on normal
 operation: held-out normal recordings (``normal_runs``), or fresh fault-free runs of the plant simulated from a
 recording's metadata (``normal_runs.simulate_normal``); and used again while its settings are the ones asked for.
+
+The policy, in one place (:func:`obtain`, what ``worldmodel monitor`` runs): the stored calibration where it was
+made with the settings asked for and no recalibration is asked for; else a fresh one on the held-out normal
+recordings given, else on fresh fault-free runs simulated from the first readable recording's metadata (the
+model's training recordings, else the monitored ones), as many hours as 1 false alarm a day rests well on (200 h
+per alarm a day asked for; 20 h for a per-sample target). A fresh threshold that rests on too little normal
+operation (``episodes.enough_data``) is refused, not stored, unless a short calibration is allowed.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +29,7 @@ import numpy as np
 from . import episodes as E
 from .batch import trace_runs
 from .filter import MonitorConfig
-from .score import CALIBRATION_VERSION, Calibration, calibrate
+from .score import CALIBRATION_VERSION, Calibration, fit_calibration
 from .threshold import threshold
 
 def stored_entry(state: dict) -> dict | None:
@@ -123,13 +133,13 @@ def simulated_runs(metadata: dict, hours: float, state: dict, warmup: int = 0, w
 
 def calibrate_model(model, state: dict, episodes, cfg: MonitorConfig, device: str = "cpu", progress=None,
                     hours: list[float] | None = None):
-    """(calibration, KL threshold, traces): ``score.calibrate`` on the traces of normal episodes (filtered in
+    """(calibration, KL threshold, traces): ``score.fit_calibration`` on the traces of normal episodes (filtered in
     batches, ``batch.trace_runs``), their hours of operation from their clocks unless given, and the KL threshold
     at the calibration's per-sample rate (after the same warm-up). progress: callable(runs done)."""
     traces = trace_runs(model, [(ep.obs, ep.action) for ep in episodes], cfg, device, progress=progress)
     if hours is None:
         hours = run_hours(episodes, cfg.warmup)
-    cal = calibrate(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes], hours)
+    cal = fit_calibration(traces, state["data"]["columns"], cfg, [ep.name for ep in episodes], hours)
     rate = cfg.false_alarm_rate if cfg.false_alarm_rate is not None else min(cal.achieved_rate, 0.5)
     kl_threshold = threshold([t.kl for t in traces], rate, cfg.warmup)
     return cal, kl_threshold, traces
@@ -145,3 +155,126 @@ def store_calibration(ckpt_path: Path, state: dict, cal: Calibration, versions: 
     state["monitor"] = entry
     checkpoint.save(ckpt_path, {k: v for k, v in state.items() if k not in ("format", "version")})
     return entry
+
+
+class SourceError(ValueError):
+    """No runs to calibrate on can be had from what was given (the message says what to pass instead)."""
+
+
+@dataclass(frozen=True)
+class Request:
+    """What to calibrate on when the stored calibration will not do (``worldmodel monitor``'s flags)."""
+
+    recalibrate: bool = False
+    """Calibrate again even where the stored calibration has the settings asked for."""
+    calibration_data: list | None = None
+    """Held-out normal recordings (files or folders) to calibrate on; None: simulate fresh normal runs."""
+    reference: Callable[[], list] = list
+    """The recordings whose plant metadata fresh runs are simulated from (the first readable one), asked for only
+    where runs are simulated."""
+    hours: float | None = None
+    """Hours of normal operation to simulate; None: 200 per false alarm a day asked for (20 for a per-sample
+    target)."""
+    allow_short: bool = False
+    """Use (and store) a threshold that rests on too little normal operation, with a warning."""
+
+
+@dataclass
+class Obtained:
+    """The calibration :func:`obtain` gives, and where it comes from."""
+
+    calibration: Calibration
+    source: str | None = None
+    """What a fresh calibration rests on ("N fresh fault-free runs simulated from F's metadata"); None: the
+    stored one is used."""
+    kl_threshold: float | None = None
+    """A fresh calibration's KL threshold (nats), stored with it."""
+
+    @property
+    def fresh(self) -> bool:
+        return self.source is not None
+
+
+def short_message(cal: Calibration, ckpt: Path, used: bool = False) -> str:
+    """The line about a threshold that rests on too little normal operation, with what to do (``used``: that it
+    is used all the same)."""
+    fa = cal.false_alarms
+    need = E.hours_needed(fa.target_per_day)
+    return (f"{ckpt}: the monitor's threshold rests on {fa.hours:.3g} h of normal operation ({fa.episodes} "
+            f"alarm episodes): the rate's upper 95 % bound, {fa.per_day_ci[1]:.3g} a day, is above twice the "
+            f"target {fa.target_per_day:g} a day; pass --calibration-hours {math.ceil(need)} or more (or "
+            f"--calibration-data with more normal recordings)" + ("; used all the same" if used else
+                                                                    ", or --allow-short-calibration to use it anyway"))
+
+
+def simulated_for(request: Request, ckpt: Path, cfg: MonitorConfig, state: dict, why: str, bar=None):
+    """(episodes, what they are): fresh fault-free runs of the plant of the first readable recording of
+    ``request.reference``. SourceError where none of them is a recording whose plant this project simulates;
+    DataError where its plant cannot give runs of the hours asked for. bar(total, desc, unit): a progress bar
+    (update, close) or None."""
+    from plants.recording import RecordingError
+    from plants.recording.own.peek import peek
+
+    from worldmodel.errors import DataError
+    from . import normal_runs as N
+
+    meta, path = None, None
+    for f in request.reference():
+        try:
+            meta, path = peek(f).metadata, f
+            break
+        except (RecordingError, OSError):
+            continue
+    if meta is None:
+        raise SourceError(f"{ckpt}: {why}; pass --calibration-data with held-out normal recordings (or "
+                          f"--training-data with the reactor recordings the model was trained on)")
+    not_here = N.why_not(meta)
+    if not_here:
+        raise SourceError(f"{path}: {not_here}: pass --calibration-data with held-out normal recordings to "
+                          f"calibrate on")
+    hours = request.hours or (200.0 / cfg.false_alarms_per_day if cfg.per_day else 20.0)
+    try:
+        runs = N.runs_for(meta, hours, cfg.warmup)
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
+    progress = None if bar is None else bar(runs, "simulate", "run")
+    episodes = simulated_runs(meta, hours, state, cfg.warmup, progress=None if progress is None else progress.update)
+    if progress is not None:
+        progress.close()
+    return episodes, f"{len(episodes)} fresh fault-free runs simulated from {path}'s metadata"
+
+
+def obtain(model, state: dict, ckpt: Path, cfg: MonitorConfig, request: Request, versions: dict,
+           device: str = "cpu", say: Callable[[str, str], None] | None = None, bar=None) -> Obtained:
+    """The calibration to monitor with, by the policy of the module docstring; a fresh one is stored in the
+    checkpoint at ``ckpt`` (with ``versions`` and its KL threshold). say(kind, line): the notes and warnings
+    ("note", "warning"); bar(total, desc, unit): a progress bar (update, close), or None. Raises SourceError
+    (nothing to calibrate on from what was given) and DataError (a short calibration not allowed: not stored)."""
+    from worldmodel.errors import DataError
+
+    say = say or (lambda kind, line: None)
+    cal, why = stored_calibration(state, cfg, recalibrate=request.recalibrate)
+    if cal is not None:
+        if cal.false_alarms is not None and cal.false_alarms.enough is False:
+            say("warning", short_message(cal, ckpt, used=True))
+        return Obtained(cal)
+    if stored_entry(state) and not request.recalibrate:
+        say("note", f"{ckpt}: {why}: calibrating again")
+    if request.calibration_data is not None:
+        episodes, warnings = normal_runs(request.calibration_data, state)
+        source = f"{len(episodes)} held-out normal runs"
+    else:
+        (episodes, source), warnings = simulated_for(request, ckpt, cfg, state, why, bar), []
+    for w in warnings:
+        say("warning", w)
+    progress = None if bar is None else bar(len(episodes), "calibrate", "run")
+    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device,
+                                           None if progress is None else progress.update)
+    if progress is not None:
+        progress.close()
+    if cal.false_alarms is not None and cal.false_alarms.enough is False:
+        if not request.allow_short:
+            raise DataError(f"{short_message(cal, ckpt)}; the calibration was not stored")
+        say("warning", short_message(cal, ckpt, used=True))
+    store_calibration(ckpt, state, cal, versions, {"kl_threshold": kl_threshold})
+    return Obtained(cal, source, kl_threshold)

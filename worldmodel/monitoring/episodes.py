@@ -22,7 +22,8 @@ their stretches (a union-find), so 200 hours of steps cost a fraction of a secon
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import chi2
@@ -83,6 +84,50 @@ def rate_summary(count: int, hours: float, level: float = LEVEL) -> dict:
     lo, hi = poisson_interval(count, hours, level)
     return {"episodes": int(count), "hours": float(hours),
             "per_day": None if hours <= 0 else 24.0 * count / hours, "per_day_ci": [24.0 * lo, 24.0 * hi]}
+
+
+@dataclass(frozen=True)
+class FalseAlarms(Mapping):
+    """What a monitor's threshold rests on: ``episodes`` alarm episodes on the calibration runs in ``hours`` hours of
+    their normal operation, the achieved rate ``per_day`` with its 95 % (Garwood) interval ``per_day_ci``, the
+    ``target_per_day`` (None for a per-sample target) and whether the interval's upper bound is at most twice the
+    target (``enough``; None without a target). Read by attribute; it is also the read-only mapping of its JSON form
+    (``to_dict``: the same keys, in this order)."""
+
+    episodes: int
+    hours: float
+    per_day: float | None
+    per_day_ci: tuple[float, float]
+    target_per_day: float | None = None
+    enough: bool | None = None
+
+    @classmethod
+    def of(cls, count: int, hours: float, target_per_day: float | None, level: float = LEVEL) -> "FalseAlarms":
+        """``count`` episodes in ``hours`` hours against ``target_per_day`` (``rate_summary``, ``enough_data``)."""
+        r = rate_summary(count, hours, level)
+        return cls(r["episodes"], r["hours"], r["per_day"], tuple(r["per_day_ci"]), target_per_day,
+                   None if target_per_day is None else enough_data(count, hours, target_per_day, level))
+
+    def to_dict(self) -> dict:
+        return {"episodes": self.episodes, "hours": self.hours, "per_day": self.per_day,
+                "per_day_ci": list(self.per_day_ci), "target_per_day": self.target_per_day, "enough": self.enough}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "FalseAlarms | None":
+        """Inverse of ``to_dict``; None for an empty entry (a calibration made without the runs' clock)."""
+        if not d:
+            return None
+        return cls(int(d["episodes"]), float(d["hours"]), None if d["per_day"] is None else float(d["per_day"]),
+                   tuple(float(v) for v in d["per_day_ci"]), d.get("target_per_day"), d.get("enough"))
+
+    def __getitem__(self, key: str):
+        return self.to_dict()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return 6
 
 
 def hours_needed(per_day: float, level: float = LEVEL, enough: float = ENOUGH) -> float:

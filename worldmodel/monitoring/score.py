@@ -64,11 +64,10 @@ class Calibration:
     """Threshold of g_t."""
     shift_gain: float = 1.0
     """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
-    false_alarms: dict = field(default_factory=dict)
-    """What the threshold rests on: {"episodes" alarm episodes on the calibration runs, "hours" of their normal
-    operation, "per_day" the achieved rate, "per_day_ci" its 95 % (Garwood) interval, "target_per_day" (None
-    for a per-sample target), "enough" whether the interval's upper bound is at most twice the target}; empty
-    where the runs' clock was not given."""
+    false_alarms: E.FalseAlarms | None = None
+    """What the threshold rests on (alarm episodes on the calibration runs, hours of their normal operation, the
+    achieved rate per day with its interval, the target, whether that is enough); None where the runs' clock was
+    not given."""
 
     def to_dict(self) -> dict:
         return {"version": CALIBRATION_VERSION, "config": self.config.to_dict(), "fields": list(self.fields),
@@ -79,7 +78,8 @@ class Calibration:
                 "achieved_rate": self.achieved_rate, "runs": list(self.runs), "steps": self.steps,
                 "shift": None if self.shift is None else self.shift.to_dict(),
                 "shift_threshold": None if self.shift is None else self.shift_threshold,
-                "shift_gain": self.shift_gain, "false_alarms": dict(self.false_alarms)}
+                "shift_gain": self.shift_gain,
+                "false_alarms": {} if self.false_alarms is None else self.false_alarms.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -87,13 +87,14 @@ class Calibration:
         if d.get("version") != CALIBRATION_VERSION:
             raise ValueError(f"its monitor calibration is of version {d.get('version')}, made by an older monitor "
                              f"(this one makes version {CALIBRATION_VERSION}: false alarms per day)")
-        return cls(MonitorConfig.from_dict(d["config"]), list(d["fields"]), np.asarray(d["floor"]),
-                   np.asarray(d["gain"]).reshape(-1, len(d["floor"])), np.asarray(d["term_mean"]),
-                   np.asarray(d["term_std"]), float(d["score_mean"]), float(d["score_std"]), float(d["threshold"]),
-                   float(d["achieved_rate"]), list(d["runs"]), int(d["steps"]),
-                   None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
-                   math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]), float(d["shift_gain"]),
-                   dict(d.get("false_alarms") or {}))
+        return cls(config=MonitorConfig.from_dict(d["config"]), fields=list(d["fields"]), floor=np.asarray(d["floor"]),
+                   gain=np.asarray(d["gain"]).reshape(-1, len(d["floor"])), term_mean=np.asarray(d["term_mean"]),
+                   term_std=np.asarray(d["term_std"]), score_mean=float(d["score_mean"]),
+                   score_std=float(d["score_std"]), threshold=float(d["threshold"]),
+                   achieved_rate=float(d["achieved_rate"]), runs=list(d["runs"]), steps=int(d["steps"]),
+                   shift=None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
+                   shift_threshold=math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]),
+                   shift_gain=float(d["shift_gain"]), false_alarms=E.FalseAlarms.from_dict(d.get("false_alarms")))
 
 
 def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
@@ -235,7 +236,7 @@ def action_gain(innovation: np.ndarray, resid: np.ndarray, ridge: float = 1e-6) 
     return np.linalg.solve(gram + ridge * np.trace(gram) * np.eye(len(gram)), innovation.T @ resid)
 
 
-def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None,
+def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] | None = None,
               hours: list[float] | None = None) -> Calibration:
     """Fit floors, standardisation and threshold on the traces of normal runs (``trace_run`` of each).
 
@@ -269,8 +270,10 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     _, sigma = robust_center_scale(resid - innovation @ gain)
     unexplained = sigma ** 2 - np.nanmedian(spread, 0)
     floor = np.sqrt(np.maximum(cfg.floor ** 2, np.nan_to_num(unexplained, nan=cfg.floor ** 2)))
-    cal = Calibration(cfg, [n for n, _ in fields], floor, gain, np.zeros(len(fields) + 1), np.ones(len(fields) + 1),
-                      0.0, 1.0, math.inf, 0.0, list(runs or []), int(sum(len(t) - w for t in body)))
+    cal = Calibration(config=cfg, fields=[n for n, _ in fields], floor=floor, gain=gain,
+                      term_mean=np.zeros(len(fields) + 1), term_std=np.ones(len(fields) + 1), score_mean=0.0,
+                      score_std=1.0, threshold=math.inf, achieved_rate=0.0, runs=list(runs or []),
+                      steps=int(sum(len(t) - w for t in body)))
     raw = np.concatenate([np.concatenate([field_nll(t, floor, fields, gain), t.kl[:, None]], 1)[w:] for t in body])
     cal.term_mean, cal.term_std = robust_center_scale(raw)
     x = np.concatenate([combine(terms(t, cal, fields), cfg.combine)[w:] for t in body])
@@ -307,9 +310,7 @@ def calibrate(traces: list[Trace], columns, cfg: MonitorConfig, runs: list[str] 
     cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())
     if total is not None:
         count = sum(len(E.episodes(f, cfg.merge_gap, cfg.min_duration)) for f in flags)
-        target = cfg.false_alarms_per_day
-        cal.false_alarms = {**E.rate_summary(count, total), "target_per_day": target,
-                            "enough": None if target is None else E.enough_data(count, total, target)}
+        cal.false_alarms = E.FalseAlarms.of(count, total, cfg.false_alarms_per_day)
     return cal
 
 

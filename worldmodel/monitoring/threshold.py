@@ -2,7 +2,7 @@
 
 A detector that flags a step where its statistic exceeds this threshold flags at most the share ``rate`` of the
 normal runs' steps (the steps after each run's warm-up). Every per-sample threshold of the project is this one
-function: the monitor's smoothed score and shift statistic (``score.calibrate``), the KL threshold stored with the
+function: the monitor's smoothed score and shift statistic (``score.fit_calibration``), the KL threshold stored with the
 calibration
 (``calibration.calibrate_model``), the classical detectors of ``detection`` and the KL line of a Rerun rollout
 (``worldmodel.rerun.rollout.kl_threshold``). The monitor's default target, false alarms per day, sets its

@@ -27,15 +27,15 @@ plants.recording, as a user's data would be.
 - ``report``: report.json, the trade-off, its figure, the text
 """
 
-from .loop import (CALIBRATION_BASE, CANDIDATE_BASE, FAMILIES, OPEN_LOOP, WorkbenchConfig, calibrate, explore,
-                   imagine, load_ensemble, nmse, plan_candidates, recorded_calibration, simulated_calibration,
+from .loop import (CALIBRATION_BASE, CANDIDATE_BASE, FAMILIES, OPEN_LOOP, WorkbenchConfig, calibrate_uncertainty,
+                   explore, imagine, load_ensemble, nmse, plan_candidates, recorded_calibration, simulated_calibration,
                    summary, tradeoff, uncertainty)
 from .plant import (Candidate, Start, candidate_campaign, candidate_initial_state, readings, recorded_truth,
                     simulate_candidates, simulated_start, start_from_recording)
 from .report import explore_report, format_report, plot, prepare_output, write_outputs
 
 __all__ = ["CALIBRATION_BASE", "CANDIDATE_BASE", "FAMILIES", "OPEN_LOOP", "Candidate", "Start", "WorkbenchConfig",
-           "calibrate", "candidate_campaign", "candidate_initial_state", "explore", "explore_report",
+           "calibrate_uncertainty", "candidate_campaign", "candidate_initial_state", "explore", "explore_report",
            "format_report", "imagine", "load_ensemble", "nmse", "plan_candidates", "plot", "prepare_output",
            "readings", "recorded_calibration", "recorded_truth", "simulate_candidates", "simulated_calibration",
            "simulated_start", "start_from_recording", "summary", "tradeoff", "uncertainty", "write_outputs"]

@@ -138,7 +138,7 @@ def nmse(mean: np.ndarray, truth: np.ndarray, obs_std: np.ndarray) -> float:
     return float((((mean.astype(np.float64) - truth) / obs_std) ** 2).mean())
 
 
-def calibrate(u: np.ndarray, err: np.ndarray, tolerance: float, risk: float) -> float:
+def calibrate_uncertainty(u: np.ndarray, err: np.ndarray, tolerance: float, risk: float) -> float:
     """The largest calibration uncertainty t such that of the candidates with u <= t at most a share ``risk`` has
     err > tolerance; 0.0 (run everything) when no such t exists."""
     order = np.argsort(u, kind="stable")
@@ -225,8 +225,8 @@ def explore(models, columns, action_topics, start: Start, cfg: WorkbenchConfig, 
         else:
             calibration = simulated_calibration(models, start, columns, action_topics, cfg, obs_std,
                                                 out / "calibration", step)
-        threshold = calibrate(np.array(calibration["uncertainty"]), np.array(calibration["nmse"]), cfg.tolerance,
-                              cfg.risk)
+        threshold = calibrate_uncertainty(np.array(calibration["uncertainty"]), np.array(calibration["nmse"]),
+                                          cfg.tolerance, cfg.risk)
     real = u > threshold
     real_paths = simulate_candidates([c for c, r in zip(cands, real) if r], out / "real", cfg.seed, len(cands), step)
     # the accepted candidates' truth, for scoring only: these runs are not part of the loop's cost

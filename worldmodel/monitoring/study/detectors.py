@@ -12,7 +12,7 @@
 
 Variables x are the observation columns and the actions (the process variables a plant historian holds).
 Every statistic is (T,) per run, NaN where it is undefined (the first l steps of DPCA); thresholds are set by
-``worldmodel.monitoring.detection`` on normal runs, the same way for every detector. Shapes: T steps, V variables.
+``worldmodel.monitoring.study.detection`` on normal runs, the same way for every detector. Shapes: T steps, V variables.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ calibrated on the same normal runs to R, as the monitor calibrates its own (``ep
 episodes, merge gap and minimum duration, hours on the recording's clock). A detector is one or more statistics
 (the monitor: its smoothed score and its shift statistic, their thresholds at one quantile level); a step is
 flagged where any is over its threshold. The fault runs and the held-out normal runs are then judged honestly
-(``detection.score_episodes``: an episode that starts before the onset is a false alarm; ``summarise_episodes``):
+(``outcomes.score_episodes``: an episode that starts before the onset is a false alarm; ``summarise_episodes``):
 per fault kind the share of runs detected within the kind's deadline and the median delay (a miss counting as
 infinitely late), and per day of held-out normal operation (fault-free runs, and fault runs before their onset)
 the false alarm episodes with their 95 % interval.
@@ -29,8 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from plants.files import write_atomic, write_text_atomic
+
+from .. import episodes as E
+from .. import outcomes as O
 from . import detection as D
-from . import episodes as E
 
 BUDGETS = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 """False alarm episodes per day, log-spaced."""
@@ -57,8 +59,8 @@ class Run:
     stats: dict[str, list[np.ndarray]]
 
 
-def calibrate(cal_stats: dict[str, list[list[np.ndarray]]], hours: float, budgets, warmup: int, merge_gap: int,
-              min_duration: int = 1) -> dict[str, list[dict]]:
+def calibrate_detectors(cal_stats: dict[str, list[list[np.ndarray]]], hours: float, budgets, warmup: int,
+                        merge_gap: int, min_duration: int = 1) -> dict[str, list[dict]]:
     """Per detector, per budget, ``episodes.calibrate_level`` on the calibration runs: cal_stats[detector] is per
     statistic the values of every calibration run [(T_i,)]; hours: their normal operation after the warm-up."""
     return {det: [E.calibrate_level(stats, hours, r, warmup, merge_gap, min_duration) for r in budgets]
@@ -81,14 +83,15 @@ def alarms(flag: np.ndarray, t_s: np.ndarray, merge_gap: int, min_duration: int 
 
 def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, merge_gap: int,
           min_duration: int = 1, deadlines: dict[str, float] | None = None) -> list[dict]:
-    """The table (``COLUMNS``): every detector of ``cals`` (``calibrate``) at every budget on the judged runs."""
+    """The table (``COLUMNS``): every detector of ``cals`` (``calibrate_detectors``) at every budget on the judged
+    runs."""
     rows = []
     for det, per_budget in cals.items():
         for r, cal in zip(budgets, per_budget):
-            scored = [D.score_episodes(run.name, run.kind, run.magnitude, run.onset_s, run.t_s, run.sample_period_s,
+            scored = [O.score_episodes(run.name, run.kind, run.magnitude, run.onset_s, run.t_s, run.sample_period_s,
                                        alarms(flags(run.stats[det], cal["thresholds"], warmup), run.t_s, merge_gap,
                                               min_duration), warmup) for run in runs]
-            summary = D.summarise_episodes(scored, deadlines)
+            summary = O.summarise_episodes(scored, deadlines)
             fa = summary["false_alarms"]
             head = {"detector": det, "budget_per_day": float(r), "cal_hours": cal["hours"],
                     "cal_episodes": cal["episodes"], "cal_per_day": cal["per_day"], "cal_enough": cal["enough"],
@@ -106,9 +109,9 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
 
 
 def kinds_of(rows: list[dict]) -> list[str]:
-    """The fault kinds of the table, abrupt ones first (``detection.ABRUPT``, ``SLOW``), in first-seen order."""
+    """The fault kinds of the table, abrupt ones first (``outcomes.ABRUPT``, ``SLOW``), in first-seen order."""
     seen = list(dict.fromkeys(r["kind"] for r in rows))
-    order = {k: i for i, k in enumerate(D.ABRUPT + D.SLOW)}
+    order = {k: i for i, k in enumerate(O.ABRUPT + O.SLOW)}
     return sorted(seen, key=lambda k: order.get(k, len(order)))
 
 
