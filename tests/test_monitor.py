@@ -341,6 +341,11 @@ def test_monitor_cli_bad_input_is_one_line(trained, tmp_path):
     res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o2", "--smoothing", "cusum",
                      "--calibration-hours", "1")
     assert res.returncode == 1 and "simulated calibration runs' channels differ" in res.stderr, res.stderr
+    # a stored calibration for the next call to use (without one it would calibrate first, and a per-day target
+    # on the 2 validation runs is refused as too short): stored here, not left to another test run before this one
+    res = worldmodel("monitor", trained["ckpt"], trained["fault"], "--out", tmp_path / "cal", "--quiet",
+                     "--calibration-data", trained["normal"], "--false-alarm-rate", "0.02")
+    assert res.returncode == 0, res.stderr
     res = worldmodel("monitor", trained["ckpt"], other, "--out", tmp_path / "o3", "--calibration-data",
                      trained["normal"])
     assert res.returncode == 1 and "absorbance[128]; the model reads absorbance[64]" in res.stderr, res.stderr

@@ -12,8 +12,8 @@ recording's metadata (``normal_runs.simulate_normal``); and used again while its
 The policy, in one place (:func:`obtain`, what ``worldmodel monitor`` runs): the stored calibration where it was
 made with the settings asked for and no recalibration is asked for; else a fresh one on the held-out normal
 recordings given, else on fresh fault-free runs simulated from the first readable recording's metadata (the
-model's training recordings, else the monitored ones), as many hours as 1 false alarm a day rests well on (200 h
-per alarm a day asked for; 20 h for a per-sample target). A fresh threshold that rests on too little normal
+model's training recordings, else the monitored ones): 200 h divided by the false alarms a day asked for (a
+threshold for one a day rests well on 200 h), or 20 h for a per-sample target. A fresh threshold that rests on too little normal
 operation (``episodes.enough_data``) is refused, not stored, unless a short calibration is allowed.
 """
 
@@ -173,8 +173,8 @@ class Request:
     """The recordings whose plant metadata fresh runs are simulated from (the first readable one), asked for only
     where runs are simulated."""
     hours: float | None = None
-    """Hours of normal operation to simulate; None: 200 per false alarm a day asked for (20 for a per-sample
-    target)."""
+    """Hours of normal operation to simulate; None: 200 h divided by the false alarms a day asked for (20 h for a
+    per-sample target)."""
     allow_short: bool = False
     """Use (and store) a threshold that rests on too little normal operation, with a warning."""
 
