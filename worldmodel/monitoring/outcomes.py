@@ -19,6 +19,7 @@ from . import episodes as E
 
 ABRUPT = ("cooling_failure", "sensor_bias", "stuck_valve")
 SLOW = ("catalyst_decay", "fouling", "sensor_drift")
+"""The reactor's fault kinds, abrupt and slow: they set the deadlines below and the order of the tables."""
 DEADLINE_S = {"cooling_failure": 120.0, "sensor_bias": 120.0, "stuck_valve": 120.0,
               **{k: 1200.0 for k in SLOW}}
 """Detection deadlines, seconds after the onset: 2 minutes for abrupt reactor faults, 20 for slow ones."""
