@@ -121,7 +121,8 @@ def test_no_package_imports_another_that_imports_it_back():
 
 
 def test_plants_never_imports_worldmodel():
-    assert [(a, b) for a, ts in GRAPH.items() for b in ts if a.startswith("plants") and b.startswith("worldmodel")] == []
+    wrong = [(a, b) for a, ts in GRAPH.items() for b in ts if a.startswith("plants") and b.startswith("worldmodel")]
+    assert wrong == []
 
 
 def test_the_recording_wings_stand_on_the_shared_bottom():

@@ -1,4 +1,5 @@
-"""Aligning topics at their own rates to one clock (plants.recording.foreign.resample), on constructed Decoded values."""
+"""Aligning topics at their own rates to one clock (plants.recording.foreign.resample), on constructed Decoded
+values."""
 
 import numpy as np
 import pytest

@@ -211,9 +211,9 @@ class DataConfig:
     action: tuple[str, ...] = ()
     """Action channels or field paths; empty: the recordings' action_channels metadata."""
     rate_hz: float | None = None
-    """The sample clock (Hz) that foreign files' topics (``plants.recording.foreign.resample``) are aligned to; None: the
-    slowest observation topic's median rate. A checkpoint stores the rate its training used. Set, or with field
-    paths, or for files without this project's metadata record, the files are read by field path."""
+    """The sample clock (Hz) that foreign files' topics (``plants.recording.foreign.resample``) are aligned to;
+    None: the slowest observation topic's median rate. A checkpoint stores the rate its training used. Set, or with
+    field paths, or for files without this project's metadata record, the files are read by field path."""
     gap_periods: float = 3.0
     """Foreign files: a topic silent for longer than this many periods (of the clock, or its own where longer)
     splits the run into segments."""

@@ -118,8 +118,8 @@ def read_many(paths, topics: list[str] | None = None, check_finite: bool = True,
     :func:`cache_dir` and memory-mapped on the next call while no file changed. progress: callable(n_done).
 
     source: a :class:`.foreign.resample.Source` (or its dict): the files are read by field path and aligned to one
-    clock (:func:`.foreign.resample.read_source`), one recording per segment; without a rate, the first file's clock is every
-    file's.
+    clock (:func:`.foreign.resample.read_source`), one recording per segment; without a rate, the first file's
+    clock is every file's.
     """
     files = find(paths)
     if source is not None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from plants.files import write_json
 from plants.provenance import versions
 from worldmodel import outputs, progress
 
@@ -184,6 +183,7 @@ def _monitor(args) -> int:
     from plants.recording.base import check_magic
 
     from worldmodel.monitoring.outcomes import judge_run
+    from worldmodel.monitoring.report import AlarmsReport
     from worldmodel.monitoring.runs import monitor_runs, to_monitor
     from worldmodel.monitoring.stream import ReadConfig
     from worldmodel.outputs import NoSpaceError
@@ -206,22 +206,12 @@ def _monitor(args) -> int:
     runs = to_monitor(files, checkpoint.run_config(state, ckpt).data, args.follow, args.checkpoint)
     cal = _calibration(args, ckpt, model, state, files)
     args.out.mkdir(parents=True, exist_ok=True)
-    rests_on = {} if cal.false_alarms is None else cal.false_alarms.to_dict()
-    report = {"checkpoint": str(ckpt), "checkpoint_step": int(state.get("step", -1)), "threshold": cal.threshold,
-              "config": cal.config.to_dict(), "calibration": {"runs": cal.runs, "steps": cal.steps,
-                                                              "achieved_rate": cal.achieved_rate,
-                                                              "false_alarms": rests_on},
-              "versions": versions(*checkpoint.VERSIONS), "runs": []}
-
-    def save(summaries) -> None:
-        report["runs"] = list(summaries)
-        with outputs.writing(args.out / "alarms.json"):
-            write_json(args.out / "alarms.json", report)
+    report = AlarmsReport(args.out / "alarms.json", ckpt, state, cal, versions(*checkpoint.VERSIONS))
 
     done, rows, full = [], [], False
     bar = progress.bar(total=len(runs), desc="monitor", unit="run", quiet=args.quiet or args.follow)
     try:
-        for run in monitor_runs(runs, model, cal, state["data"], args.out, read_cfg, args.device, save):
+        for run in monitor_runs(runs, model, cal, state["data"], args.out, read_cfg, args.device, report.save):
             done.append(run)
             rows.append(judge_run(run, cal.config.warmup))
             _print_run(run, rows[-1])
@@ -233,19 +223,14 @@ def _monitor(args) -> int:
         bar.close()
         if done and not full:
             rrd = args.rrd or args.out / "monitor.rrd"
-            props = {"command": "monitor", "checkpoint": report["checkpoint"], "threshold": report["threshold"],
-                     "config": report["config"], "versions": report["versions"]}
-            write_monitor(rrd, done, props, add=args.rrd is not None and rrd.exists())
-    from worldmodel.monitoring.outcomes import summarise_episodes
-
-    report["scoring"] = {**summarise_episodes(rows), "runs": rows}
-    save(report["runs"])
-    n_alarms = sum(len(r["alarms"]) for r in report["runs"])
-    fa = report["scoring"]["false_alarms"]
+            write_monitor(rrd, done, report.rerun_properties(), add=args.rrd is not None and rrd.exists())
+    written = report.finish(rows)
+    n_alarms = sum(len(r["alarms"]) for r in written["runs"])
+    fa = written["scoring"]["false_alarms"]
     rate = "" if not fa["hours"] else (f"; {fa['episodes']} false alarm(s) in {fa['hours']:.3g} h of normal "
                                        f"operation ({fa['per_day']:.3g} a day, 95 % interval "
                                        f"{fa['per_day_ci'][0]:.3g}-{fa['per_day_ci'][1]:.3g})")
-    print(f"wrote {args.out / 'alarms.json'}: {len(report['runs'])} run(s), {n_alarms} alarm(s), threshold "
+    print(f"wrote {args.out / 'alarms.json'}: {len(written['runs'])} run(s), {n_alarms} alarm(s), threshold "
           f"{cal.threshold:.4g}{rate}")
     return 0
 

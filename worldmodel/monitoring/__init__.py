@@ -15,5 +15,6 @@
 - ``runs``: every recording of a ``monitor`` call through the monitor, one after the other
 - ``align``: a followed recording's channels aligned into time steps
 - ``outcomes``: each monitored run's alarms judged against its recorded fault (alarms.json's scoring)
+- ``report``: alarms.json, rewritten as the runs go and completed with their scoring
 - ``study``: the fault-detection study: classical detectors, scenario figures of merit, the trade-off curve
 """

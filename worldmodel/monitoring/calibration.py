@@ -13,8 +13,9 @@ The policy, in one place (:func:`obtain`, what ``worldmodel monitor`` runs): the
 made with the settings asked for and no recalibration is asked for; else a fresh one on the held-out normal
 recordings given, else on fresh fault-free runs simulated from the first readable recording's metadata (the
 model's training recordings, else the monitored ones): 200 h divided by the false alarms a day asked for (a
-threshold for one a day rests well on 200 h), or 20 h for a per-sample target. A fresh threshold that rests on too little normal
-operation (``episodes.enough_data``) is refused, not stored, unless a short calibration is allowed.
+threshold for one a day rests well on 200 h), or 20 h for a per-sample target. A fresh threshold that rests on
+too little normal operation (``episodes.enough_data``) is refused, not stored, unless a short calibration is
+allowed.
 """
 
 from __future__ import annotations
