@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from worldmodel.progress import bar as progress_bar
+
 from . import episodes as E
 from .batch import trace_runs
 from .filter import MonitorConfig
@@ -188,12 +190,14 @@ class Obtained:
     source: str | None = None
     """What a fresh calibration rests on ("N fresh fault-free runs simulated from F's metadata"); None: the
     stored one is used."""
-    kl_threshold: float | None = None
-    """A fresh calibration's KL threshold (nats), stored with it."""
 
     @property
     def fresh(self) -> bool:
         return self.source is not None
+
+
+def _no_bar(total: int, desc: str, unit: str):
+    return progress_bar(total=total, desc=desc, unit=unit, quiet=True)
 
 
 def short_message(cal: Calibration, ckpt: Path, used: bool = False) -> str:
@@ -212,7 +216,7 @@ def simulated_for(request: Request, ckpt: Path, cfg: MonitorConfig, state: dict,
     """(episodes, what they are): fresh fault-free runs of the plant of the first readable recording of
     ``request.reference``. SourceError where none of them is a recording whose plant this project simulates;
     DataError where its plant cannot give runs of the hours asked for. bar(total, desc, unit): a progress bar
-    (update, close) or None."""
+    (update, close); None: none shown."""
     from plants.recording import RecordingError
     from plants.recording.own.peek import peek
 
@@ -238,10 +242,9 @@ def simulated_for(request: Request, ckpt: Path, cfg: MonitorConfig, state: dict,
         runs = N.runs_for(meta, hours, cfg.warmup)
     except ValueError as exc:
         raise DataError(f"{path}: {exc}") from None
-    progress = None if bar is None else bar(runs, "simulate", "run")
-    episodes = simulated_runs(meta, hours, state, cfg.warmup, progress=None if progress is None else progress.update)
-    if progress is not None:
-        progress.close()
+    progress = (bar or _no_bar)(runs, "simulate", "run")
+    episodes = simulated_runs(meta, hours, state, cfg.warmup, progress=progress.update)
+    progress.close()
     return episodes, f"{len(episodes)} fresh fault-free runs simulated from {path}'s metadata"
 
 
@@ -249,7 +252,7 @@ def obtain(model, state: dict, ckpt: Path, cfg: MonitorConfig, request: Request,
            device: str = "cpu", say: Callable[[str, str], None] | None = None, bar=None) -> Obtained:
     """The calibration to monitor with, by the policy of the module docstring; a fresh one is stored in the
     checkpoint at ``ckpt`` (with ``versions`` and its KL threshold). say(kind, line): the notes and warnings
-    ("note", "warning"); bar(total, desc, unit): a progress bar (update, close), or None. Raises SourceError
+    ("note", "warning"); bar(total, desc, unit): a progress bar (update, close); None: none shown. Raises SourceError
     (nothing to calibrate on from what was given) and DataError (a short calibration not allowed: not stored)."""
     from worldmodel.errors import DataError
 
@@ -268,14 +271,12 @@ def obtain(model, state: dict, ckpt: Path, cfg: MonitorConfig, request: Request,
         (episodes, source), warnings = simulated_for(request, ckpt, cfg, state, why, bar), []
     for w in warnings:
         say("warning", w)
-    progress = None if bar is None else bar(len(episodes), "calibrate", "run")
-    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device,
-                                           None if progress is None else progress.update)
-    if progress is not None:
-        progress.close()
+    progress = (bar or _no_bar)(len(episodes), "calibrate", "run")
+    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device, progress.update)
+    progress.close()
     if cal.false_alarms is not None and cal.false_alarms.enough is False:
         if not request.allow_short:
             raise DataError(f"{short_message(cal, ckpt)}; the calibration was not stored")
         say("warning", short_message(cal, ckpt, used=True))
     store_calibration(ckpt, state, cal, versions, {"kl_threshold": kl_threshold})
-    return Obtained(cal, source, kl_threshold)
+    return Obtained(cal, source)

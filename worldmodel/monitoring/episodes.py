@@ -127,7 +127,7 @@ class FalseAlarms(Mapping):
         return iter(self.to_dict())
 
     def __len__(self) -> int:
-        return 6
+        return len(self.to_dict())
 
 
 def hours_needed(per_day: float, level: float = LEVEL, enough: float = ENOUGH) -> float:
