@@ -64,7 +64,7 @@ from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCH
                                RunConfig, TrainConfig)
 from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitoring import episodes as E, outcomes, shift as S
+from worldmodel.monitoring import episodes as E, innovation, outcomes, shift as S
 from worldmodel.monitoring.study import detection, detectors as B, tradeoff
 from worldmodel.checkpoint import VERSIONS
 from worldmodel.monitoring.calibration import calibrate_model, run_hours, store_calibration
@@ -85,12 +85,17 @@ def model_config(args) -> RunConfig:
                                  obs_loss=args.obs_loss, recon_weighting=args.recon_weighting,
                                  kl_dyn=args.kl_dyn, kl_rep=args.kl_rep),
                      DataConfig(validation_fraction=args.validation_fraction),
-                     TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=1e-3, warmup=100, seed=args.seed,
+                     TrainConfig(steps=args.train_steps, batch=16, seq=64, lr=args.lr, warmup=100, seed=args.seed,
                                  lr_schedule=args.lr_schedule,
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
 
 
-CURVE = ("wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
+WM = ("wm_surprise", "wm_cusum", "wm_combined")
+"""The world model's candidates: today's monitor (its smoothed surprise and shift statistic), the CUSUM of its
+normalised one-step innovations (``monitoring.innovation``), and both (every statistic at one quantile level)."""
+CLASSICAL = ("arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
+"""The classical detectors of the trade-off curve: the same CUSUM on an ARX's one-step residuals, PCA, DPCA."""
+CURVE = WM + CLASSICAL
 """The detectors of the trade-off curve."""
 
 
@@ -120,21 +125,22 @@ def normal_hours(run: tradeoff.Run, warmup: int) -> float:
     return max(0.0, end - run.t_s[min(warmup, len(run.t_s) - 1)]) / 3600.0
 
 
-def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], warmup: int, mcfg) -> list[dict]:
-    """``tradeoff.targets`` of wm_surprise at budget ``at``: the stuck valve judged on its runs whose bound at that
-    budget flags at least half their post-onset samples; per kind the share of runs whose bound reaches 1/2 within
-    the deadline."""
+def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], warmup: int,
+               mcfg) -> dict[str, list[dict]]:
+    """``tradeoff.targets`` of each world-model detector (``WM``) at budget ``at``, against the classical ones:
+    the stuck valve judged on its runs whose bound at that budget flags at least half their post-onset samples; per
+    kind the share of runs whose bound reaches 1/2 within the deadline."""
     sv = [r for r in judged if r.name in day_bound and r.kind == "stuck_valve"
           and day_bound[r.name]["post_flagged"] >= 0.5 * max(1, day_bound[r.name]["post_samples"])]
     k = list(args.budgets).index(at)
-    detectable = tradeoff.judge(sv, {"wm_surprise": [cals["wm_surprise"][k]]}, [at], warmup, mcfg.merge_gap,
-                                mcfg.min_duration) if sv else []
+    detectable = {d: tradeoff.judge(sv, {d: [cals[d][k]]}, [at], warmup, mcfg.merge_gap, mcfg.min_duration)
+                  if sv else [] for d in WM}
     reachable = {}
     for kind in {d["kind"] for d in day_bound.values()}:
         these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
                                          <= outcomes.DEADLINE_S.get(kind, math.inf) for d in these]))
-    return tradeoff.targets(rows, at, "wm_surprise", list(CURVE[1:]), 200.0, detectable, reachable)
+    return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable) for d in WM}
 
 
 def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
@@ -174,14 +180,17 @@ def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, st
             "share detected within the deadline, % / median delay, min (- where more than half are missed):",
             tradeoff.markdown(rows)]
     at = min(args.budgets, key=lambda b: abs(math.log(b)))
-    text.append(f"at {at:g} false alarm(s) per day: wm_surprise against the best of {', '.join(CURVE[1:])}")
+    text.append(f"at {at:g} false alarm(s) per day: the world model's detectors against the best of "
+                f"{', '.join(CLASSICAL)}")
     for kind in tradeoff.kinds_of(rows):
-        ours, ref = tradeoff.best(rows, at, kind, ["wm_surprise"]), tradeoff.best(rows, at, kind, list(CURVE[1:]))
-        text.append(f"  {kind:<16} {tradeoff._cell(ours):>12}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
+        ours = "".join(f" {d} {tradeoff._cell(tradeoff.best(rows, at, kind, [d])):>12}" for d in WM)
+        ref = tradeoff.best(rows, at, kind, list(CLASSICAL))
+        text.append(f"  {kind:<16}{ours}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
     goals = targets_at(args, at, rows, cals, judged, day_bound, w, mcfg)
-    text += [f"targets at {at:g} false alarm(s) per day (wm_surprise); bound: the share of runs in which a detector "
-             f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a day",
-             *tradeoff.format_targets(goals)]
+    for d in WM:
+        text += [f"targets at {at:g} false alarm(s) per day ({d}); bound: the share of runs in which a detector "
+                 f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a "
+                 f"day", *tradeoff.format_targets(goals[d])]
     tradeoff.write_csv(out / "fault_curve.csv", rows)
     write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "calibration_runs": len(cal_stats),
                                           "calibration_hours": hours, "heldout_hours": held, "budgets": list(args.budgets),
@@ -211,6 +220,8 @@ def main() -> None:
     ap.add_argument("--setpoint-high", type=float, default=335.0,
                     help="PI set-points up to (K, default 335; at 345 a quarter of the normal runs ignite)")
     ap.add_argument("--train-steps", type=int, default=8000)
+    ap.add_argument("--lr", type=float, default=3e-4,
+                    help="learning rate (3e-4, the demo's for the anchored design; 1e-3 was this example's before it)")
     ap.add_argument("--deter", type=int, default=128, help="deter = hidden = embed = layer width (128)")
     ap.add_argument("--stochastic", default="categorical", choices=STOCHASTIC_KINDS,
                     help="the model's stochastic state (categorical)")
@@ -232,6 +243,8 @@ def main() -> None:
                     help="EWMA weight of the newest residual in the monitor's shift term")
     ap.add_argument("--terms", nargs="+", default=list(MonitorConfig.terms), choices=TERMS,
                     help="the monitor's surprise terms")
+    ap.add_argument("--cusum-k", type=float, default=innovation.ALLOWANCE,
+                    help="the innovation CUSUMs' allowance, standard deviations (0.5: quickest for 1-sigma shifts)")
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
     ap.add_argument("--lags", type=int, default=2, help="DPCA lags (2)")
     ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
@@ -285,24 +298,36 @@ def main() -> None:
     cal, kl_threshold, val_traces = calibrate_model(model, state, val, mcfg, progress=bar.update)
     bar.close()
     store_calibration(ckpt, state, cal, versions(*VERSIONS), {"kl_threshold": kl_threshold})
-
     fields = fields_of(columns)
+
     train_runs = [(e.obs, e.action) for e in data.train]
     pca, dpca = B.PCADetector(0, args.pca_variance).fit(train_runs), B.PCADetector(args.lags, args.pca_variance)
     dpca.fit(train_runs)
     arx = B.ARXDetector().fit(train_runs)
     wm_scale = B.residual_scale([corrected(t, cal.gain)[args.warmup:] for t in val_traces])
 
+    def wm_innovations(trace) -> np.ndarray:
+        return innovation.normalised(corrected(trace, cal.gain), trace.spread, cal.floor)
+
+    wm_cusum = innovation.fit([wm_innovations(t) for t in val_traces], fields, args.cusum_k,
+                              mcfg.shift_components, args.warmup, [t.pred for t in val_traces])
+    arx_cusum = innovation.fit([arx.innovations(e.obs, e.action) for e in val], fields, args.cusum_k,
+                               mcfg.shift_components, args.warmup, [e.obs for e in val])
+
     def statistics(obs, act, trace) -> dict[str, np.ndarray]:
         stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
-                 "arx_residual": arx.statistics(obs, act)["residual"]}
+                 "arx_residual": arx.statistics(obs, act)["residual"],
+                 "wm_cusum": innovation.statistic(wm_cusum, wm_innovations(trace), args.warmup),
+                 "arx_cusum": innovation.statistic(arx_cusum, arx.innovations(obs, act), args.warmup)}
         stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})
         stats.update({f"dpca_{k}": v for k, v in dpca.statistics(obs, act).items()})
         return stats
 
     def stats_of(stats: dict, trace) -> dict[str, list[np.ndarray]]:
-        return {"wm_surprise": wm_statistics(trace, cal, fields), **{d: [stats[d]] for d in CURVE[1:]}}
+        surprise = wm_statistics(trace, cal, fields)
+        return {"wm_surprise": surprise, "wm_combined": surprise + [stats["wm_cusum"]],
+                **{d: [stats[d]] for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
 
     val_stats = [statistics(e.obs, e.action, t) for e, t in zip(val, val_traces)]
     cal_stats = [] if args.no_curve else [stats_of(s, t) for s, t in zip(val_stats, val_traces)]

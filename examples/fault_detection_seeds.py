@@ -17,14 +17,22 @@ from pathlib import Path
 import numpy as np
 
 
-def load(out: Path) -> dict:
-    """{"seed", "steps", "targets" {name: target}} of one fault_detection.py folder."""
+def load(out: Path, detector: str = "wm_surprise") -> dict:
+    """{"seed", "steps", "targets" {name: target}} of one fault_detection.py folder, for ``detector`` (a folder
+    written before the targets were kept per detector has wm_surprise's alone)."""
     curve, tab = (json.loads((out / f).read_text()) for f in ("fault_curve.json", "fault_detection.json"))
     if "targets" not in curve:
         raise ValueError(f"{out}/fault_curve.json has no targets: rerun examples/fault_detection.py --reuse there")
+    targets = curve["targets"]
+    if isinstance(targets, dict):
+        if detector not in targets:
+            raise ValueError(f"{out}/fault_curve.json has no targets of {detector} (it has {', '.join(targets)})")
+        targets = targets[detector]
+    elif detector != "wm_surprise":
+        raise ValueError(f"{out}/fault_curve.json has wm_surprise's targets only: rerun examples/fault_detection.py "
+                         f"--reuse there")
     setup = tab["setup"]
-    return {"seed": setup["seed"], "steps": setup["checkpoint_step"],
-            "targets": {t["name"]: t for t in curve["targets"]}}
+    return {"seed": setup["seed"], "steps": setup["checkpoint_step"], "targets": {t["name"]: t for t in targets}}
 
 
 def summary(runs: list[dict]) -> str:
@@ -49,20 +57,23 @@ def summary(runs: list[dict]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("outs", nargs="+", type=Path, help="fault_detection.py output folders, one per seed")
+    ap.add_argument("--detector", default="wm_surprise",
+                    help="whose targets: a world-model detector of fault_detection.py (wm_surprise, wm_cusum, "
+                         "wm_combined)")
     from worldmodel.results import add_flag, write_section
 
     add_flag(ap)
     args = ap.parse_args()
     try:
-        runs = [load(o) for o in args.outs]
+        runs = [load(o, args.detector) for o in args.outs]
     except (OSError, ValueError, KeyError) as exc:
         sys.exit(f"fault_detection_seeds: error: {exc}")
     text = summary(runs)
     print(text)
     if args.results:
         seeds = ", ".join(str(r["seed"]) for r in runs)
-        body = (f"The targets at 1 false alarm a day over training seeds {seeds} (✗: missed); a median-delay "
-                f"ratio is '-' where the best classical detector (named beside it) misses more than half the runs "
+        body = (f"The targets of {args.detector} at 1 false alarm a day over training seeds {seeds} (✗: missed); a "
+                f"median-delay ratio is '-' where the best classical detector (named beside it) misses more than half the runs "
                 f"(met where the monitor does not). Each seed's tables are in its fault-detection sections.\n\n" + text)
         print(f"wrote section fault-detection-seeds of {write_section('fault-detection-seeds', body, args.results)}")
 

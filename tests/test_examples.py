@@ -23,7 +23,8 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert len(list((out / "normal-calibration").glob("run-*.mcap"))) == 2
     report = json.loads((out / "fault_detection.json").read_text())
     assert set(report["faults"]) == {"cooling_failure", "sensor_bias"}
-    assert {"wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "arx_residual"} <= set(report["false_alarm_rate"])
+    assert {"wm_surprise", "wm_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "arx_residual"} <= set(
+        report["false_alarm_rate"])
     assert report["setup"]["calibration_runs"] == 2 + 2  # the 2 held out of the 8 training runs, and 2 more
     assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift"]
     assert (out / "fault_detection.png").stat().st_size > 10_000
@@ -33,16 +34,18 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert (out / "fault_curve.png").stat().st_size > 10_000
     with open(out / "fault_curve.csv") as f:
         rows = list(csv.DictReader(f))
-    dets, budgets = ["wm_surprise", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"], [0.1, 0.3, 1, 3, 10, 30, 100]
+    dets = ["wm_surprise", "wm_cusum", "wm_combined", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"]
+    budgets = [0.1, 0.3, 1, 3, 10, 30, 100]
     assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
         (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
     curve = json.loads((out / "fault_curve.json").read_text())
     assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
-    goals = {t["name"]: t for t in curve["targets"]}  # at 1 a day, on 2 held-out hours: short of the 200 asked
+    assert set(curve["targets"]) == {"wm_surprise", "wm_cusum", "wm_combined"}  # each world-model candidate's
+    goals = {t["name"]: t for t in curve["targets"]["wm_cusum"]}  # at 1 a day, on 2 held-out hours: short of 200
     assert not goals["held-out normal hours"]["met"] and "targets at 1 false alarm(s) per day" in res.stdout
     assert 0 <= goals["cooling_failure: within 2 min"]["bound"] <= 1
-    seeds = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection_seeds.py"), str(out), str(out)],
-                           capture_output=True, text=True, timeout=120)
+    seeds = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection_seeds.py"), str(out), str(out),
+                            "--detector", "wm_combined"], capture_output=True, text=True, timeout=120)
     assert seeds.returncode == 0, seeds.stderr
     (line,) = [x for x in seeds.stdout.splitlines() if x.startswith("| held-out normal hours |")]
     assert line.endswith("| no |")  # 2 hours held out, short of the 200 asked, by both "seeds"

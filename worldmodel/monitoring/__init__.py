@@ -3,6 +3,8 @@
 - ``filter``: the surprise filter
 - ``score``: scores and alarms
 - ``shift``: the residuals' mean-shift term
+- ``innovation``: the normalised one-step innovations' CUSUM per reading
+- ``robust``: robust centre and scale
 - ``threshold``: alarm thresholds from normal runs
 - ``episodes``: alarm episodes, their rate per day of normal operation, calibration to a target rate
 - ``batch``: the filter's traces of many runs at once (calibration)

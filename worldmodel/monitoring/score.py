@@ -29,6 +29,7 @@ import numpy as np
 from . import episodes as E
 from . import shift as S
 from .filter import MonitorConfig, Trace, fields_of
+from .robust import robust_center_scale
 from .threshold import threshold
 
 CALIBRATION_VERSION = 3
@@ -218,14 +219,6 @@ def standardised(trace: Trace, cal: Calibration, fields) -> tuple[np.ndarray, np
     """(score x (T,), terms z (T, F + 1)): the raw score standardised with the calibration's mean and std."""
     z = terms(trace, cal, fields)
     return (combine(z, cal.config.combine) - cal.score_mean) / cal.score_std, z
-
-
-def robust_center_scale(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Median and 1.4826 x median absolute deviation (the standard deviation for Gaussian data) along ``axis``,
-    NaN left out: normal runs hold rare, huge surprises (fast transients) that must not set the scale."""
-    center = np.nanmedian(x, axis)
-    scale = 1.4826 * np.nanmedian(np.abs(x - np.expand_dims(center, axis)), axis)
-    return center, np.where(np.isfinite(scale) & (scale > 1e-9), scale, 1.0)
 
 
 def action_gain(innovation: np.ndarray, resid: np.ndarray, ridge: float = 1e-6) -> np.ndarray:

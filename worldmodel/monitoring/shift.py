@@ -115,7 +115,7 @@ class ShiftTracker:
         return self.model.statistic(self.states(resid))
 
 
-def _basis(resid: np.ndarray, signal: np.ndarray | None, fields: list[tuple[str, slice]],
+def feature_basis(resid: np.ndarray, signal: np.ndarray | None, fields: list[tuple[str, slice]],
            components: int) -> tuple[np.ndarray, np.ndarray]:
     """(O, d): identity columns for narrow fields; for wide ones, the top principal directions of ``signal`` (N', O)
     there, or of ``resid`` (N, O) where there is no signal or it does not vary in that field; and (d,) their
@@ -172,7 +172,7 @@ def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, c
         signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
         signal = signal[np.isfinite(signal).all(1)]
         signal = signal if len(signal) >= 10 else None
-    basis, owner = _basis(body[ok] - mean, signal, fields, components)
+    basis, owner = feature_basis(body[ok] - mean, signal, fields, components)
     d = basis.shape[1]
     model = ShiftModel(lam, mean, basis, np.zeros(d), np.eye(d), owner)
     states = np.concatenate([ShiftTracker(model, warmup).states(r)[warmup:] for r in resids])

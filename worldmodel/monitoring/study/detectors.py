@@ -8,7 +8,9 @@
     residuals  one-step prediction residuals e_t = x_t - x_hat_t, scored as sum_c e_c^2 / sigma_c^2 with sigma_c^2
                the mean squared residual on normal runs: from an ARX model o_t = A o_{t-1} + B u_{t-1} + C u_t + c
                fitted by ridge least squares (u_t: the action decided at t, which readings of the applied input at t
-               already show), or from the world model's prior predictive mean (``score.corrected``)
+               already show), or from the world model's prior predictive mean (``score.corrected``); or, over
+               their scale, as innovations tested sequentially (``ARXDetector.innovations``, the CUSUM of
+               ``worldmodel.monitoring.innovation``)
 
 Variables x are the observation columns and the actions (the process variables a plant historian holds).
 Every statistic is (T,) per run, NaN where it is undefined (the first l steps of DPCA); thresholds are set by
@@ -149,6 +151,11 @@ class ARXDetector:
         """(T, O) one-step residuals in standardised units; the first row is NaN (nothing to predict from)."""
         X, Y = self._design(obs, action)
         return np.concatenate([np.full((1, Y.shape[1]), np.nan), Y - X @ self.coef])
+
+    def innovations(self, obs, action) -> np.ndarray:
+        """(T, O) one-step residuals over their root mean square on the training runs: unit innovations in normal
+        operation (``worldmodel.monitoring.innovation``'s input); the first row is NaN."""
+        return self.residuals(obs, action) / np.sqrt(self.scale)
 
     def statistics(self, obs, action) -> dict[str, np.ndarray]:
         return {"residual": residual_statistic(self.residuals(obs, action), self.scale)}

@@ -1,0 +1,130 @@
+"""Sequential test of one-step innovations: each reading's normalised innovation, a two-sided CUSUM per feature.
+
+A fault shows first in what the forecast could not foresee: the innovation, the measured reading minus its one-step
+forecast. Over the forecast's own spread it is unit noise in normal operation; a fault moves its mean. Page's CUSUM
+is the sequential test for such a shift (the quickest detection of a mean change of 2k standard deviations at a
+given in-control run length, Lorden 1971), run on each feature in both directions:
+
+    nu_t = (o_t - o^_t) / sqrt(spread_t + floor^2)      per column (``normalised``; a model without a spread of its
+                                                         own, an ARX, gives its residual over its normal scale)
+    x_t  = ((nu_t B) - center) / scale                  features (d,): a narrow field's columns whole, a wide one
+                                                         (a spectrum) by its top principal directions
+                                                         (``shift.feature_basis``); center, scale: their median and
+                                                         robust scale on normal runs
+    S+_t = max(0, S+_{t-1} + x_t - k)                   the upward CUSUM, 0 during the warm-up
+    S-_t = max(0, S-_{t-1} - x_t - k)                   the downward one
+    c_t  = max_j max(S+_j,t, S-_j,t)                    the statistic; its field: the one whose feature holds it
+
+A missing reading (NaN) counts as no evidence (x = 0). The threshold on c_t is set like every other statistic of the
+monitor (``episodes.calibrate_level``). Shapes: T steps, O columns, d features, F fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import shift as S
+from .robust import robust_center_scale
+
+ALLOWANCE = 0.5
+"""k, in standard deviations of the feature: the CUSUM is quickest for shifts near 2k = 1 standard deviation."""
+
+
+def normalised(resid: np.ndarray, spread: np.ndarray | None, floor: np.ndarray | float) -> np.ndarray:
+    """(T, O) innovations resid (T, O) over sqrt(spread + floor^2) (spread None: over the floor alone)."""
+    var = np.asarray(floor, np.float64) ** 2 + (0.0 if spread is None else np.asarray(spread, np.float64))
+    return np.asarray(resid, np.float64) / np.sqrt(var)
+
+
+@dataclass
+class CusumModel:
+    """What ``fit`` learns from normal runs; ``to_dict`` / ``from_dict`` store it with the calibration."""
+
+    k: float
+    """Allowance, standard deviations of the standardised feature."""
+    basis: np.ndarray
+    """(O, d) features from normalised innovations."""
+    center: np.ndarray
+    """(d,) median of each feature on normal runs."""
+    scale: np.ndarray
+    """(d,) its robust scale (1.4826 x median absolute deviation)."""
+    feature_field: np.ndarray
+    """(d,) index of the field each feature comes from."""
+
+    def features(self, nu: np.ndarray) -> np.ndarray:
+        """(T, d) standardised features of innovations nu (T, O); a missing (NaN) column counts as 0."""
+        return (np.nan_to_num(np.asarray(nu, np.float64)) @ self.basis - self.center) / self.scale
+
+    def field_scores(self, states: np.ndarray, fields: int) -> np.ndarray:
+        """(T, F): each field's largest CUSUM (0 for a field without features)."""
+        out = np.zeros((len(states), fields))
+        for f in range(fields):
+            cols = self.feature_field == f
+            if cols.any():
+                out[:, f] = states[:, cols].max(1)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"k": self.k, "basis": self.basis.tolist(), "center": self.center.tolist(),
+                "scale": self.scale.tolist(), "feature_field": self.feature_field.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CusumModel":
+        center = np.asarray(d["center"], np.float64)
+        return cls(float(d["k"]), np.asarray(d["basis"], np.float64).reshape(-1, len(center)), center,
+                   np.asarray(d["scale"], np.float64), np.asarray(d["feature_field"], np.int64))
+
+
+class CusumTracker:
+    """The CUSUMs S+, S- of one run, carried across calls: ``states`` in chunks gives the one-pass result."""
+
+    def __init__(self, model: CusumModel, warmup: int):
+        self.model, self.warmup = model, warmup
+        d = len(model.center)
+        self.up, self.down = np.zeros(d), np.zeros(d)
+        self.t = 0
+
+    def states(self, nu: np.ndarray) -> np.ndarray:
+        """(n, d) max(S+, S-) of every feature after each of n more innovations (n, O)."""
+        x = self.model.features(nu)
+        out = np.empty_like(x)
+        k = self.model.k
+        for i in range(len(x)):
+            if self.t < self.warmup:
+                self.up[:] = 0.0
+                self.down[:] = 0.0
+            else:
+                self.up = np.maximum(0.0, self.up + x[i] - k)
+                self.down = np.maximum(0.0, self.down - x[i] - k)
+            out[i] = np.maximum(self.up, self.down)
+            self.t += 1
+        return out
+
+    def update(self, nu: np.ndarray) -> np.ndarray:
+        """c (n,) for n more innovations (n, O)."""
+        return self.states(nu).max(1)
+
+
+def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOWANCE, components: int = 2,
+        warmup: int = 0, signals: list[np.ndarray] | None = None) -> CusumModel:
+    """The CUSUM model of normal runs' innovations [(T_i, O)] (their steps after the warm-up); a wide field's
+    directions from ``signals`` [(T_i, O)] (the readings or their forecasts), else from the innovations."""
+    body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in nus])
+    ok = np.isfinite(body).all(1)
+    if ok.sum() < 10:
+        raise ValueError("the innovation CUSUM needs at least 10 complete calibration steps")
+    signal = None
+    if signals is not None:
+        signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
+        signal = signal[np.isfinite(signal).all(1)]
+        signal = signal if len(signal) >= 10 else None
+    basis, owner = S.feature_basis(body[ok] - body[ok].mean(0), signal, fields, components)
+    center, scale = robust_center_scale(body[ok] @ basis)
+    return CusumModel(float(k), basis, center, scale, owner)
+
+
+def statistic(model: CusumModel, nu: np.ndarray, warmup: int) -> np.ndarray:
+    """c (T,) of one whole run's innovations (T, O): what ``CusumTracker`` gives step by step."""
+    return CusumTracker(model, warmup).update(nu)
