@@ -66,6 +66,7 @@ from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
 from worldmodel.monitoring import episodes as E, innovation, outcomes, shift as S
 from worldmodel.monitoring.study import detection, detectors as B, tradeoff
+from worldmodel.monitoring.study.ekf import ReactorEKF
 from worldmodel.checkpoint import VERSIONS
 from worldmodel.monitoring.calibration import calibrate_model, run_hours, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
@@ -93,8 +94,10 @@ def model_config(args) -> RunConfig:
 WM = ("wm_surprise", "wm_cusum", "wm_combined")
 """The world model's candidates: today's monitor (its smoothed surprise and shift statistic), the CUSUM of its
 normalised one-step innovations (``monitoring.innovation``), and both (every statistic at one quantile level)."""
-CLASSICAL = ("arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
-"""The classical detectors of the trade-off curve: the same CUSUM on an ARX's one-step residuals, PCA, DPCA."""
+CLASSICAL = ("ekf_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
+"""The classical detectors of the trade-off curve: the same CUSUM on the innovations of an extended Kalman filter
+on the reactor's equations (``study.ekf``: nominal physics, the disturbances' statistics) and on an ARX's one-step
+residuals; PCA, DPCA."""
 CURVE = WM + CLASSICAL
 """The detectors of the trade-off curve."""
 
@@ -143,7 +146,7 @@ def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], 
     return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable) for d in WM}
 
 
-def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
+def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
               day_bound: dict[str, dict]) -> dict:
     """The curve: calibration runs (``val``, their curve statistics ``cal_stats``) topped up with fresh fault-free
     runs to --curve-hours, held-out normal operation (``judged``: the test runs) to --heldout-hours; every
@@ -160,8 +163,9 @@ def trade_off(args, out: Path, model, mcfg, describe, val, cal_stats, judged, st
         for k in progress.bar(range(0, len(paths), 32), desc=name):  # 32 at a time: the traces are large
             recs = [read(p) for p in paths[k:k + 32]]
             runs = [arrays(r, describe) for r in recs]
-            for p, r, (obs, act), trace in zip(paths[k:k + 32], recs, runs, trace_runs(model, runs, mcfg)):
-                st = stats_of(statistics(obs, act, trace), trace)
+            nus = ekf.run_innovations(runs)
+            for p, r, (obs, act), trace, nu in zip(paths[k:k + 32], recs, runs, trace_runs(model, runs, mcfg), nus):
+                st = stats_of(statistics(obs, act, trace, nu), trace)
                 if name == "normal-curve":
                     cal_stats.append(st)
                     t_ns = r.channel(describe["obs_topics"][0]).t_ns[:len(obs)]
@@ -313,13 +317,18 @@ def main() -> None:
                               mcfg.shift_components, args.warmup, [t.pred for t in val_traces])
     arx_cusum = innovation.fit([arx.innovations(e.obs, e.action) for e in val], fields, args.cusum_k,
                                mcfg.shift_components, args.warmup, [e.obs for e in val])
+    ekf = ReactorEKF(read(paths["normal-test"][0]).metadata, columns)  # the campaign's physics, nominal
+    val_ekf = ekf.run_innovations([(e.obs, e.action) for e in progress.bar(val, desc="ekf")])
+    ekf_cusum = innovation.fit(val_ekf, fields, args.cusum_k, mcfg.shift_components, args.warmup,
+                               [e.obs for e in val])
 
-    def statistics(obs, act, trace) -> dict[str, np.ndarray]:
+    def statistics(obs, act, trace, ekf_nu) -> dict[str, np.ndarray]:
         stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
                  "arx_residual": arx.statistics(obs, act)["residual"],
                  "wm_cusum": innovation.statistic(wm_cusum, wm_innovations(trace), args.warmup),
-                 "arx_cusum": innovation.statistic(arx_cusum, arx.innovations(obs, act), args.warmup)}
+                 "arx_cusum": innovation.statistic(arx_cusum, arx.innovations(obs, act), args.warmup),
+                 "ekf_cusum": innovation.statistic(ekf_cusum, ekf_nu, args.warmup)}
         stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})
         stats.update({f"dpca_{k}": v for k, v in dpca.statistics(obs, act).items()})
         return stats
@@ -329,7 +338,7 @@ def main() -> None:
         return {"wm_surprise": surprise, "wm_combined": surprise + [stats["wm_cusum"]],
                 **{d: [stats[d]] for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
 
-    val_stats = [statistics(e.obs, e.action, t) for e, t in zip(val, val_traces)]
+    val_stats = [statistics(e.obs, e.action, t, nu) for e, t, nu in zip(val, val_traces, val_ekf)]
     cal_stats = [] if args.no_curve else [stats_of(s, t) for s, t in zip(val_stats, val_traces)]
     del val_traces
     thresholds = {d: threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
@@ -337,6 +346,7 @@ def main() -> None:
     thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
     results: dict[str, list[dict]] = {d: [] for d in thresholds}
     test = paths["normal-test"] + paths["faults"]
+    ekf_nus = dict(zip(test, ekf.run_innovations([arrays(read(p), describe) for p in test])))
     twin_of = dict(zip(paths["faults"], paths["fault-free"]))
     sensors, bound, judged, day_bound = campaign_config(args).sensors, [], [], {}
     at = min(args.budgets, key=lambda b: abs(math.log(b)))  # the budget of the targets: 1 a day
@@ -350,7 +360,7 @@ def main() -> None:
             day_bound[path.name] = detection.detectability(effect, sc, args.warmup,
                                                            tradeoff.budget_rate(at, rec.sample_period_s))
         trace = trace_run(model, obs, act, mcfg)
-        stats = statistics(obs, act, trace)
+        stats = statistics(obs, act, trace, ekf_nus[path])
         for d, stat in stats.items():
             results[d].append(detection.run_metrics(E.flagged(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
@@ -378,7 +388,7 @@ def main() -> None:
         beside = f"  (bound {t['bound']:.3f})" if "bound" in t else ""
         lines.append(f"  {name:<28} {shown:>8}  target {t['target']}  {'met' if t['met'] else 'MISSED'}{beside}")
     print("\n".join(lines))
-    curve = None if args.no_curve else trade_off(args, out, model, mcfg, describe, val, cal_stats, judged,
+    curve = None if args.no_curve else trade_off(args, out, model, ekf, mcfg, describe, val, cal_stats, judged,
                                                  statistics, stats_of, day_bound)
     if curve:
         print("\n".join(curve["text"]))

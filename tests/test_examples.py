@@ -23,7 +23,7 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert len(list((out / "normal-calibration").glob("run-*.mcap"))) == 2
     report = json.loads((out / "fault_detection.json").read_text())
     assert set(report["faults"]) == {"cooling_failure", "sensor_bias"}
-    assert {"wm_surprise", "wm_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "arx_residual"} <= set(
+    assert {"wm_surprise", "wm_cusum", "arx_cusum", "ekf_cusum", "pca_t2", "pca_spe", "dpca_t2", "arx_residual"} <= set(
         report["false_alarm_rate"])
     assert report["setup"]["calibration_runs"] == 2 + 2  # the 2 held out of the 8 training runs, and 2 more
     assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift"]
@@ -34,7 +34,7 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert (out / "fault_curve.png").stat().st_size > 10_000
     with open(out / "fault_curve.csv") as f:
         rows = list(csv.DictReader(f))
-    dets = ["wm_surprise", "wm_cusum", "wm_combined", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"]
+    dets = ["wm_surprise", "wm_cusum", "wm_combined", "ekf_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"]
     budgets = [0.1, 0.3, 1, 3, 10, 30, 100]
     assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
         (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
