@@ -71,7 +71,7 @@ from worldmodel.checkpoint import VERSIONS
 from worldmodel.monitoring.calibration import calibrate_model, run_hours, store_calibration
 from worldmodel.monitoring.filter import TERMS, MonitorConfig, fields_of, trace_run
 from worldmodel.monitoring.batch import trace_runs
-from worldmodel.monitoring.score import corrected, score_run, smooth, standardised
+from worldmodel.monitoring.score import corrected, innovations, score_run, smooth, standardised
 from worldmodel.monitoring.threshold import threshold
 from worldmodel.checkpoint import load_model
 from worldmodel.training.trainer import train
@@ -110,6 +110,8 @@ def wm_statistics(trace, cal, fields) -> list[np.ndarray]:
         out.append(smooth(standardised(trace, cal, fields)[0], cal.config))
     if cal.shift is not None:
         out.append(S.statistic(cal.shift, corrected(trace, cal.gain), cal.config.warmup))
+    if cal.cusum is not None:
+        out.append(innovation.statistic(cal.cusum, innovations(trace, cal), cal.config.warmup))
     return out
 
 
@@ -310,10 +312,7 @@ def main() -> None:
     arx = B.ARXDetector().fit(train_runs)
     wm_scale = B.residual_scale([corrected(t, cal.gain)[args.warmup:] for t in val_traces])
 
-    def wm_innovations(trace) -> np.ndarray:
-        return innovation.normalised(corrected(trace, cal.gain), trace.spread, cal.floor)
-
-    wm_cusum = innovation.fit([wm_innovations(t) for t in val_traces], fields, args.cusum_k,
+    wm_cusum = innovation.fit([innovations(t, cal) for t in val_traces], fields, args.cusum_k,
                               mcfg.shift_components, args.warmup, [t.pred for t in val_traces])
     arx_cusum = innovation.fit([arx.innovations(e.obs, e.action) for e in val], fields, args.cusum_k,
                                mcfg.shift_components, args.warmup, [e.obs for e in val])
@@ -326,7 +325,7 @@ def main() -> None:
         stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
                  "arx_residual": arx.statistics(obs, act)["residual"],
-                 "wm_cusum": innovation.statistic(wm_cusum, wm_innovations(trace), args.warmup),
+                 "wm_cusum": innovation.statistic(wm_cusum, innovations(trace, cal), args.warmup),
                  "arx_cusum": innovation.statistic(arx_cusum, arx.innovations(obs, act), args.warmup),
                  "ekf_cusum": innovation.statistic(ekf_cusum, ekf_nu, args.warmup)}
         stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})

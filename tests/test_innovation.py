@@ -79,3 +79,56 @@ def test_normalised_divides_by_the_forecast_spread_and_floor():
     nu = I.normalised(resid, spread, floor)
     assert nu == pytest.approx(resid / np.sqrt(spread + floor ** 2))
     assert I.normalised(resid, None, 0.5) == pytest.approx(resid / 0.5)
+
+
+def test_the_monitor_innovation_term_is_calibrated_with_the_others_and_names_the_reading():
+    """Synthetic traces whose one-step residuals are the forecast's spread of noise; a fault offsets the second
+    reading by 0.8 of it from step 300. With the 'innovation' term, alone or beside the others, the monitor flags it
+    within a few dozen steps and names that reading. Every combination of terms keeps the calibration runs' flagged
+    share at the target, and per day the episodes."""
+    import json
+
+    from worldmodel.monitoring import filter as M, score as MS
+
+    rng = np.random.default_rng(4)
+    cols = [("/a", "x", 1), ("/a", "y", 1), ("/b", "spectrum", 12)]
+    fields = M.fields_of(cols)
+
+    def trace(offset_from=None):
+        resid = rng.normal(0, 0.3, (600, 14))
+        if offset_from is not None:
+            resid[offset_from:, 1] += 0.8 * 0.3
+        return M.Trace(rng.gamma(2.0, 1.0, 600), resid, np.full((600, 14), 0.01), np.zeros((600, 14)),
+                       np.zeros((600, 1)), resid.copy())
+
+    normal = [trace() for _ in range(8)]
+    faulty = [trace(offset_from=300) for _ in range(6)]
+    delays = {}
+    for terms in (("innovation",), ("kl", "nll", "shift"), ("kl", "nll", "shift", "innovation")):
+        cfg = M.MonitorConfig(warmup=10, false_alarm_rate=0.01, terms=terms)
+        cal = MS.fit_calibration(normal, cols, cfg)
+        assert (cal.cusum is not None) == ("innovation" in terms)
+        flagged = np.concatenate([MS.score_run(t, cal, fields)["smoothed"][10:] > cal.threshold for t in normal])
+        assert cal.achieved_rate == pytest.approx(flagged.mean()) and 0.007 <= cal.achieved_rate <= 0.01
+        first = []
+        for t in faulty:
+            on = np.flatnonzero(MS.score_run(t, cal, fields)["smoothed"][300:] > cal.threshold)
+            first.append(on[0] if len(on) else 300)
+        delays[terms] = np.median(first)
+        if "innovation" in terms:
+            back = MS.Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+            assert back.cusum_threshold == cal.cusum_threshold and back.cusum_gain == cal.cusum_gain
+            np.testing.assert_array_equal(MS.score_run(faulty[0], back, fields)["smoothed"],
+                                          MS.score_run(faulty[0], cal, fields)["smoothed"])
+            scored = MS.score_run(faulty[0], cal, fields)
+            found = MS.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"],
+                              [n for n, _ in fields], np.arange(600) * 0.1, merge_gap=20,
+                              cusum_ratio=scored["cusum_z"] / cal.cusum_threshold)
+            late = [a for a in found if a["start_step"] >= 300]
+            assert late and late[0]["channels"][0] == "/a/y" and late[0]["cusum_contributions"]["/a/y"] >= 1, late
+    # on white residuals the shift term's running mean is as quick (both are mean-shift tests): no term is lost
+    assert all(d <= 40 for d in delays.values()), delays
+    hours = [600 * 6 / 3600] * len(normal)  # 6 s a step
+    cfg = M.MonitorConfig(warmup=10, false_alarms_per_day=24.0, terms=("kl", "nll", "shift", "innovation"))
+    cal = MS.fit_calibration(normal, cols, cfg, hours=hours)
+    assert cal.false_alarms.episodes <= 24.0 * sum(hours) / 24 and np.isfinite(cal.cusum_threshold)

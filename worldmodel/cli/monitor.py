@@ -20,7 +20,8 @@ from .args import (DEVICE_HELP, UsageError, checked, device, nonneg_float, nonne
 # flag -> MonitorConfig field; None means "as stored with the calibration, else the default"
 _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "combine", "smoothing": "smoothing",
           "alpha": "alpha", "shift_lambda": "shift_lambda",
-          "cusum_k": "cusum_k", "false_alarm_rate": "false_alarm_rate", "false_alarms_per_day": "false_alarms_per_day",
+          "cusum_k": "cusum_k", "innovation_k": "innovation_k",
+          "false_alarm_rate": "false_alarm_rate", "false_alarms_per_day": "false_alarms_per_day",
           "warmup": "warmup", "merge_gap": "merge_gap", "min_duration": "min_duration", "seed": "seed"}
 _rate = checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
 _alpha = checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
@@ -73,9 +74,13 @@ def add_monitor(sub) -> None:
                         help="instead: target share of normal samples flagged, e.g. 0.01")
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
-    p.add_argument("--cusum-k", type=nonneg_float, default=None, help="CUSUM allowance, standard deviations (0.5)")
-    p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift"), default=None,
-                   help="surprise terms (kl nll shift): KL, predictive likelihood, the residuals' running mean")
+    p.add_argument("--cusum-k", type=nonneg_float, default=None,
+                   help="--smoothing cusum: its allowance, standard deviations (0.5)")
+    p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift", "innovation"), default=None,
+                   help="surprise terms (default kl nll shift): KL, predictive likelihood, the residuals' running "
+                        "mean, each reading's one-step innovation tested by a CUSUM")
+    p.add_argument("--innovation-k", type=nonneg_float, default=None,
+                   help="the innovation term's CUSUM allowance, standard deviations of the innovation (0.5)")
     p.add_argument("--shift-lambda", type=_alpha, default=None,
                    help="EWMA weight of the newest residual in the shift term (0.1)")
     p.add_argument("--combine", choices=("max", "sum"), default=None,

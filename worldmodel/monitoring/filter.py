@@ -36,7 +36,7 @@ from plants.recording import Columns
 from worldmodel.model import latent
 
 SMOOTHING = ("ewma", "cusum", "none")
-TERMS = ("kl", "nll", "shift")
+TERMS = ("kl", "nll", "shift", "innovation")
 COMBINE = ("max", "sum")
 DEFAULT_PER_DAY = 1.0
 """The monitor's default target: one false alarm episode a day of normal operation."""
@@ -52,8 +52,10 @@ class MonitorConfig:
     """Smallest predictive standard deviation per column, normalised units; calibration raises it per column to
     the residual scale left unexplained by the samples' spread on normal runs."""
     terms: tuple[str, ...] = ("kl", "nll", "shift")
-    """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood) and 'shift' (the
-    residuals' multivariate EWMA, its own threshold at the same joint rate); any non-empty subset."""
+    """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood), 'shift' (the
+    residuals' multivariate EWMA) and 'innovation' (each reading's normalised one-step innovation, Page's two-sided
+    CUSUM per reading: ``innovation``); 'shift' and 'innovation' have thresholds of their own, all at one joint
+    rate; any non-empty subset."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
@@ -63,6 +65,9 @@ class MonitorConfig:
     """EWMA weight of the newest score."""
     cusum_k: float = 0.5
     """CUSUM allowance, in standard deviations of the score."""
+    innovation_k: float = 0.5
+    """Allowance of the 'innovation' term's CUSUMs, standard deviations of the innovation: quickest for shifts of
+    twice it."""
     shift_lambda: float = 0.1
     """EWMA weight of the newest residual in the 'shift' term."""
     shift_components: int = 2
@@ -114,8 +119,8 @@ class MonitorConfig:
             raise ValueError(f"false alarms per day must be a positive number, got {self.false_alarms_per_day}")
         if self.min_duration < 1:
             raise ValueError(f"min_duration must be >= 1 step, got {self.min_duration}")
-        if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0:
-            raise ValueError("warmup, merge_gap and cusum_k must be >= 0")
+        if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0 or not self.innovation_k >= 0:
+            raise ValueError("warmup, merge_gap, cusum_k and innovation_k must be >= 0")
 
     @property
     def per_day(self) -> bool:

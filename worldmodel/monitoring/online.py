@@ -8,7 +8,9 @@ import numpy as np
 
 from worldmodel.model.world_model import WorldModel
 from .filter import SurpriseFilter, fields_of
-from .score import Calibration, Smoother, alarms, corrected, merged, shift_terms, standardised
+from .innovation import CusumTracker
+from .score import (Calibration, Smoother, alarms, corrected, cusum_terms, innovations, merged, shift_terms,
+                    standardised)
 from .shift import ShiftTracker
 
 
@@ -22,9 +24,11 @@ class OnlineMonitor:
         self.filter = SurpriseFilter(model, cal.config, device)
         self.smoother = Smoother(cal.config)
         self.shift = None if cal.shift is None else ShiftTracker(cal.shift, cal.config.warmup)
+        self.cusum = None if cal.cusum is None else CusumTracker(cal.cusum, cal.config.warmup)
         self.minutes = False  # the plant counts minutes (``clock``): alarms get minutes beside seconds
         self.history: dict[str, list[np.ndarray]] = {k: [] for k in ("t_s", "kl", "score", "smoothed", "shift",
-                                                                      "shift_z", "flag", "z", "pred")}
+                                                                      "shift_z", "cusum", "cusum_z", "flag", "z",
+                                                                      "pred")}
 
     @property
     def names(self) -> list[str]:
@@ -37,7 +41,8 @@ class OnlineMonitor:
 
         Returns {"t_s", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
         ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
-        parts of it, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
+        parts of it, "cusum" (n,) the innovation CUSUM c (NaN without it), "cusum_z" (n, F) each field's largest
+        CUSUM, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
         observations (physical)}.
         """
         t0 = self.filter.t
@@ -45,11 +50,14 @@ class OnlineMonitor:
         x, z = standardised(trace, self.cal, self.fields)
         states = None if self.shift is None else self.shift.states(corrected(trace, self.cal.gain))
         g, shift_z = shift_terms(states, self.cal, len(x))
-        s = merged(self.smoother.update(x), g, self.cal)
+        c_states = None if self.cusum is None else self.cusum.states(innovations(trace, self.cal))
+        c, cusum_z = cusum_terms(c_states, self.cal, len(x))
+        s = merged(self.smoother.update(x), g, self.cal, c)
         steps = t0 + np.arange(len(x))
         flag = (s > self.cal.threshold) & (steps >= self.cal.config.warmup)
         out = {"t_s": np.asarray(t_s, dtype=np.float64), "kl": trace.kl, "score": x, "smoothed": s,
-               "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z, "flag": flag, "z": z,
+               "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z,
+               "cusum": np.full(len(x), np.nan) if c is None else c, "cusum_z": cusum_z, "flag": flag, "z": z,
                "pred": trace.pred}
         for k, v in out.items():
             self.history[k].append(v)
@@ -66,4 +74,5 @@ class OnlineMonitor:
         c = self.cal.config
         return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
                       self.series("t_s"), c.merge_gap, top, open_end,
-                      None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes)
+                      None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes,
+                      None if self.cusum is None else self.series("cusum_z") / self.cal.cusum_threshold)

@@ -4,11 +4,13 @@ Calibration on normal runs standardises every term (median, robust scale), combi
 maximum, or their sum over sqrt(n); standardised again) and smooths it (EWMA, or a one-sided CUSUM). A third term,
 'shift', watches the mean of the residuals instead: g_t, their multivariate EWMA whitened on normal runs (see
 ``shift``), for offsets smaller than the model's per-step error that persist (a sensor bias the controller hides,
-a drift, fouling). A step is flagged where the smoothed score passes its threshold or g_t passes its own; both
-thresholds are the (1 - q) quantiles of their statistics on the calibration runs, q chosen so that the share of
-those runs' steps flagged by either is the target false-alarm rate. The score reported and plotted is the smoothed
-score, raised to g_t mapped onto its scale where that is higher: max(s_t, threshold + (g_t - g_threshold) k),
-k the ratio of their robust scales, so that one threshold line stands for both. An alarm is a stretch of flagged
+a drift, fouling). A fourth, 'innovation', tests each reading's normalised one-step innovation sequentially: c_t,
+the largest of Page's two-sided CUSUMs per reading (``innovation``). A step is flagged where the smoothed score
+passes its threshold or g_t or c_t passes its own; the thresholds are the (1 - q) quantiles of their statistics on
+the calibration runs, q chosen so that the share of those runs' steps flagged by any is the target false-alarm
+rate. The score reported and plotted is the smoothed score, raised to g_t and c_t mapped onto its scale where that
+is higher: max(s_t, threshold + (g_t - g_threshold) k_g, threshold + (c_t - c_threshold) k_c), k the ratios of
+their robust scales, so that one threshold line stands for all. An alarm is a stretch of flagged
 steps (gaps of up to ``merge_gap`` steps joined) that spans at least ``min_duration`` steps: an alarm episode
 (``episodes``); the fields whose standardised surprise is highest over it are the channels that contribute most.
 
@@ -27,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import episodes as E
+from . import innovation as I
 from . import shift as S
 from .filter import MonitorConfig, Trace, fields_of
 from .robust import robust_center_scale
@@ -65,6 +68,12 @@ class Calibration:
     """Threshold of g_t."""
     shift_gain: float = 1.0
     """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
+    cusum: I.CusumModel | None = None
+    """The 'innovation' term's CUSUM model (None without that term)."""
+    cusum_threshold: float = math.inf
+    """Threshold of its statistic c_t."""
+    cusum_gain: float = 1.0
+    """c_t's excess over its threshold times this lifts the reported score (robust scale ratio)."""
     false_alarms: E.FalseAlarms | None = None
     """What the threshold rests on (alarm episodes on the calibration runs, hours of their normal operation, the
     achieved rate per day with its interval, the target, whether that is enough); None where the runs' clock was
@@ -80,6 +89,9 @@ class Calibration:
                 "shift": None if self.shift is None else self.shift.to_dict(),
                 "shift_threshold": None if self.shift is None else self.shift_threshold,
                 "shift_gain": self.shift_gain,
+                "cusum": None if self.cusum is None else self.cusum.to_dict(),
+                "cusum_threshold": None if self.cusum is None else self.cusum_threshold,
+                "cusum_gain": self.cusum_gain,
                 "false_alarms": {} if self.false_alarms is None else self.false_alarms.to_dict()}
 
     @classmethod
@@ -95,7 +107,11 @@ class Calibration:
                    achieved_rate=float(d["achieved_rate"]), runs=list(d["runs"]), steps=int(d["steps"]),
                    shift=None if d["shift"] is None else S.ShiftModel.from_dict(d["shift"]),
                    shift_threshold=math.inf if d["shift_threshold"] is None else float(d["shift_threshold"]),
-                   shift_gain=float(d["shift_gain"]), false_alarms=E.FalseAlarms.from_dict(d.get("false_alarms")))
+                   shift_gain=float(d["shift_gain"]),
+                   cusum=None if d.get("cusum") is None else I.CusumModel.from_dict(d["cusum"]),
+                   cusum_threshold=math.inf if d.get("cusum_threshold") is None else float(d["cusum_threshold"]),
+                   cusum_gain=float(d.get("cusum_gain", 1.0)),
+                   false_alarms=E.FalseAlarms.from_dict(d.get("false_alarms")))
 
 
 def corrected(trace: Trace, gain: np.ndarray | None) -> np.ndarray:
@@ -170,13 +186,29 @@ def _surprise_terms(cfg: MonitorConfig) -> bool:
     return "kl" in cfg.terms or "nll" in cfg.terms
 
 
-def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration) -> np.ndarray:
-    """The reported score (T,): the smoothed score s, raised to threshold + (g - g_threshold) k where that is
-    higher (g: the shift statistic, None without it). It passes the threshold exactly where s or g passes its own."""
-    if cal.shift is None or g is None:
-        return smoothed
-    lifted = cal.threshold + (g - cal.shift_threshold) * cal.shift_gain
-    return np.maximum(smoothed, lifted) if _surprise_terms(cal.config) else lifted
+def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration, c: np.ndarray | None = None) -> np.ndarray:
+    """The reported score (T,): the smoothed score s (with the surprise terms), raised to threshold + (g -
+    g_threshold) k_g and threshold + (c - c_threshold) k_c where those are higher (g: the shift statistic, c: the
+    innovation CUSUM, None without them). It passes the threshold exactly where s, g or c passes its own."""
+    parts = [smoothed] if _surprise_terms(cal.config) else []
+    if cal.shift is not None and g is not None:
+        parts.append(cal.threshold + (g - cal.shift_threshold) * cal.shift_gain)
+    if cal.cusum is not None and c is not None:
+        parts.append(cal.threshold + (c - cal.cusum_threshold) * cal.cusum_gain)
+    return np.maximum.reduce(parts) if parts else smoothed
+
+
+def innovations(trace: Trace, cal: Calibration) -> np.ndarray:
+    """(T, O) each column's normalised one-step innovation: the corrected residual over sqrt(spread + floor^2)."""
+    return I.normalised(corrected(trace, cal.gain), trace.spread, cal.floor)
+
+
+def cusum_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
+    """(c (n,) or None, each field's largest CUSUM (n, F), NaN without the innovation term) from the CUSUM
+    states (n, d) (``innovation.CusumTracker.states``)."""
+    if states is None:
+        return None, np.full((n, len(cal.fields)), np.nan)
+    return states.max(1), cal.cusum.field_scores(states, len(cal.fields))
 
 
 def shift_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
@@ -194,16 +226,21 @@ def score_run(trace: Trace, cal: Calibration, fields) -> dict[str, np.ndarray]:
     states = None if cal.shift is None else \
         S.ShiftTracker(cal.shift, cal.config.warmup).states(corrected(trace, cal.gain))
     g, shift_z = shift_terms(states, cal, len(x))
-    return {"score": x, "z": z, "smoothed": merged(smooth(x, cal.config), g, cal),
-            "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z}
+    c_states = None if cal.cusum is None else \
+        I.CusumTracker(cal.cusum, cal.config.warmup).states(innovations(trace, cal))
+    c, cusum_z = cusum_terms(c_states, cal, len(x))
+    return {"score": x, "z": z, "smoothed": merged(smooth(x, cal.config), g, cal, c),
+            "shift": np.full(len(x), np.nan) if g is None else g, "shift_z": shift_z,
+            "cusum": np.full(len(x), np.nan) if c is None else c, "cusum_z": cusum_z}
 
 
-def _joint_rate(s: np.ndarray | None, g: np.ndarray, rate: float) -> float:
-    """The largest q (<= rate) at which the steps over either statistic's (1 - q) quantile are at most ``rate``."""
+def _joint_rate(pooled: list[np.ndarray], rate: float) -> float:
+    """The largest q (<= rate) at which the steps over any statistic's (1 - q) quantile (each pooled over the
+    calibration steps, all of one length) are at most ``rate``."""
     def union(q: float) -> float:
-        over = g > threshold([g], q)
-        if s is not None:
-            over |= s > threshold([s], q)
+        over = np.zeros(len(pooled[0]), bool)
+        for x in pooled:
+            over |= x > threshold([x], q)
         return float(np.mean(over))
 
     lo, hi = 0.0, rate
@@ -236,12 +273,13 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     gain: the residual's least-squares response to the action innovation; floor_c^2 = max(cfg.floor^2, sigma_c^2 -
     median spread_c) with sigma_c the robust scale of the corrected residual;
     every term and the combined score are standardised by their median and robust scale. With the 'shift' term,
-    its model is fitted on the same steps' corrected residuals. The thresholds (of the smoothed score, and of the
-    shift statistic) are at one quantile level of their statistics over all steps after the warm-up: for a target
-    in false alarms per day the lowest level at which the runs' alarm episodes per hour of normal operation never
-    exceed it (``episodes.calibrate_level``); for a per-sample rate, the level at which the share of steps over
-    either is that rate (``_joint_rate``). hours: each run's hours of normal operation after the warm-up
-    (``episodes.operation_hours``); required for a per-day target.
+    its model is fitted on the same steps' corrected residuals; with the 'innovation' term, its CUSUM model on their
+    normalised innovations (``innovations``). The thresholds (of the smoothed score, of the shift statistic, of the
+    innovation CUSUM, each where its terms are used) are at one quantile level of their statistics over all steps
+    after the warm-up: for a target in false alarms per day the lowest level at which the runs' alarm episodes per
+    hour of normal operation never exceed it (``episodes.calibrate_level``); for a per-sample rate, the level at
+    which the share of steps over any is that rate (``_joint_rate``). hours: each run's hours of normal operation
+    after the warm-up (``episodes.operation_hours``); required for a per-day target.
     """
     fields = fields_of(columns)
     if not traces:
@@ -273,31 +311,35 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     center, scale = robust_center_scale(x)
     cal.score_mean, cal.score_std = float(center), float(scale)
     s_runs = [smooth(standardised(t, cal, fields)[0], cfg) for t in body]
-    s = np.concatenate([r[w:] for r in s_runs])
-    both, g_runs = _surprise_terms(cfg), None
+    both, g_runs, c_runs = _surprise_terms(cfg), None, None
     if "shift" in cfg.terms:
         resids = [corrected(t, gain) for t in body]
         cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
         g_runs = [S.statistic(cal.shift, r, w) for r in resids]
-    stats = ([s_runs] if both or g_runs is None else []) + ([g_runs] if g_runs is not None else [])
+    if "innovation" in cfg.terms:
+        nus = [innovations(t, cal) for t in body]
+        cal.cusum = I.fit(nus, fields, cfg.innovation_k, cfg.shift_components, w, [t.pred for t in body])
+        c_runs = [I.statistic(cal.cusum, nu, w) for nu in nus]
+    seq = [r for r in (g_runs, c_runs) if r is not None]  # the statistics with thresholds of their own
+    stats = ([s_runs] if both or not seq else []) + seq
+    pooled = [np.concatenate([r[w:] for r in st]) for st in stats]
     total = None if hours is None else float(sum(hours[i] for i in keep))
     if cfg.per_day:
-        got = E.calibrate_level(stats, total, cfg.false_alarms_per_day, w, cfg.merge_gap, cfg.min_duration)
-        thresholds = got["thresholds"]
-    elif g_runs is None:
-        thresholds = [threshold([s], cfg.false_alarm_rate)]
+        thresholds = E.calibrate_level(stats, total, cfg.false_alarms_per_day, w, cfg.merge_gap,
+                                       cfg.min_duration)["thresholds"]
     else:
-        g = np.concatenate([r[w:] for r in g_runs])
-        q = _joint_rate(s if both else None, g, cfg.false_alarm_rate)
-        thresholds = ([threshold([s], q)] if both else []) + [threshold([g], q)]
-    if g_runs is None:
-        cal.threshold = thresholds[0]
-    elif both:
-        cal.threshold, cal.shift_threshold = thresholds
-        cal.shift_gain = float(robust_center_scale(s)[1] / robust_center_scale(np.concatenate(
-            [r[w:] for r in g_runs]))[1])
-    else:
-        cal.threshold = cal.shift_threshold = thresholds[0]
+        q = _joint_rate(pooled, cfg.false_alarm_rate) if len(stats) > 1 else cfg.false_alarm_rate
+        thresholds = [threshold([x], q) for x in pooled]
+    # the reported score's threshold is the first statistic's; the others are lifted onto its scale
+    cal.threshold = thresholds[0]
+    scale = robust_center_scale(pooled[0])[1]
+    rest = iter(zip(thresholds[len(stats) - len(seq):], pooled[len(stats) - len(seq):]))
+    if g_runs is not None:
+        cal.shift_threshold, x = next(rest)
+        cal.shift_gain = float(scale / robust_center_scale(x)[1])
+    if c_runs is not None:
+        cal.cusum_threshold, x = next(rest)
+        cal.cusum_gain = float(scale / robust_center_scale(x)[1])
     flags = [E.flagged(r, t, w) for st, t in zip(stats, thresholds) for r in st]
     flags = [np.logical_or.reduce(flags[i::len(body)]) for i in range(len(body))]
     cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())
@@ -309,17 +351,20 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
 
 def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[str], t_s: np.ndarray,
            merge_gap: int = 0, top: int = 3, open_end: bool = False, shift_z: np.ndarray | None = None,
-           min_duration: int = 1, minutes: bool = False) -> list[dict]:
+           min_duration: int = 1, minutes: bool = False, cusum_ratio: np.ndarray | None = None) -> list[dict]:
     """The alarm episodes (``episodes``) of per-step flags (T,): {"start_step", "end_step" (inclusive),
     "raised_step" (start + min_duration - 1), "start_s", "end_s", "raised_s" (the recording's clock, seconds),
     "score" (highest smoothed score), "channels" (the ``top`` fields by their mean over the alarm of the
     standardised surprise, or of their part of the shift statistic where that is larger), "contributions" {field:
     mean standardised surprise, "kl" too}, "shift_contributions" {field: mean part of the shift statistic} (with
-    ``shift_z``), "open" (still on at the last step)}; with ``minutes`` (a plant whose clock counts minutes, the
-    reactor) also "start_min", "end_min", "raised_min".
+    ``shift_z``), "cusum_contributions" {field: its innovation CUSUM's highest over the alarm, over the CUSUM's
+    threshold} (with ``cusum_ratio``), "open" (still on at the last step)}; with ``minutes`` (a plant whose clock
+    counts minutes, the reactor) also "start_min", "end_min", "raised_min".
 
     z: (T, F + 1) standardised terms; names: the F field names; t_s: (T,) step times, seconds; shift_z: (T, F)
-    each field's part of the shift statistic (``ShiftModel.field_scores``). A stretch shorter than
+    each field's part of the shift statistic (``ShiftModel.field_scores``); cusum_ratio: (T, F) each field's
+    innovation CUSUM over the CUSUM's threshold: the fields at 1 or more crossed it alone, and lead the "channels".
+    A stretch shorter than
     ``min_duration`` that is still going on at the end (``open_end``) is not an alarm yet.
     """
     pairs = E.episodes(flags, merge_gap, min_duration)
@@ -342,7 +387,14 @@ def alarms(flags: np.ndarray, smoothed: np.ndarray, z: np.ndarray, names: list[s
             for n, v in parts.items():
                 by_field[n] = max(by_field.get(n, -math.inf), v)
             alarm["shift_contributions"] = parts
-        alarm["channels"] = sorted(by_field, key=lambda n: -by_field[n])[:top]
+        crossed: dict[str, float] = {}
+        if cusum_ratio is not None:
+            peak = {n: round(float(v), 3) for n, v in zip(names, np.nanmax(cusum_ratio[a:b + 1], 0))
+                    if np.isfinite(v)}
+            alarm["cusum_contributions"] = peak
+            crossed = {n: v for n, v in peak.items() if v >= 1}
+        alarm["channels"] = (sorted(crossed, key=lambda n: -crossed[n]) + sorted(
+            (n for n in by_field if n not in crossed), key=lambda n: -by_field[n]))[:top]
         alarm["open"] = bool(open_end and b == len(flags) - 1)
         out.append(alarm)
     return out
