@@ -218,6 +218,21 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
     checkpoint.save(ckpt, {k: v for k, v in state.items() if k not in ("format", "version")})
     old = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "5", "--overwrite")
     assert old.returncode == 0 and "older monitor" in old.stderr and "calibrated on" in old.stdout, old.stderr
+    # a margin: calibrated below the target, so that 5 new hours stay within it with probability 0.8; stated
+    plain = checkpoint.load(ckpt)["monitor"]
+    margin = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "5", "--overwrite",
+                        "--held-out-confidence", "0.8", "--held-out-hours", "5", "--terms", "kl", "nll", "shift",
+                        "innovation")
+    assert margin.returncode == 0 and "with probability 0.8" in margin.stdout, margin.stderr
+    stored = checkpoint.load(ckpt)["monitor"]
+    fa = stored["false_alarms"]
+    assert fa["target_per_day"] == 48 and fa["confidence"] == 0.8 and fa["held_out_hours"] == 5
+    assert fa["calibrated_per_day"] == pytest.approx(E.margin_rate(48, 0.8, fa["hours"], 5))
+    assert fa["episodes"] <= fa["calibrated_per_day"] * fa["hours"] / 24 < 48 * fa["hours"] / 24
+    assert stored["config"]["terms"] == ["kl", "nll", "shift", "innovation"] and stored["cusum"] is not None
+    assert stored["threshold"] >= plain["threshold"]  # the same runs (seeded), a lower rate: no lower threshold
+    report = json.loads((out / "alarms.json").read_text())
+    assert all("cusum_contributions" in a for run in report["runs"] for a in run["alarms"])
 
 
 def test_dm_control_recording_is_monitored_on_its_own_clock(tmp_path):
@@ -259,3 +274,27 @@ def test_dm_control_recording_is_monitored_on_its_own_clock(tmp_path):
         assert report["scoring"]["runs"][report["runs"].index(run)]["normal_hours"] == pytest.approx(
             (t_s[-1] - t_s[10] + 0.01) / 3600)
     assert alarms > 0  # a 30 % per-sample rate flags plenty
+
+
+def test_the_margin_calibrates_below_the_target_so_that_held_out_operation_stays_within_it():
+    """``episodes.margin_rate``: the negative-binomial count of a held-out stretch, for a threshold calibrated on
+    finite data, checked against its two stages simulated: the threshold's true rate after R' x 200 / 24
+    calibration episodes (Gamma), then the held-out count at that rate (Poisson), within the target in the stated
+    share of trials."""
+    from worldmodel.monitoring import episodes as E
+
+    r = E.margin_rate(1.0, 0.9, 200.0, 200.0)
+    assert 0.4 < r < 0.55 and E.margin_rate(1.0, 0.8, 200.0, 200.0) > r
+    assert E.margin_rate(1.0, 0.9, 2000.0, 200.0) > r  # a better-known threshold needs less margin
+    with pytest.raises(ValueError, match="allows 0 episode"):
+        E.margin_rate(0.1, 0.9, 200.0, 200.0)
+    rng = np.random.default_rng(0)
+    true = rng.gamma(r * 200 / 24 + 0.5, 1.0, 200_000) / (200 / 24)
+    held = rng.poisson(true * 200 / 24)
+    assert np.mean(held <= 8) == pytest.approx(0.9, abs=0.01)
+    fa = E.FalseAlarms.of(3, 200.0, 1.0, margin=(r, 0.9, 200.0))
+    back = E.FalseAlarms.from_dict(fa.to_dict())
+    assert back == fa and back.calibrated_per_day == r and back["confidence"] == 0.9
+    assert E.FalseAlarms.from_dict({**fa.to_dict(), "calibrated_per_day": None}).confidence == 0.9
+    old = {k: v for k, v in fa.to_dict().items() if k not in ("calibrated_per_day", "confidence", "held_out_hours")}
+    assert E.FalseAlarms.from_dict(old).calibrated_per_day == 1.0  # stored before the margin: at the target

@@ -22,6 +22,7 @@ _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "
           "alpha": "alpha", "shift_lambda": "shift_lambda",
           "cusum_k": "cusum_k", "innovation_k": "innovation_k",
           "false_alarm_rate": "false_alarm_rate", "false_alarms_per_day": "false_alarms_per_day",
+          "held_out_confidence": "held_out_confidence", "held_out_hours": "held_out_hours",
           "warmup": "warmup", "merge_gap": "merge_gap", "min_duration": "min_duration", "seed": "seed"}
 _rate = checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
 _alpha = checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
@@ -72,6 +73,11 @@ def add_monitor(sub) -> None:
                         help="target alarm episodes per day of normal operation (default 1)")
     target.add_argument("--false-alarm-rate", type=_rate, default=None,
                         help="instead: target share of normal samples flagged, e.g. 0.01")
+    p.add_argument("--held-out-confidence", type=_rate, default=None, metavar="P",
+                   help="with --false-alarms-per-day R: calibrate below R so that new normal operation (--held-out-"
+                        "hours) stays within R a day with probability P (stated in the output and the checkpoint)")
+    p.add_argument("--held-out-hours", type=positive_float, default=None, metavar="H",
+                   help="the new normal operation --held-out-confidence is for, hours (200/R)")
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
     p.add_argument("--cusum-k", type=nonneg_float, default=None,
@@ -148,6 +154,9 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
         lo, hi = fa.per_day_ci
         target = (f"{cfg.false_alarms_per_day:g} false alarm(s) per day" if cfg.per_day else
                   f"a {cfg.false_alarm_rate:.2%} per-sample false-alarm rate ({cal.achieved_rate:.2%} there)")
+        if fa.confidence is not None:
+            target += (f", calibrated at {fa.calibrated_per_day:.3g} a day so that {fa.held_out_hours:.4g} h of new "
+                       f"normal operation stay within it with probability {fa.confidence:g}")
         print(f"calibrated on {got.source} ({fa.hours:.4g} h of normal operation, {cal.steps} steps): threshold "
               f"{cal.threshold:.4g} for {target}; {fa.episodes} alarm episode(s) there, {fa.per_day:.3g} a day "
               f"(95 % interval {lo:.3g}-{hi:.3g}); stored in {ckpt}")

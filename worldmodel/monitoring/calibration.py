@@ -51,6 +51,8 @@ def monitor_config(stored: dict | None, overrides: dict) -> MonitorConfig:
             base[name] = list(value) if isinstance(value, (list, tuple)) else value
     if overrides.get("false_alarm_rate") is not None:
         base["false_alarms_per_day"] = None
+        if overrides.get("held_out_confidence") is None:
+            base["held_out_confidence"] = None  # a stored margin is for a per-day target
     elif overrides.get("false_alarms_per_day") is not None:
         base["false_alarm_rate"] = None
     return MonitorConfig.from_dict(base)

@@ -26,7 +26,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.optimize import brentq
+from scipy.stats import chi2, nbinom
 
 LEVEL = 0.95
 """Confidence level of the rate's interval."""
@@ -86,13 +87,44 @@ def rate_summary(count: int, hours: float, level: float = LEVEL) -> dict:
             "per_day": None if hours <= 0 else 24.0 * count / hours, "per_day_ci": [24.0 * lo, 24.0 * hi]}
 
 
+def margin_rate(per_day: float, confidence: float, hours: float, held_out_hours: float) -> float:
+    """The rate R' (per day) to calibrate at so that, on ``held_out_hours`` of new normal operation, the alarm
+    episodes stay at most ``per_day`` a day with probability ``confidence``, for a threshold calibrated on ``hours``.
+
+    Two spreads add up: the threshold's true rate is known only from the episodes counted on the calibration runs
+    (about R' hours / 24 of them: its posterior is Gamma(R' hours / 24 + 1/2, hours / 24), Jeffreys' prior), and the
+    held-out count is Poisson at that rate. Together the count N is negative binomial, and R' solves
+    P(N <= floor(per_day x held_out_hours / 24)) = confidence. On 200 h each at 1 a day: 0.64 for 0.8, 0.48 for
+    0.9. ValueError where no rate gives that confidence (too few held-out hours for the target to allow one
+    episode)."""
+    if not 0 < confidence < 1:
+        raise ValueError(f"the held-out confidence must be within (0, 1), got {confidence}")
+    if not (hours > 0 and held_out_hours > 0):
+        raise ValueError("the margin needs hours of calibration and of held-out operation")
+    allowed = math.floor(per_day * held_out_hours / 24.0 + 1e-9)
+    share = hours / (hours + held_out_hours)
+
+    def p(rate: float) -> float:
+        return float(nbinom.cdf(allowed, rate * hours / 24.0 + 0.5, share)) - confidence
+
+    if p(per_day) >= 0:
+        return float(per_day)
+    if p(1e-9 * per_day) < 0:
+        raise ValueError(f"no threshold keeps {held_out_hours:g} held-out hours at {per_day:g} false alarm(s) a day "
+                         f"with probability {confidence:g}: the target allows {allowed} episode(s) there; give "
+                         f"more held-out hours or a lower confidence")
+    return float(brentq(p, 1e-9 * per_day, per_day, xtol=1e-6 * per_day))
+
+
 @dataclass(frozen=True)
 class FalseAlarms(Mapping):
     """What a monitor's threshold rests on: ``episodes`` alarm episodes on the calibration runs in ``hours`` hours of
     their normal operation, the achieved rate ``per_day`` with its 95 % (Garwood) interval ``per_day_ci``, the
     ``target_per_day`` (None for a per-sample target) and whether the interval's upper bound is at most twice the
-    target (``enough``; None without a target). Read by attribute; it is also the read-only mapping of its JSON form
-    (``to_dict``: the same keys, in this order)."""
+    target (``enough``; None without a target); with a margin (``margin_rate``), the lower rate
+    ``calibrated_per_day`` that the threshold was set to, so that ``held_out_hours`` of new normal operation stay
+    at most the target with probability ``confidence``. Read by attribute; it is also the read-only mapping of its
+    JSON form (``to_dict``: the same keys, in this order)."""
 
     episodes: int
     hours: float
@@ -100,17 +132,26 @@ class FalseAlarms(Mapping):
     per_day_ci: tuple[float, float]
     target_per_day: float | None = None
     enough: bool | None = None
+    calibrated_per_day: float | None = None
+    confidence: float | None = None
+    held_out_hours: float | None = None
 
     @classmethod
-    def of(cls, count: int, hours: float, target_per_day: float | None, level: float = LEVEL) -> "FalseAlarms":
-        """``count`` episodes in ``hours`` hours against ``target_per_day`` (``rate_summary``, ``enough_data``)."""
+    def of(cls, count: int, hours: float, target_per_day: float | None, level: float = LEVEL,
+           margin: tuple[float, float, float] | None = None) -> "FalseAlarms":
+        """``count`` episodes in ``hours`` hours against ``target_per_day`` (``rate_summary``, ``enough_data``);
+        margin: (the rate calibrated at, the confidence, the held-out hours), or None (calibrated at the target)."""
         r = rate_summary(count, hours, level)
+        rate, confidence, held = (target_per_day, None, None) if margin is None else margin
         return cls(r["episodes"], r["hours"], r["per_day"], tuple(r["per_day_ci"]), target_per_day,
-                   None if target_per_day is None else enough_data(count, hours, target_per_day, level))
+                   None if target_per_day is None else enough_data(count, hours, target_per_day, level),
+                   rate, confidence, held)
 
     def to_dict(self) -> dict:
         return {"episodes": self.episodes, "hours": self.hours, "per_day": self.per_day,
-                "per_day_ci": list(self.per_day_ci), "target_per_day": self.target_per_day, "enough": self.enough}
+                "per_day_ci": list(self.per_day_ci), "target_per_day": self.target_per_day, "enough": self.enough,
+                "calibrated_per_day": self.calibrated_per_day, "confidence": self.confidence,
+                "held_out_hours": self.held_out_hours}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "FalseAlarms | None":
@@ -118,7 +159,9 @@ class FalseAlarms(Mapping):
         if not d:
             return None
         return cls(int(d["episodes"]), float(d["hours"]), None if d["per_day"] is None else float(d["per_day"]),
-                   tuple(float(v) for v in d["per_day_ci"]), d.get("target_per_day"), d.get("enough"))
+                   tuple(float(v) for v in d["per_day_ci"]), d.get("target_per_day"), d.get("enough"),
+                   d.get("calibrated_per_day", d.get("target_per_day")), d.get("confidence"),
+                   d.get("held_out_hours"))
 
     def __getitem__(self, key: str):
         return self.to_dict()[key]

@@ -78,6 +78,11 @@ class MonitorConfig:
     """Target alarm episodes (``episodes``) per day of normal operation: the threshold is the lowest above which
     the calibration runs' episodes never occur more often. The default target (1 a day) where neither it nor
     ``false_alarm_rate`` is given; None where ``false_alarm_rate`` is."""
+    held_out_confidence: float | None = None
+    """With a per-day target R: calibrate at the lower rate R' (``episodes.margin_rate``) at which ``held_out_hours``
+    of new normal operation hold at most R a day with this probability; None: calibrate at R itself."""
+    held_out_hours: float | None = None
+    """The held-out operation the margin is for, hours; None: 200 / R (as the calibration's default)."""
     false_alarm_rate: float | None = None
     """The alternative, per-sample target: share of normal steps flagged; the threshold is the (1 - rate) quantile
     on the calibration runs. None (the default) calibrates in false alarms per day."""
@@ -117,10 +122,21 @@ class MonitorConfig:
             raise ValueError(f"the false-alarm rate must be within (0, 1), got {self.false_alarm_rate}")
         if self.false_alarms_per_day is not None and not (0 < self.false_alarms_per_day < math.inf):
             raise ValueError(f"false alarms per day must be a positive number, got {self.false_alarms_per_day}")
+        if self.held_out_confidence is not None:
+            if not 0 < self.held_out_confidence < 1:
+                raise ValueError(f"the held-out confidence must be within (0, 1), got {self.held_out_confidence}")
+            if self.false_alarms_per_day is None:
+                raise ValueError("a held-out confidence needs a target in false alarms per day")
+        if self.held_out_hours is not None and not (0 < self.held_out_hours < math.inf):
+            raise ValueError(f"held-out hours must be a positive number, got {self.held_out_hours}")
         if self.min_duration < 1:
             raise ValueError(f"min_duration must be >= 1 step, got {self.min_duration}")
         if self.warmup < 0 or self.merge_gap < 0 or self.cusum_k < 0 or not self.innovation_k >= 0:
             raise ValueError("warmup, merge_gap, cusum_k and innovation_k must be >= 0")
+
+    def margin_hours(self) -> float:
+        """The held-out hours of the margin: ``held_out_hours``, else 200 / R."""
+        return self.held_out_hours or 200.0 / self.false_alarms_per_day
 
     @property
     def per_day(self) -> bool:

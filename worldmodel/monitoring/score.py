@@ -324,9 +324,13 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     stats = ([s_runs] if both or not seq else []) + seq
     pooled = [np.concatenate([r[w:] for r in st]) for st in stats]
     total = None if hours is None else float(sum(hours[i] for i in keep))
+    margin = None
     if cfg.per_day:
-        thresholds = E.calibrate_level(stats, total, cfg.false_alarms_per_day, w, cfg.merge_gap,
-                                       cfg.min_duration)["thresholds"]
+        rate = cfg.false_alarms_per_day
+        if cfg.held_out_confidence is not None:
+            rate = E.margin_rate(rate, cfg.held_out_confidence, total, cfg.margin_hours())
+            margin = (rate, cfg.held_out_confidence, cfg.margin_hours())
+        thresholds = E.calibrate_level(stats, total, rate, w, cfg.merge_gap, cfg.min_duration)["thresholds"]
     else:
         q = _joint_rate(pooled, cfg.false_alarm_rate) if len(stats) > 1 else cfg.false_alarm_rate
         thresholds = [threshold([x], q) for x in pooled]
@@ -345,7 +349,7 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())
     if total is not None:
         count = sum(len(E.episodes(f, cfg.merge_gap, cfg.min_duration)) for f in flags)
-        cal.false_alarms = E.FalseAlarms.of(count, total, cfg.false_alarms_per_day)
+        cal.false_alarms = E.FalseAlarms.of(count, total, cfg.false_alarms_per_day, margin=margin)
     return cal
 
 
