@@ -130,14 +130,15 @@ def normal_hours(run: tradeoff.Run, warmup: int) -> float:
     return max(0.0, end - run.t_s[min(warmup, len(run.t_s) - 1)]) / 3600.0
 
 
-def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], warmup: int,
-               mcfg) -> dict[str, list[dict]]:
-    """``tradeoff.targets`` of each world-model detector (``WM``) at budget ``at``, against the classical ones:
+def targets_at(budgets: list[float], at: float, rows, cals, judged, day_bound: dict[str, dict], warmup: int,
+               mcfg, goal: float | None = None) -> dict[str, list[dict]]:
+    """``tradeoff.targets`` of each world-model detector (``WM``) at budget ``at`` (one of ``budgets``; the
+    held-out false alarms judged against ``goal`` where ``at`` is a margin below it), against the classical ones:
     the stuck valve judged on its runs whose bound at that budget flags at least half their post-onset samples; per
     kind the share of runs whose bound reaches 1/2 within the deadline."""
     sv = [r for r in judged if r.name in day_bound and r.kind == "stuck_valve"
           and day_bound[r.name]["post_flagged"] >= 0.5 * max(1, day_bound[r.name]["post_samples"])]
-    k = list(args.budgets).index(at)
+    k = list(budgets).index(at)
     detectable = {d: tradeoff.judge(sv, {d: [cals[d][k]]}, [at], warmup, mcfg.merge_gap, mcfg.min_duration)
                   if sv else [] for d in WM}
     reachable = {}
@@ -145,7 +146,7 @@ def targets_at(args, at: float, rows, cals, judged, day_bound: dict[str, dict], 
         these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
                                          <= outcomes.DEADLINE_S.get(kind, math.inf) for d in these]))
-    return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable) for d in WM}
+    return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable, goal) for d in WM}
 
 
 def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
@@ -175,8 +176,17 @@ def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judge
                 else:
                     judged.append(curve_run(p, r, describe, st))
     stats = {d: [[s[d][k] for s in cal_stats] for k in range(len(cal_stats[0][d]))] for d in CURVE}
-    cals = tradeoff.calibrate_detectors(stats, hours, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
-    rows = tradeoff.judge(judged, cals, args.budgets, w, mcfg.merge_gap, mcfg.min_duration)
+    at = min(args.budgets, key=lambda b: abs(math.log(b)))
+    budgets, margins = list(args.budgets), {}  # confidence -> the budget below ``at`` that it calibrates to
+    for p in args.held_out_confidence:
+        try:
+            margins[p] = round(E.margin_rate(at, p, hours, args.heldout_hours), 4)
+        except ValueError as exc:  # too few held-out hours for the target to allow one episode
+            print(f"no margin for held-out confidence {p:g}: {exc}")
+            continue
+        budgets += [] if margins[p] in budgets else [margins[p]]
+    cals = tradeoff.calibrate_detectors(stats, hours, budgets, w, mcfg.merge_gap, mcfg.min_duration)
+    rows = tradeoff.judge(judged, cals, budgets, w, mcfg.merge_gap, mcfg.min_duration)
     held = sum(normal_hours(r, w) for r in judged)
     faults = sum(r.onset_s is not None for r in judged)
     text = [f"trade-off: thresholds calibrated on {len(cal_stats)} normal runs ({hours:.0f} h after the warm-ups), "
@@ -185,21 +195,28 @@ def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judge
             f"{mcfg.min_duration} step(s) long; * marks a rate whose 95 % upper bound is over twice the budget",
             "share detected within the deadline, % / median delay, min (- where more than half are missed):",
             tradeoff.markdown(rows)]
-    at = min(args.budgets, key=lambda b: abs(math.log(b)))
     text.append(f"at {at:g} false alarm(s) per day: the world model's detectors against the best of "
                 f"{', '.join(CLASSICAL)}")
     for kind in tradeoff.kinds_of(rows):
         ours = "".join(f" {d} {tradeoff._cell(tradeoff.best(rows, at, kind, [d])):>12}" for d in WM)
         ref = tradeoff.best(rows, at, kind, list(CLASSICAL))
         text.append(f"  {kind:<16}{ours}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
-    goals = targets_at(args, at, rows, cals, judged, day_bound, w, mcfg)
+    goals = targets_at(budgets, at, rows, cals, judged, day_bound, w, mcfg)
     for d in WM:
         text += [f"targets at {at:g} false alarm(s) per day ({d}); bound: the share of runs in which a detector "
                  f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a "
                  f"day", *tradeoff.format_targets(goals[d])]
+    margin_goals = {}
+    for p, b in margins.items():
+        margin_goals[str(p)] = {"calibrated_per_day": b, "targets": targets_at(budgets, b, rows, cals, judged,
+                                                                              day_bound, w, mcfg, goal=at)}
+        for d in WM:
+            text += [f"targets at {at:g} false alarm(s) per day, calibrated at {b:g} (held-out confidence {p:g}; "
+                     f"{d})", *tradeoff.format_targets(margin_goals[str(p)]["targets"][d])]
     tradeoff.write_csv(out / "fault_curve.csv", rows)
-    write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "calibration_runs": len(cal_stats),
-                                          "calibration_hours": hours, "heldout_hours": held, "budgets": list(args.budgets),
+    write_json(out / "fault_curve.json", {"rows": rows, "targets": goals, "margin_targets": margin_goals,
+                                          "calibration_runs": len(cal_stats), "calibration_hours": hours,
+                                          "heldout_hours": held, "budgets": budgets,
                                           "merge_gap": mcfg.merge_gap, "min_duration": mcfg.min_duration})
     tradeoff.write_png(out / "fault_curve.png", rows,
                        f"reactor: detection against false alarms per day (calibrated on {hours:.0f} normal hours, "
@@ -263,12 +280,17 @@ def main() -> None:
     ap.add_argument("--heldout-hours", type=float, default=200.0,
                     help="held-out normal operation that measures the curve's false alarms, hours (200: the targets' "
                          "least)")
+    ap.add_argument("--held-out-confidence", nargs="*", type=float, default=[0.8, 0.9], metavar="P",
+                    help="also the targets with the monitor's margin: thresholds calibrated below 1 a day, so that "
+                         "--heldout-hours stay within it with probability P (0.8 0.9; none: leave them out)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     from worldmodel.results import add_flag, code, write_section
 
     add_flag(ap)
     args = ap.parse_args()
+    if any(not 0 < p < 1 for p in args.held_out_confidence):
+        ap.error("--held-out-confidence must be probabilities within (0, 1)")
     if any(not 0 < b < float("inf") for b in args.budgets):
         ap.error("--budgets must be positive numbers of alarm episodes per day")
     if args.calibration_runs == 1:

@@ -17,13 +17,21 @@ from pathlib import Path
 import numpy as np
 
 
-def load(out: Path, detector: str = "wm_surprise") -> dict:
+def load(out: Path, detector: str = "wm_surprise", confidence: float | None = None) -> dict:
     """{"seed", "steps", "targets" {name: target}} of one fault_detection.py folder, for ``detector`` (a folder
-    written before the targets were kept per detector has wm_surprise's alone)."""
+    written before the targets were kept per detector has wm_surprise's alone), with the thresholds calibrated at
+    the margin of held-out ``confidence`` (None: at the target)."""
     curve, tab = (json.loads((out / f).read_text()) for f in ("fault_curve.json", "fault_detection.json"))
     if "targets" not in curve:
         raise ValueError(f"{out}/fault_curve.json has no targets: rerun examples/fault_detection.py --reuse there")
     targets = curve["targets"]
+    if confidence is not None:
+        margins = curve.get("margin_targets", {})
+        if str(confidence) not in margins:
+            raise ValueError(f"{out}/fault_curve.json has no targets at held-out confidence {confidence:g} (it has "
+                             f"{', '.join(margins) or 'none'}): rerun examples/fault_detection.py --reuse "
+                             f"--held-out-confidence {confidence:g} there")
+        targets = margins[str(confidence)]["targets"]
     if isinstance(targets, dict):
         if detector not in targets:
             raise ValueError(f"{out}/fault_curve.json has no targets of {detector} (it has {', '.join(targets)})")
@@ -60,20 +68,25 @@ def main() -> None:
     ap.add_argument("--detector", default="wm_surprise",
                     help="whose targets: a world-model detector of fault_detection.py (wm_surprise, wm_cusum, "
                          "wm_combined)")
+    ap.add_argument("--held-out-confidence", type=float, default=None, metavar="P",
+                    help="the targets with the thresholds calibrated at the margin of held-out confidence P")
     from worldmodel.results import add_flag, write_section
 
     add_flag(ap)
     args = ap.parse_args()
     try:
-        runs = [load(o, args.detector) for o in args.outs]
+        runs = [load(o, args.detector, args.held_out_confidence) for o in args.outs]
     except (OSError, ValueError, KeyError) as exc:
         sys.exit(f"fault_detection_seeds: error: {exc}")
     text = summary(runs)
     print(text)
     if args.results:
         seeds = ", ".join(str(r["seed"]) for r in runs)
-        body = (f"The targets of {args.detector} at 1 false alarm a day over training seeds {seeds} (✗: missed); a "
-                f"median-delay ratio is '-' where the best classical detector (named beside it) misses more than half the runs "
+        margin = "" if args.held_out_confidence is None else \
+            f", calibrated at the margin of held-out confidence {args.held_out_confidence:g}"
+        body = (f"The targets of {args.detector} at 1 false alarm a day{margin} over training seeds {seeds} (✗: "
+                f"missed); a median-delay ratio is '-' where the best classical detector (named beside it) misses "
+                f"more than half the runs "
                 f"(met where the monitor does not). Each seed's tables are in its fault-detection sections.\n\n" + text)
         print(f"wrote section fault-detection-seeds of {write_section('fault-detection-seeds', body, args.results)}")
 

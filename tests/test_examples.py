@@ -36,9 +36,11 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
         rows = list(csv.DictReader(f))
     dets = ["wm_surprise", "wm_cusum", "wm_combined", "ekf_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"]
     budgets = [0.1, 0.3, 1, 3, 10, 30, 100]
+    curve = json.loads((out / "fault_curve.json").read_text())
     assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
         (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
-    curve = json.loads((out / "fault_curve.json").read_text())
+    assert curve["budgets"] == budgets and curve["margin_targets"] == {}  # 2 held-out hours allow no episode at 1
+    assert "no margin for held-out confidence 0.8" in res.stdout
     assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
     assert set(curve["targets"]) == {"wm_surprise", "wm_cusum", "wm_combined"}  # each world-model candidate's
     goals = {t["name"]: t for t in curve["targets"]["wm_cusum"]}  # at 1 a day, on 2 held-out hours: short of 200

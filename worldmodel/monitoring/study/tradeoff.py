@@ -139,25 +139,29 @@ def _row(rows: list[dict], detector: str, budget: float, kind: str | None = None
 
 
 def targets(rows: list[dict], budget: float, detector: str, among: list[str], min_hours: float = 200.0,
-            detectable: list[dict] | None = None, reachable: dict[str, float] | None = None) -> list[dict]:
+            detectable: list[dict] | None = None, reachable: dict[str, float] | None = None,
+            goal: float | None = None) -> list[dict]:
     """The targets at one budget for ``detector``: on at least ``min_hours`` of held-out normal operation at most
     ``budget`` false alarm episodes a day, the upper 95 % bound at most twice that; per fault kind a share within
     the deadline of at least ``detection.TARGET_FDR`` (the stuck valve's over the rows ``detectable``: ``judge`` on
     its runs whose detectability bound can flag at least half their post-onset samples); a median delay at most
     half the best of ``among``'s (met where that best misses more than half and ``detector`` does not).
-    ``reachable``: per kind, the share of runs whose detectability bound reaches 1/2 within the deadline.
+    ``reachable``: per kind, the share of runs whose detectability bound reaches 1/2 within the deadline. goal:
+    the false alarms a day the held-out rate is judged against, where the thresholds were calibrated below it at
+    ``budget`` (a margin, ``episodes.margin_rate``); None: the budget itself.
 
     Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None; a delay target
     also has "reference", the best classical detector)."""
     r0 = _row(rows, detector, budget)
     reachable = reachable or {}
+    goal = budget if goal is None else goal
     per_day, high, hours = r0["heldout_per_day"], r0["heldout_ci_high"], r0["heldout_hours"]
     out = [{"name": "held-out normal hours", "value": hours, "target": f">= {min_hours:g}",
             "met": hours >= min_hours, "bound": None},
-           {"name": "false alarms / day", "value": per_day, "target": f"<= {budget:g}",
-            "met": per_day is not None and per_day <= budget, "bound": None},
-           {"name": "false alarms / day, upper 95 %", "value": high, "target": f"<= {2 * budget:g}",
-            "met": high is not None and high <= 2 * budget, "bound": None}]
+           {"name": "false alarms / day", "value": per_day, "target": f"<= {goal:g}",
+            "met": per_day is not None and per_day <= goal, "bound": None},
+           {"name": "false alarms / day, upper 95 %", "value": high, "target": f"<= {2 * goal:g}",
+            "met": high is not None and high <= 2 * goal, "bound": None}]
     for kind in kinds_of(rows):
         goal, row = D.TARGET_FDR.get(kind), _row(rows, detector, budget, kind)
         if goal is None or row is None:

@@ -1,0 +1,24 @@
+"""``tradeoff.targets`` with a margin: thresholds calibrated below the goal, the held-out rate judged against the goal."""
+
+from worldmodel.monitoring.study import tradeoff
+
+
+def _row(budget, per_day, high, kind=None, within=None, delay=None, detector="wm"):
+    return {"detector": detector, "budget_per_day": budget, "kind": kind, "heldout_per_day": per_day,
+            "heldout_ci_high": high, "heldout_hours": 250.0, "within_deadline": within, "median_delay_s": delay,
+            "deadline_s": 120.0, "runs": 8, "detected": 8, "saturated": False}
+
+
+def test_a_margin_is_judged_against_the_goal_not_the_budget_it_calibrated_at():
+    rows = []
+    for det, delay in (("wm", 30.0), ("pca", 100.0)):
+        for b, per_day, high in ((0.48, 0.7, 1.6), (1.0, 1.3, 2.4)):
+            rows += [_row(b, per_day, high, detector=det),
+                     _row(b, per_day, high, "sensor_bias", 0.97, delay, detector=det)]
+    plain = {t["name"]: t for t in tradeoff.targets(rows, 1.0, "wm", ["pca"])}
+    assert not plain["false alarms / day"]["met"] and not plain["false alarms / day, upper 95 %"]["met"]
+    margin = {t["name"]: t for t in tradeoff.targets(rows, 0.48, "wm", ["pca"], goal=1.0)}
+    assert margin["false alarms / day"]["value"] == 0.7 and margin["false alarms / day"]["met"]
+    assert margin["false alarms / day"]["target"] == "<= 1" and margin["false alarms / day, upper 95 %"]["met"]
+    strict = {t["name"]: t for t in tradeoff.targets(rows, 0.48, "wm", ["pca"])}  # judged at its own budget
+    assert not strict["false alarms / day"]["met"]
