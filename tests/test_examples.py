@@ -40,6 +40,9 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
         (d, float(b), k) for d in dets for b in budgets for k in ("cooling_failure", "sensor_bias"))
     assert curve["budgets"] == budgets and curve["margin_targets"] == {}  # 2 held-out hours allow no episode at 1
+    mags = {(r["kind"], r["magnitude"]) for r in curve["by_magnitude"]}  # one row per kind and magnitude
+    assert len(mags) == len(curve["by_magnitude"]) and {k for k, _ in mags} == {"cooling_failure", "sensor_bias"}
+    assert all(0 <= r["bound"] <= 1 and {"wm_surprise", "ekf_cusum"} <= set(r) for r in curve["by_magnitude"])
     assert "no margin for held-out confidence 0.8" in res.stdout
     assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
     assert set(curve["targets"]) == {"wm_surprise", "wm_cusum", "wm_combined"}  # each world-model candidate's

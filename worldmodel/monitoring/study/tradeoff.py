@@ -82,9 +82,9 @@ def alarms(flag: np.ndarray, t_s: np.ndarray, merge_gap: int, min_duration: int 
 
 
 def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, merge_gap: int,
-          min_duration: int = 1, deadlines: dict[str, float] | None = None) -> list[dict]:
+          min_duration: int = 1, deadlines: dict[str, float] | None = None, by_magnitude: bool = False) -> list[dict]:
     """The table (``COLUMNS``): every detector of ``cals`` (``calibrate_detectors``) at every budget on the judged
-    runs."""
+    runs; per fault kind, or with ``by_magnitude`` per "kind:magnitude"."""
     rows = []
     for det, per_budget in cals.items():
         for r, cal in zip(budgets, per_budget):
@@ -101,7 +101,7 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
                     "heldout_ci_low": fa["per_day_ci"][0], "heldout_ci_high": fa["per_day_ci"][1],
                     "heldout_enough": fa["hours"] > 0 and E.enough_data(fa["episodes"], fa["hours"], r)}
             for kind, f in summary["faults"].items():
-                if ":" not in kind:  # per kind; the magnitudes stay in the JSON of the table
+                if (":" in kind) == by_magnitude:
                     rows.append({**head, "kind": kind, "runs": f["runs"], "detected": f["detected"],
                                  "deadline_s": f["deadline_s"], "within_deadline": f["within_deadline"],
                                  "median_delay_s": f["median_delay_s"], "p90_delay_s": f["p90_delay_s"]})
