@@ -381,28 +381,39 @@ def main() -> None:
     val_ekf = ekf.run_innovations([(e.obs, e.action) for e in progress.bar(val, desc="ekf")])
     ekf_cusum = innovation.fit(val_ekf, fields, args.cusum_k, mcfg.shift_components, args.warmup,
                                [e.obs for e in val])
+    cusums = {"wm_cusum": (wm_cusum, [innovations(t, cal) for t in val_traces]),
+              "arx_cusum": (arx_cusum, [arx.innovations(e.obs, e.action) for e in val]),
+              "ekf_cusum": (ekf_cusum, val_ekf)}
+    for model_, nus in cusums.values():  # the per-sample table's h_j: each feature's own quantile
+        feats = [innovation.feature_statistics(model_, nu, args.warmup) for nu in nus]
+        model_.threshold = np.array([max(threshold([f[j] for f in feats], args.false_alarm_rate, args.warmup), 1e-9)
+                                     for j in range(len(model_.center))])
 
     def statistics(obs, act, trace, ekf_nu) -> dict[str, np.ndarray]:
+        """Every detector's statistic (T,) of one run; under "_features" the CUSUM detectors' per-feature
+        statistics, which the curve calibrates at one quantile level."""
+        nus = {"wm_cusum": innovations(trace, cal), "arx_cusum": arx.innovations(obs, act), "ekf_cusum": ekf_nu}
         stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
                  "arx_residual": arx.statistics(obs, act)["residual"],
-                 "wm_cusum": innovation.statistic(wm_cusum, innovations(trace, cal), args.warmup),
-                 "arx_cusum": innovation.statistic(arx_cusum, arx.innovations(obs, act), args.warmup),
-                 "ekf_cusum": innovation.statistic(ekf_cusum, ekf_nu, args.warmup)}
+                 **{d: innovation.statistic(cusums[d][0], nu, args.warmup) for d, nu in nus.items()},
+                 "_features": {d: innovation.feature_statistics(cusums[d][0], nu, args.warmup)
+                               for d, nu in nus.items()}}
         stats.update({f"pca_{k}": v for k, v in pca.statistics(obs, act).items()})
         stats.update({f"dpca_{k}": v for k, v in dpca.statistics(obs, act).items()})
         return stats
 
     def stats_of(stats: dict, trace) -> dict[str, list[np.ndarray]]:
         surprise = wm_statistics(trace, cal, fields)
-        return {"wm_surprise": surprise, "wm_combined": surprise + [stats["wm_cusum"]],
-                **{d: [stats[d]] for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
+        feats = stats["_features"]
+        return {"wm_surprise": surprise, "wm_combined": surprise + feats["wm_cusum"],
+                **{d: feats.get(d, [stats.get(d)]) for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
 
     val_stats = [statistics(e.obs, e.action, t, nu) for e, t, nu in zip(val, val_traces, val_ekf)]
     cal_stats = [] if args.no_curve else [stats_of(s, t) for s, t in zip(val_stats, val_traces)]
     del val_traces
     thresholds = {d: threshold([s[d] for s in val_stats], args.false_alarm_rate, args.warmup)
-                  for d in val_stats[0]}
+                  for d in val_stats[0] if not d.startswith("_")}
     thresholds["wm_surprise"] = cal.threshold  # the same quantile, as the monitor stores it
     results: dict[str, list[dict]] = {d: [] for d in thresholds}
     test = paths["normal-test"] + paths["faults"]
@@ -421,7 +432,7 @@ def main() -> None:
                                                            tradeoff.budget_rate(at, rec.sample_period_s))
         trace = trace_run(model, obs, act, mcfg)
         stats = statistics(obs, act, trace, ekf_nus[path])
-        for d, stat in stats.items():
+        for d, stat in ((d, v) for d, v in stats.items() if not d.startswith("_")):
             results[d].append(detection.run_metrics(E.flagged(stat, thresholds[d], args.warmup), sc,
                                                     args.warmup))
         if not args.no_curve:

@@ -13,10 +13,14 @@ given in-control run length, Lorden 1971), run on each feature in both direction
                                                          robust scale on normal runs
     S+_t = max(0, S+_{t-1} + x_t - k)                   the upward CUSUM, 0 during the warm-up
     S-_t = max(0, S-_{t-1} - x_t - k)                   the downward one
-    c_t  = max_j max(S+_j,t, S-_j,t)                    the statistic; its field: the one whose feature holds it
+    c_t  = max_j max(S+_j,t, S-_j,t) / h_j              the statistic; its field: the one whose feature holds it
 
-A missing reading (NaN) counts as no evidence (x = 0). The threshold on c_t is set like every other statistic of the
-monitor (``episodes.calibrate_level``). Shapes: T steps, O columns, d features, F fields.
+Every feature has its own threshold h_j, all at one quantile level of their values on normal runs, set with the
+monitor's other statistics (``episodes.calibrate_level``): so c_t > 1 exactly where some feature's CUSUM passes
+its own. One threshold over all readings would be set by the reading whose normal excursions are largest (on the
+reactor, the pressure in a runaway, hundreds of its standard deviations) and bury a coolant reading's fault.
+Before calibration h_j = 1. A missing reading (NaN) counts as no evidence (x = 0). Shapes: T steps, O columns, d
+features, F fields.
 """
 
 from __future__ import annotations
@@ -52,29 +56,39 @@ class CusumModel:
     """(d,) its robust scale (1.4826 x median absolute deviation)."""
     feature_field: np.ndarray
     """(d,) index of the field each feature comes from."""
+    threshold: np.ndarray | None = None
+    """(d,) h_j, each feature's threshold (None: 1, before calibration)."""
+
+    @property
+    def h(self) -> np.ndarray:
+        return np.ones(len(self.center)) if self.threshold is None else self.threshold
 
     def features(self, nu: np.ndarray) -> np.ndarray:
         """(T, d) standardised features of innovations nu (T, O); a missing (NaN) column counts as 0."""
         return (np.nan_to_num(np.asarray(nu, np.float64)) @ self.basis - self.center) / self.scale
 
     def field_scores(self, states: np.ndarray, fields: int) -> np.ndarray:
-        """(T, F): each field's largest CUSUM (0 for a field without features)."""
+        """(T, F): each field's largest CUSUM over its threshold, from states (T, d) (0 for a field without
+        features): over 1 where that field's CUSUM passed its own threshold."""
+        ratio = states / self.h
         out = np.zeros((len(states), fields))
         for f in range(fields):
             cols = self.feature_field == f
             if cols.any():
-                out[:, f] = states[:, cols].max(1)
+                out[:, f] = ratio[:, cols].max(1)
         return out
 
     def to_dict(self) -> dict:
         return {"k": self.k, "basis": self.basis.tolist(), "center": self.center.tolist(),
-                "scale": self.scale.tolist(), "feature_field": self.feature_field.tolist()}
+                "scale": self.scale.tolist(), "feature_field": self.feature_field.tolist(),
+                "threshold": None if self.threshold is None else self.threshold.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "CusumModel":
         center = np.asarray(d["center"], np.float64)
         return cls(float(d["k"]), np.asarray(d["basis"], np.float64).reshape(-1, len(center)), center,
-                   np.asarray(d["scale"], np.float64), np.asarray(d["feature_field"], np.int64))
+                   np.asarray(d["scale"], np.float64), np.asarray(d["feature_field"], np.int64),
+                   None if d.get("threshold") is None else np.asarray(d["threshold"], np.float64))
 
 
 class CusumTracker:
@@ -87,7 +101,7 @@ class CusumTracker:
         self.t = 0
 
     def states(self, nu: np.ndarray) -> np.ndarray:
-        """(n, d) max(S+, S-) of every feature after each of n more innovations (n, O)."""
+        """(n, d) max(S+, S-) of every feature after each of n more innovations (n, O) (not over h_j)."""
         x = self.model.features(nu)
         out = np.empty_like(x)
         k = self.model.k
@@ -104,7 +118,7 @@ class CusumTracker:
 
     def update(self, nu: np.ndarray) -> np.ndarray:
         """c (n,) for n more innovations (n, O)."""
-        return self.states(nu).max(1)
+        return (self.states(nu) / self.model.h).max(1)
 
 
 def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOWANCE, components: int = 2,
@@ -128,3 +142,9 @@ def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOW
 def statistic(model: CusumModel, nu: np.ndarray, warmup: int) -> np.ndarray:
     """c (T,) of one whole run's innovations (T, O): what ``CusumTracker`` gives step by step."""
     return CusumTracker(model, warmup).update(nu)
+
+
+def feature_statistics(model: CusumModel, nu: np.ndarray, warmup: int) -> list[np.ndarray]:
+    """Each feature's CUSUM max(S+, S-) (T,) of one whole run's innovations (T, O): the d statistics whose
+    thresholds calibration sets at one quantile level."""
+    return list(CusumTracker(model, warmup).states(nu).T)

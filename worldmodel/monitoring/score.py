@@ -204,11 +204,11 @@ def innovations(trace: Trace, cal: Calibration) -> np.ndarray:
 
 
 def cusum_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
-    """(c (n,) or None, each field's largest CUSUM (n, F), NaN without the innovation term) from the CUSUM
-    states (n, d) (``innovation.CusumTracker.states``)."""
+    """(c (n,) or None, each field's largest CUSUM over its threshold (n, F), NaN without the innovation term) from
+    the CUSUM states (n, d) (``innovation.CusumTracker.states``)."""
     if states is None:
         return None, np.full((n, len(cal.fields)), np.nan)
-    return states.max(1), cal.cusum.field_scores(states, len(cal.fields))
+    return (states / cal.cusum.h).max(1), cal.cusum.field_scores(states, len(cal.fields))
 
 
 def shift_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
@@ -311,7 +311,7 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     center, scale = robust_center_scale(x)
     cal.score_mean, cal.score_std = float(center), float(scale)
     s_runs = [smooth(standardised(t, cal, fields)[0], cfg) for t in body]
-    both, g_runs, c_runs = _surprise_terms(cfg), None, None
+    both, g_runs, c_feats = _surprise_terms(cfg), None, []
     if "shift" in cfg.terms:
         resids = [corrected(t, gain) for t in body]
         cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
@@ -319,9 +319,11 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     if "innovation" in cfg.terms:
         nus = [innovations(t, cal) for t in body]
         cal.cusum = I.fit(nus, fields, cfg.innovation_k, cfg.shift_components, w, [t.pred for t in body])
-        c_runs = [I.statistic(cal.cusum, nu, w) for nu in nus]
-    seq = [r for r in (g_runs, c_runs) if r is not None]  # the statistics with thresholds of their own
-    stats = ([s_runs] if both or not seq else []) + seq
+        per_run = [I.feature_statistics(cal.cusum, nu, w) for nu in nus]
+        c_feats = [[f[j] for f in per_run] for j in range(len(cal.cusum.center))]  # per feature, per run
+    seq = ([g_runs] if g_runs is not None else []) + c_feats  # the statistics with thresholds of their own
+    with_s = both or not seq
+    stats = ([s_runs] if with_s else []) + seq
     pooled = [np.concatenate([r[w:] for r in st]) for st in stats]
     total = None if hours is None else float(sum(hours[i] for i in keep))
     margin = None
@@ -334,16 +336,27 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     else:
         q = _joint_rate(pooled, cfg.false_alarm_rate) if len(stats) > 1 else cfg.false_alarm_rate
         thresholds = [threshold([x], q) for x in pooled]
-    # the reported score's threshold is the first statistic's; the others are lifted onto its scale
-    cal.threshold = thresholds[0]
-    scale = robust_center_scale(pooled[0])[1]
-    rest = iter(zip(thresholds[len(stats) - len(seq):], pooled[len(stats) - len(seq):]))
+    # every statistic at one quantile level; the reported score's threshold is the smoothed score's, or the first
+    # sequential statistic's, and the others are lifted onto its scale
+    given = iter(thresholds)
+    reference = []  # (its threshold, its pooled values)
+    if with_s:
+        reference.append((next(given), pooled[0]))
     if g_runs is not None:
-        cal.shift_threshold, x = next(rest)
-        cal.shift_gain = float(scale / robust_center_scale(x)[1])
-    if c_runs is not None:
-        cal.cusum_threshold, x = next(rest)
-        cal.cusum_gain = float(scale / robust_center_scale(x)[1])
+        cal.shift_threshold = next(given)
+        g_pooled = np.concatenate([r[w:] for r in g_runs])
+        reference.append((cal.shift_threshold, g_pooled))
+    if c_feats:
+        cal.cusum.threshold = np.maximum(np.asarray([next(given) for _ in c_feats], np.float64), 1e-9)
+        cal.cusum_threshold = 1.0  # c = max_j S_j / h_j passes 1 where a feature passes its own threshold
+        c_pooled = np.concatenate([I.statistic(cal.cusum, nu, w)[w:] for nu in nus])
+        reference.append((1.0, c_pooled))
+    cal.threshold, ref = reference[0]
+    scale = robust_center_scale(ref)[1]
+    if g_runs is not None:
+        cal.shift_gain = float(scale / robust_center_scale(g_pooled)[1])
+    if c_feats:
+        cal.cusum_gain = float(scale / robust_center_scale(c_pooled)[1])
     flags = [E.flagged(r, t, w) for st, t in zip(stats, thresholds) for r in st]
     flags = [np.logical_or.reduce(flags[i::len(body)]) for i in range(len(body))]
     cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())

@@ -9,7 +9,8 @@ State (10,), every run filtered at once (N runs of one length):
 
     x = (Ca, Cb mol/L, T, Tj K, Tf K, Caf mol/L, kf, uf, b0, b1 AU)
 
-    Ca .. Tj   the four-state model, integrated over each sample interval (RK4, ``SUBSTEPS`` steps) under the
+    Ca .. Tj   the four-state model, integrated over each sample interval (RK4, ``SUBSTEPS`` steps or more where
+               the reaction runs fast) under the
                commanded coolant input a_k (the action), held over [t_k, t_k+1), and the nominal coolant flow
     Tf, Caf    the feed's Ornstein-Uhlenbeck walks around their nominal values (their sigma and tau)
     kf, uf     the k0 and UA multipliers, Ornstein-Uhlenbeck approximations of the catalyst spikes and mixing
@@ -27,13 +28,17 @@ first readings). Shapes: N runs, T steps, O columns (the model's), n = 10 states
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from plants.reactor import cstr, sensors as Sensors
 from plants.reactor.recording import config_from_dict
 
 SUBSTEPS = 20
-"""RK4 steps per sample interval: 0.005 min at the default 0.1 min, stable up to the runaway's fastest modes."""
+"""RK4 steps per sample interval at least: 0.005 min at the default 0.1 min."""
+MAX_SUBSTEPS = 2000
+"""At most, in a runaway (``ReactorEKF.substeps``)."""
 N_STATE = 10
 
 
@@ -44,6 +49,20 @@ def _jump_ou(rate_per_min: float, size_max: float, duration_min: float) -> tuple
     e_u, e_u2 = 0.65, (1 - 0.3 ** 3) / (3 * 0.7)
     return rate_per_min * size_max * e_u * duration_min, rate_per_min * size_max ** 2 * e_u2 * duration_min / 2, \
         duration_min
+
+
+def _inverse(A: np.ndarray) -> np.ndarray:
+    """(N, n, n) inverses of a batch of symmetric matrices; one that is singular or not finite gives NaN."""
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        out = np.full_like(A, np.nan)
+        for i, a in enumerate(A):
+            try:
+                out[i] = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
 
 class ReactorEKF:
@@ -94,12 +113,24 @@ class ReactorEKF:
         """d(Ca, Cb, T, Tj)/dt (4, m) of states x (10, m) under coolant inlet Tc (m,): ``cstr.rhs``."""
         return cstr.rhs(x[:4], self.p, Tc, self.p.qc_L_per_min, x[4], x[5], x[6], x[7])
 
-    def step(self, x: np.ndarray, Tc: np.ndarray) -> np.ndarray:
-        """The state (10, m) one sample interval on, under Tc (m,) held: RK4 for the physics, the walks' means."""
-        h = self.dt / SUBSTEPS
+    def substeps(self, x: np.ndarray) -> int:
+        """RK4 steps for the next interval: ``SUBSTEPS``, more where the reaction is fast (a runaway: the
+        concentration's rate D + k(T) sets the stiffness; RK4 is stable to |lambda| h < 2.78)."""
+        p = self.p
+        with np.errstate(all="ignore"):
+            k = p.k0_per_min * np.abs(x[6]) * np.exp(-p.E_over_R_K / np.clip(x[2], 200.0, None))
+            fast = np.nanmax(np.concatenate([[0.0], (p.dilution_per_min + k) * 2.0]))
+        return int(min(MAX_SUBSTEPS, max(SUBSTEPS, math.ceil(self.dt * fast / 2.0)))) if math.isfinite(fast) \
+            else SUBSTEPS
+
+    def step(self, x: np.ndarray, Tc: np.ndarray, n: int | None = None) -> np.ndarray:
+        """The state (10, m) one sample interval on, under Tc (m,) held: RK4 in n steps (None: ``substeps``) for
+        the physics, the walks' means."""
+        n = self.substeps(x) if n is None else n
+        h = self.dt / n
         y = x[:4].copy()
         rest = x[4:]
-        for _ in range(SUBSTEPS):
+        for _ in range(n):
             k1 = self._rhs(np.concatenate([y, rest]), Tc)
             k2 = self._rhs(np.concatenate([y + h / 2 * k1, rest]), Tc)
             k3 = self._rhs(np.concatenate([y + h / 2 * k2, rest]), Tc)
@@ -137,13 +168,13 @@ class ReactorEKF:
         H[:, a, 9] = 0.5 * self.slope
         return H
 
-    def _F(self, x: np.ndarray, Tc: np.ndarray, nxt: np.ndarray) -> np.ndarray:
-        """(N, 10, 10) forward-difference Jacobian of ``step`` at x (10, N), nxt = step(x)."""
+    def _F(self, x: np.ndarray, Tc: np.ndarray, nxt: np.ndarray, n: int) -> np.ndarray:
+        """(N, 10, 10) forward-difference Jacobian of ``step`` in n RK4 steps at x (10, N), nxt = step(x, Tc, n)."""
         N = x.shape[1]
         eps = np.array([1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
         pert = np.repeat(x[:, None, :], N_STATE, 1)  # (10, 10 perturbed, N)
         pert[np.arange(N_STATE), np.arange(N_STATE)] += eps[:, None]
-        moved = self.step(pert.reshape(N_STATE, -1), np.tile(Tc, N_STATE)).reshape(N_STATE, N_STATE, N)
+        moved = self.step(pert.reshape(N_STATE, -1), np.tile(Tc, N_STATE), n).reshape(N_STATE, N_STATE, N)
         return np.transpose((moved - nxt[:, None, :]) / eps[None, :, None], (2, 0, 1))
 
     # --- the filter --------------------------------------------------------------------------------------------
@@ -164,7 +195,10 @@ class ReactorEKF:
     def innovations(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """(N, T, O) normalised innovations of N runs' readings obs (N, T, O) under their actions (N, T, 1)
         (the commanded coolant inlet, K); NaN at step 0, and where the filter's state is no longer finite."""
-        obs, action = np.asarray(obs, np.float64), np.asarray(action, np.float64)[..., 0]
+        with np.errstate(all="ignore"):  # a diverging run's overflow is caught below, per run
+            return self._innovations(np.asarray(obs, np.float64), np.asarray(action, np.float64)[..., 0])
+
+    def _innovations(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         N, T, _ = obs.shape
         out = np.full((N, T, self.O), np.nan)
         x, P = self._start(obs[:, 0])
@@ -172,8 +206,9 @@ class ReactorEKF:
         flow, inlet = self.col["coolant_flow_L_per_min"], self.col["coolant_inlet_K"]
         for k in range(1, T):
             Tc = action[:, k - 1]
-            nxt = self.step(x, Tc)
-            F = self._F(x, Tc, nxt)
+            n = self.substeps(x)
+            nxt = self.step(x, Tc, n)
+            F = self._F(x, Tc, nxt, n)
             P = F @ P @ np.transpose(F, (0, 2, 1)) + self.Q
             x = nxt
             H = self._H(x)
@@ -183,13 +218,15 @@ class ReactorEKF:
             resid = obs[:, k] - pred
             S = np.einsum("noi,nij,noj->no", H, P, H) + self.R
             out[:, k] = resid / np.sqrt(S)
-            ok = np.isfinite(resid).all(1) & np.isfinite(x).all(0)
-            info = np.linalg.inv(P[ok]) + np.einsum("noi,o,noj->nij", H[ok], Rinv, H[ok])
-            P_post = np.linalg.inv(info)
+            alive = np.isfinite(x).all(0) & np.isfinite(P).all((1, 2))
+            ok = alive & np.isfinite(resid).all(1)
+            P_post = _inverse(_inverse(P[ok]) + np.einsum("noi,o,noj->nij", H[ok], Rinv, H[ok]))
             gain = np.einsum("nij,noj->nio", P_post, H[ok]) * Rinv  # (n_ok, 10, O)
             x[:, ok] = x[:, ok] + np.einsum("nio,no->in", gain, resid[ok])
             P[ok] = 0.5 * (P_post + np.transpose(P_post, (0, 2, 1)))
-            out[~np.isfinite(x).all(0), k] = np.nan
+            dead = ~(np.isfinite(x).all(0) & np.isfinite(P).all((1, 2)))  # diverged (a runaway past the model's
+            x[:, dead], P[dead] = np.nan, np.nan  # reach, say): no innovations from here on
+            out[dead, k] = np.nan
         return out
 
     def run_innovations(self, runs: list[tuple[np.ndarray, np.ndarray]], batch: int = 64) -> list[np.ndarray]:
