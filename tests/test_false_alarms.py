@@ -184,7 +184,9 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
     campaign.run_campaign(fault_cfg, tmp_path / "fault", runs=2, seed=5)
     out = tmp_path / "mon"
     args = ("monitor", ckpt, tmp_path / "fault", "--out", out, "--quiet", "--warmup", "20")
-    short = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "1")
+    # (without the innovation term: its per-reading CUSUMs count no episode in this hour, which is "enough")
+    short = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "1", "--terms", "kl", "nll",
+                       "shift")
     assert short.returncode == 1 and "--calibration-hours 4 or more" in short.stderr, short.stderr
     assert len(short.stderr.strip().splitlines()) == 1 and "monitor" not in checkpoint.load(ckpt)
     res = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "5")
@@ -286,8 +288,10 @@ def test_the_margin_calibrates_below_the_target_so_that_held_out_operation_stays
     r = E.margin_rate(1.0, 0.9, 200.0, 200.0)
     assert 0.4 < r < 0.55 and E.margin_rate(1.0, 0.8, 200.0, 200.0) > r
     assert E.margin_rate(1.0, 0.9, 2000.0, 200.0) > r  # a better-known threshold needs less margin
-    with pytest.raises(ValueError, match="allows 0 episode"):
+    with pytest.raises(E.MarginError, match="allows 0 episode"):
         E.margin_rate(0.1, 0.9, 200.0, 200.0)
+    with pytest.raises(E.MarginError, match="calibrate on more hours"):
+        E.margin_rate(1.0, 0.8, 5.0, 200.0)  # 5 h pin the threshold's rate down too loosely for 200 new hours
     rng = np.random.default_rng(0)
     true = rng.gamma(r * 200 / 24 + 0.5, 1.0, 200_000) / (200 / 24)
     held = rng.poisson(true * 200 / 24)

@@ -274,7 +274,10 @@ def obtain(model, state: dict, ckpt: Path, cfg: MonitorConfig, request: Request,
     for w in warnings:
         say("warning", w)
     progress = (bar or _no_bar)(len(episodes), "calibrate", "run")
-    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device, progress.update)
+    try:
+        cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device, progress.update)
+    except E.MarginError as exc:
+        raise DataError(f"{ckpt}: {exc}; the calibration was not stored") from None
     progress.close()
     if cal.false_alarms is not None and cal.false_alarms.enough is False:
         if not request.allow_short:

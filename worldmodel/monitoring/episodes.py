@@ -87,6 +87,10 @@ def rate_summary(count: int, hours: float, level: float = LEVEL) -> dict:
             "per_day": None if hours <= 0 else 24.0 * count / hours, "per_day_ci": [24.0 * lo, 24.0 * hi]}
 
 
+class MarginError(ValueError):
+    """No calibration rate gives the held-out confidence asked for."""
+
+
 def margin_rate(per_day: float, confidence: float, hours: float, held_out_hours: float) -> float:
     """The rate R' (per day) to calibrate at so that, on ``held_out_hours`` of new normal operation, the alarm
     episodes stay at most ``per_day`` a day with probability ``confidence``, for a threshold calibrated on ``hours``.
@@ -110,9 +114,10 @@ def margin_rate(per_day: float, confidence: float, hours: float, held_out_hours:
     if p(per_day) >= 0:
         return float(per_day)
     if p(1e-9 * per_day) < 0:
-        raise ValueError(f"no threshold keeps {held_out_hours:g} held-out hours at {per_day:g} false alarm(s) a day "
-                         f"with probability {confidence:g}: the target allows {allowed} episode(s) there; give "
-                         f"more held-out hours or a lower confidence")
+        raise MarginError(f"no threshold calibrated on {hours:.3g} h keeps {held_out_hours:.4g} new hours within "
+                          f"{per_day:g} false alarm(s) a day with probability {confidence:g} (the target allows "
+                          f"{allowed} episode(s) there): calibrate on more hours (--calibration-hours), or ask for a "
+                          f"lower --held-out-confidence")
     return float(brentq(p, 1e-9 * per_day, per_day, xtol=1e-6 * per_day))
 
 

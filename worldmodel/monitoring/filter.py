@@ -51,11 +51,13 @@ class MonitorConfig:
     floor: float = 0.02
     """Smallest predictive standard deviation per column, normalised units; calibration raises it per column to
     the residual scale left unexplained by the samples' spread on normal runs."""
-    terms: tuple[str, ...] = ("kl", "nll", "shift")
+    terms: tuple[str, ...] = ("kl", "nll", "shift", "innovation")
     """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood), 'shift' (the
     residuals' multivariate EWMA) and 'innovation' (each reading's normalised one-step innovation, Page's two-sided
     CUSUM per reading: ``innovation``); 'shift' and 'innovation' have thresholds of their own, all at one joint
-    rate; any non-empty subset."""
+    rate; any non-empty subset. The default, all four, was the trade-off curve's best on the tuning seed
+    (docs/results.md, "Fault detection"): at 1 false alarm a day it matched or beat the three without
+    'innovation' on every fault kind, with half their held-out false alarms."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
