@@ -146,7 +146,8 @@ def targets_at(budgets: list[float], at: float, rows, cals, judged, day_bound: d
         these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
                                          <= outcomes.DEADLINE_S.get(kind, math.inf) for d in these]))
-    return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable, goal) for d in WM}
+    return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable, goal,
+                                [c for c in CLASSICAL if c != "ekf_cusum"]) for d in WM}
 
 
 def magnitudes(budgets: list[float], at: float, cals, judged, day_bound: dict[str, dict], warmup: int,

@@ -22,3 +22,14 @@ def test_a_margin_is_judged_against_the_goal_not_the_budget_it_calibrated_at():
     assert margin["false alarms / day"]["target"] == "<= 1" and margin["false alarms / day, upper 95 %"]["met"]
     strict = {t["name"]: t for t in tradeoff.targets(rows, 0.48, "wm", ["pca"])}  # judged at its own budget
     assert not strict["false alarms / day"]["met"]
+
+
+def test_the_delay_is_also_compared_with_the_best_detector_that_learns_from_data_alone():
+    rows = []
+    for det, delay in (("wm", 30.0), ("ekf", 20.0), ("pca", 100.0)):
+        rows += [_row(1.0, 0.5, 1.2, detector=det), _row(1.0, 0.5, 1.2, "sensor_bias", 0.97, delay, detector=det)]
+    got = {t["name"]: t for t in tradeoff.targets(rows, 1.0, "wm", ["ekf", "pca"], data_driven=["pca"])}
+    physics = got["sensor_bias: median delay / best classical's"]
+    data = got["sensor_bias: median delay / best data-driven classical's"]
+    assert physics["reference"] == "ekf" and physics["value"] == 1.5 and not physics["met"]
+    assert data["reference"] == "pca" and data["value"] == 0.3 and data["met"]

@@ -140,7 +140,7 @@ def _row(rows: list[dict], detector: str, budget: float, kind: str | None = None
 
 def targets(rows: list[dict], budget: float, detector: str, among: list[str], min_hours: float = 200.0,
             detectable: list[dict] | None = None, reachable: dict[str, float] | None = None,
-            goal: float | None = None) -> list[dict]:
+            goal: float | None = None, data_driven: list[str] | None = None) -> list[dict]:
     """The targets at one budget for ``detector``: on at least ``min_hours`` of held-out normal operation at most
     ``budget`` false alarm episodes a day, the upper 95 % bound at most twice that; per fault kind a share within
     the deadline of at least ``detection.TARGET_FDR`` (the stuck valve's over the rows ``detectable``: ``judge`` on
@@ -148,20 +148,22 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
     half the best of ``among``'s (met where that best misses more than half and ``detector`` does not).
     ``reachable``: per kind, the share of runs whose detectability bound reaches 1/2 within the deadline. goal:
     the false alarms a day the held-out rate is judged against, where the thresholds were calibrated below it at
-    ``budget`` (a margin, ``episodes.margin_rate``); None: the budget itself.
+    ``budget`` (a margin, ``episodes.margin_rate``); None: the budget itself. data_driven: the detectors of
+    ``among`` that learn from data alone (not the plant's equations): the median delay is also compared with the
+    best of them (a reference row, "met" as the other).
 
     Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None; a delay target
     also has "reference", the best classical detector)."""
     r0 = _row(rows, detector, budget)
     reachable = reachable or {}
-    goal = budget if goal is None else goal
+    fa_goal = budget if goal is None else goal
     per_day, high, hours = r0["heldout_per_day"], r0["heldout_ci_high"], r0["heldout_hours"]
     out = [{"name": "held-out normal hours", "value": hours, "target": f">= {min_hours:g}",
             "met": hours >= min_hours, "bound": None},
-           {"name": "false alarms / day", "value": per_day, "target": f"<= {goal:g}",
-            "met": per_day is not None and per_day <= goal, "bound": None},
-           {"name": "false alarms / day, upper 95 %", "value": high, "target": f"<= {2 * goal:g}",
-            "met": high is not None and high <= 2 * goal, "bound": None}]
+           {"name": "false alarms / day", "value": per_day, "target": f"<= {fa_goal:g}",
+            "met": per_day is not None and per_day <= fa_goal, "bound": None},
+           {"name": "false alarms / day, upper 95 %", "value": high, "target": f"<= {2 * fa_goal:g}",
+            "met": high is not None and high <= 2 * fa_goal, "bound": None}]
     for kind in kinds_of(rows):
         goal, row = D.TARGET_FDR.get(kind), _row(rows, detector, budget, kind)
         if goal is None or row is None:
@@ -173,13 +175,16 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
         share = None if row is None else row["within_deadline"]
         out.append({"name": name, "value": share, "target": f">= {goal:g}", "met": share is None or share >= goal,
                     "bound": reachable.get(kind)})
-        ref = best(rows, budget, kind, among)
         mine = _row(rows, detector, budget, kind)["median_delay_s"]
-        theirs = None if ref is None else ref["median_delay_s"]
-        ratio = None if mine is None or theirs is None else mine / max(theirs, 1e-9)
-        met = mine is not None and (theirs is None or ratio <= 0.5)
-        out.append({"name": f"{kind}: median delay / best classical's", "value": ratio, "target": "<= 0.5",
-                    "met": met, "bound": None, "reference": None if ref is None else ref["detector"]})
+        for label, group in (("classical", among), ("data-driven classical", data_driven)):
+            if group is None:
+                continue
+            ref = best(rows, budget, kind, group)
+            theirs = None if ref is None else ref["median_delay_s"]
+            ratio = None if mine is None or theirs is None else mine / max(theirs, 1e-9)
+            met = mine is not None and (theirs is None or ratio <= 0.5)
+            out.append({"name": f"{kind}: median delay / best {label}'s", "value": ratio, "target": "<= 0.5",
+                        "met": met, "bound": None, "reference": None if ref is None else ref["detector"]})
     return out
 
 
