@@ -304,8 +304,9 @@ def main() -> None:
     ap.add_argument("--alpha", type=float, default=0.2)
     ap.add_argument("--shift-lambda", type=float, default=MonitorConfig.shift_lambda,
                     help="EWMA weight of the newest residual in the monitor's shift term")
-    ap.add_argument("--terms", nargs="+", default=list(MonitorConfig.terms), choices=TERMS,
-                    help="the monitor's surprise terms")
+    ap.add_argument("--terms", nargs="+", default=["kl", "nll", "shift"], choices=TERMS,
+                    help="wm_surprise's terms (kl nll shift: the monitor before the innovation term; wm_combined "
+                         "adds it, the monitor's default)")
     ap.add_argument("--cusum-k", type=float, default=innovation.ALLOWANCE,
                     help="the innovation CUSUMs' allowance, standard deviations (0.5: quickest for 1-sigma shifts)")
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")

@@ -26,7 +26,7 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert {"wm_surprise", "wm_cusum", "arx_cusum", "ekf_cusum", "pca_t2", "pca_spe", "dpca_t2", "arx_residual"} <= set(
         report["false_alarm_rate"])
     assert report["setup"]["calibration_runs"] == 2 + 2  # the 2 held out of the 8 training runs, and 2 more
-    assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift", "innovation"]
+    assert report["setup"]["monitor"]["terms"] == ["kl", "nll", "shift"]  # wm_surprise's; wm_combined adds one
     assert (out / "fault_detection.png").stat().st_size > 10_000
     assert "targets (wm_surprise):" in res.stdout
     # the trade-off curve: one row per detector, budget and fault kind; every detector calibrated to every budget
