@@ -309,6 +309,12 @@ def main() -> None:
                          "adds it, the monitor's default)")
     ap.add_argument("--cusum-k", type=float, default=innovation.ALLOWANCE,
                     help="the innovation CUSUMs' allowance, standard deviations (0.5: quickest for 1-sigma shifts)")
+    ap.add_argument("--cusum-thresholds", choices=("features", "scaled"), default="features",
+                    help="the curve's CUSUM detectors: every feature its own threshold at one quantile level "
+                         "(features), or one threshold on the largest CUSUM over its feature's 1 - "
+                         "--false-alarm-rate quantile on the calibration runs (scaled)")
+    ap.add_argument("--cusum-clip", type=float, default=float("inf"),
+                    help="winsorise the CUSUMs' standardised innovations to +-this (inf: not)")
     ap.add_argument("--warmup", type=int, default=30, help="steps at each run's start never flagged (30)")
     ap.add_argument("--lags", type=int, default=2, help="DPCA lags (2)")
     ap.add_argument("--pca-variance", type=float, default=0.95, help="PCA: share of variance kept (0.95)")
@@ -376,13 +382,13 @@ def main() -> None:
     wm_scale = B.residual_scale([corrected(t, cal.gain)[args.warmup:] for t in val_traces])
 
     wm_cusum = innovation.fit([innovations(t, cal) for t in val_traces], fields, args.cusum_k,
-                              mcfg.shift_components, args.warmup, [t.pred for t in val_traces])
+                              mcfg.shift_components, args.warmup, [t.pred for t in val_traces], args.cusum_clip)
     arx_cusum = innovation.fit([arx.innovations(e.obs, e.action) for e in val], fields, args.cusum_k,
-                               mcfg.shift_components, args.warmup, [e.obs for e in val])
+                               mcfg.shift_components, args.warmup, [e.obs for e in val], args.cusum_clip)
     ekf = ReactorEKF(read(paths["normal-test"][0]).metadata, columns)  # the campaign's physics, nominal
     val_ekf = ekf.run_innovations([(e.obs, e.action) for e in progress.bar(val, desc="ekf")])
     ekf_cusum = innovation.fit(val_ekf, fields, args.cusum_k, mcfg.shift_components, args.warmup,
-                               [e.obs for e in val])
+                               [e.obs for e in val], args.cusum_clip)
     cusums = {"wm_cusum": (wm_cusum, [innovations(t, cal) for t in val_traces]),
               "arx_cusum": (arx_cusum, [arx.innovations(e.obs, e.action) for e in val]),
               "ekf_cusum": (ekf_cusum, val_ekf)}
@@ -407,7 +413,8 @@ def main() -> None:
 
     def stats_of(stats: dict, trace) -> dict[str, list[np.ndarray]]:
         surprise = wm_statistics(trace, cal, fields)
-        feats = stats["_features"]
+        feats = stats["_features"] if args.cusum_thresholds == "features" else \
+            {d: [stats[d]] for d in stats["_features"]}
         return {"wm_surprise": surprise, "wm_combined": surprise + feats["wm_cusum"],
                 **{d: feats.get(d, [stats.get(d)]) for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
 

@@ -132,3 +132,15 @@ def test_the_monitor_innovation_term_is_calibrated_with_the_others_and_names_the
     cfg = M.MonitorConfig(warmup=10, false_alarms_per_day=24.0, terms=("kl", "nll", "shift", "innovation"))
     cal = MS.fit_calibration(normal, cols, cfg, hours=hours)
     assert cal.false_alarms.episodes <= 24.0 * sum(hours) / 24 and np.isfinite(cal.cusum_threshold)
+
+
+def test_winsorised_features_bound_what_one_transient_adds():
+    rng = np.random.default_rng(5)
+    runs = _runs(rng, n=4, T=300)
+    plain, robust = I.fit(runs, FIELDS, warmup=5), I.fit(runs, FIELDS, warmup=5, clip=4.0)
+    nu = rng.normal(size=(100, 14))
+    nu[50, 0] = 80.0  # one step's huge innovation in the first reading
+    assert I.statistic(plain, nu, 5)[50] > 60 and I.statistic(robust, nu, 5)[50] <= 4.0 - 0.5 + 10
+    assert np.abs(robust.features(nu)).max() == 4.0
+    back = I.CusumModel.from_dict(robust.to_dict())
+    assert back.clip == 4.0 and I.CusumModel.from_dict(plain.to_dict()).clip == float("inf")

@@ -25,6 +25,7 @@ features, F fields.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,9 @@ class CusumModel:
     """(d,) its robust scale (1.4826 x median absolute deviation)."""
     feature_field: np.ndarray
     """(d,) index of the field each feature comes from."""
+    clip: float = math.inf
+    """x_t is winsorised to [-clip, clip] before it enters the CUSUM (Lucas and Crosier's robust CUSUM): one huge
+    transient of normal operation adds at most clip - k."""
     threshold: np.ndarray | None = None
     """(d,) h_j, each feature's threshold (None: 1, before calibration)."""
 
@@ -65,7 +69,8 @@ class CusumModel:
 
     def features(self, nu: np.ndarray) -> np.ndarray:
         """(T, d) standardised features of innovations nu (T, O); a missing (NaN) column counts as 0."""
-        return (np.nan_to_num(np.asarray(nu, np.float64)) @ self.basis - self.center) / self.scale
+        x = (np.nan_to_num(np.asarray(nu, np.float64)) @ self.basis - self.center) / self.scale
+        return np.clip(x, -self.clip, self.clip) if math.isfinite(self.clip) else x
 
     def field_scores(self, states: np.ndarray, fields: int) -> np.ndarray:
         """(T, F): each field's largest CUSUM over its threshold, from states (T, d) (0 for a field without
@@ -81,6 +86,7 @@ class CusumModel:
     def to_dict(self) -> dict:
         return {"k": self.k, "basis": self.basis.tolist(), "center": self.center.tolist(),
                 "scale": self.scale.tolist(), "feature_field": self.feature_field.tolist(),
+                "clip": None if not math.isfinite(self.clip) else self.clip,
                 "threshold": None if self.threshold is None else self.threshold.tolist()}
 
     @classmethod
@@ -88,6 +94,7 @@ class CusumModel:
         center = np.asarray(d["center"], np.float64)
         return cls(float(d["k"]), np.asarray(d["basis"], np.float64).reshape(-1, len(center)), center,
                    np.asarray(d["scale"], np.float64), np.asarray(d["feature_field"], np.int64),
+                   math.inf if d.get("clip") is None else float(d["clip"]),
                    None if d.get("threshold") is None else np.asarray(d["threshold"], np.float64))
 
 
@@ -122,7 +129,7 @@ class CusumTracker:
 
 
 def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOWANCE, components: int = 2,
-        warmup: int = 0, signals: list[np.ndarray] | None = None) -> CusumModel:
+        warmup: int = 0, signals: list[np.ndarray] | None = None, clip: float = math.inf) -> CusumModel:
     """The CUSUM model of normal runs' innovations [(T_i, O)] (their steps after the warm-up); a wide field's
     directions from ``signals`` [(T_i, O)] (the readings or their forecasts), else from the innovations."""
     body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in nus])
@@ -136,7 +143,7 @@ def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOW
         signal = signal if len(signal) >= 10 else None
     basis, owner = S.feature_basis(body[ok] - body[ok].mean(0), signal, fields, components)
     center, scale = robust_center_scale(body[ok] @ basis)
-    return CusumModel(float(k), basis, center, scale, owner)
+    return CusumModel(float(k), basis, center, scale, owner, float(clip))
 
 
 def statistic(model: CusumModel, nu: np.ndarray, warmup: int) -> np.ndarray:
