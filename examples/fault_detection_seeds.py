@@ -43,10 +43,11 @@ def load(out: Path, detector: str = "wm_surprise", confidence: float | None = No
     return {"seed": setup["seed"], "steps": setup["checkpoint_step"], "targets": {t["name"]: t for t in targets}}
 
 
-def summary(runs: list[dict]) -> str:
+def summary(runs: list[dict], tuning: int | None = None) -> str:
     """A markdown table: one row per target, a column per seed, then mean [min, max] and whether all meet it."""
     names = list(runs[0]["targets"])
-    head = ["target", "goal"] + [f"seed {r['seed']} ({r['steps']} steps)" for r in runs] + ["mean [min, max]",
+    head = ["target", "goal"] + [f"seed {r['seed']} ({r['steps']} steps{', tuning' if r['seed'] == tuning else ''})"
+                                 for r in runs] + ["mean [min, max]",
                                                                                            "met by every seed"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for n in names:
@@ -68,6 +69,8 @@ def main() -> None:
     ap.add_argument("--detector", default="wm_surprise",
                     help="whose targets: a world-model detector of fault_detection.py (wm_surprise, wm_cusum, "
                          "wm_combined)")
+    ap.add_argument("--tuning-seed", type=int, default=None, metavar="N",
+                    help="the seed the design was tuned on: marked so in its column")
     ap.add_argument("--held-out-confidence", type=float, default=None, metavar="P",
                     help="the targets with the thresholds calibrated at the margin of held-out confidence P")
     from worldmodel.results import add_flag, write_section
@@ -78,7 +81,7 @@ def main() -> None:
         runs = [load(o, args.detector, args.held_out_confidence) for o in args.outs]
     except (OSError, ValueError, KeyError) as exc:
         sys.exit(f"fault_detection_seeds: error: {exc}")
-    text = summary(runs)
+    text = summary(runs, args.tuning_seed)
     print(text)
     if args.results:
         seeds = ", ".join(str(r["seed"]) for r in runs)
