@@ -150,40 +150,6 @@ def targets_at(budgets: list[float], at: float, rows, cals, judged, day_bound: d
                                 [c for c in CLASSICAL if c != "ekf_cusum"]) for d in WM}
 
 
-def magnitudes(budgets: list[float], at: float, cals, judged, day_bound: dict[str, dict], warmup: int,
-               mcfg) -> dict:
-    """Per fault kind and magnitude, at budget ``at``: the share of runs the world model's detectors and the EKF
-    detect within the deadline, beside the share whose detectability bound reaches 1/2 within it. A fault the
-    plant does not reveal in time (the bound or the EKF below 1) is marked so: no detector can be asked to find
-    it there. Returns {"rows" [{"kind", "magnitude", "runs", "bound", detector: share}], "text" (a markdown
-    table)}."""
-    k = list(budgets).index(at)
-    dets = WM + ("ekf_cusum",)
-    rows = tradeoff.judge(judged, {d: [cals[d][k]] for d in dets}, [at], warmup, mcfg.merge_gap, mcfg.min_duration,
-                          by_magnitude=True)
-    table = {}
-    for r in rows:
-        kind, mag = r["kind"].split(":")
-        entry = table.setdefault((kind, float(mag)), {"kind": kind, "magnitude": float(mag), "runs": r["runs"]})
-        entry[r["detector"]] = r["within_deadline"]
-    for (kind, mag), entry in table.items():
-        these = [d for d in day_bound.values() if d["kind"] == kind and float(d["magnitude"]) == mag]
-        limit = outcomes.DEADLINE_S.get(kind, math.inf)
-        entry["bound"] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60 <= limit
-                                        for d in these])) if these else None
-        entry["revealed"] = (entry["bound"] is None or entry["bound"] >= 1) and entry.get("ekf_cusum", 1) >= 1
-    kinds = tradeoff.kinds_of([{"kind": k} for k, _ in table])  # abrupt faults first
-    ordered = [table[key] for key in sorted(table, key=lambda km: (kinds.index(km[0]), km[1]))]
-    head = ["fault", "magnitude", "runs", "bound", *dets, ""]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    pct = lambda v: "-" if v is None else f"{100 * v:.0f}"  # noqa: E731
-    for e in ordered:
-        lines.append("| " + " | ".join([e["kind"], f"{e['magnitude']:g}", str(e["runs"]), pct(e["bound"]),
-                                        *(pct(e.get(d)) for d in dets), "" if e["revealed"] else "not revealed"])
-                     + " |")
-    return {"rows": ordered, "text": "\n".join(lines)}
-
-
 def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
               day_bound: dict[str, dict]) -> dict:
     """The curve: calibration runs (``val``, their curve statistics ``cal_stats``) topped up with fresh fault-free
@@ -241,7 +207,9 @@ def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judge
         text += [f"targets at {at:g} false alarm(s) per day ({d}); bound: the share of runs in which a detector "
                  f"knowing the fault-free readings reaches 1/2 within the deadline, at {at:g} flagged sample(s) a "
                  f"day", *tradeoff.format_targets(goals[d])]
-    by_mag = magnitudes(budgets, at, cals, judged, day_bound, w, mcfg)
+    k = budgets.index(at)
+    by_mag = tradeoff.by_magnitude(judged, {d: [cals[d][k]] for d in WM + ("ekf_cusum",)}, at, day_bound, w,
+                                   mcfg.merge_gap, mcfg.min_duration, anchor="ekf_cusum")
     text += ["per fault kind and magnitude at 1 false alarm a day: runs detected within the deadline, % (bound: "
              "the share whose detectability bound reaches 1/2 within it; 'not revealed' where the bound or the EKF "
              "misses some)", by_mag["text"]]
