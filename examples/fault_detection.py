@@ -211,8 +211,8 @@ def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judge
     by_mag = tradeoff.by_magnitude(judged, {d: [cals[d][k]] for d in WM + ("ekf_cusum",)}, at, day_bound, w,
                                    mcfg.merge_gap, mcfg.min_duration, anchor="ekf_cusum")
     text += ["per fault kind and magnitude at 1 false alarm a day: runs detected within the deadline, % (bound: "
-             "the share whose detectability bound reaches 1/2 within it; 'not revealed' where the bound or the EKF "
-             "misses some)", by_mag["text"]]
+             "the share whose detectability bound reaches 1/2 within it; 'not revealed' where the bound misses "
+             "some runs, 'ekf_cusum misses' where the EKF does)", by_mag["text"]]
     margin_goals = {}
     for p, b in margins.items():
         margin_goals[str(p)] = {"calibrated_per_day": b, "targets": targets_at(budgets, b, rows, cals, judged,

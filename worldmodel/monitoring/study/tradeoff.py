@@ -326,9 +326,10 @@ def by_magnitude(runs: list[Run], cals: dict[str, list[dict]], budget: float, bo
     """Per fault kind and magnitude at one ``budget``: the share of runs each detector of ``cals`` (one
     calibration each, at that budget) detects within the deadline, beside the share of runs whose detectability
     bound (``bound``: ``detection.detectability`` per run name) reaches 1/2 within it. A fault the plant does not
-    reveal in time (the bound, or the model-based ``anchor`` detector, below 1) is marked so: no detector can be
-    asked to find it there. Returns {"rows" [{"kind", "magnitude", "runs", "bound", "revealed", detector: share}],
-    "text" (a markdown table)}."""
+    reveal in time (the bound below 1) is marked "not revealed": no detector can be asked to find it there; one
+    that the model-based ``anchor`` detector (the EKF on the plant's equations) misses in some runs, "anchor
+    misses". Returns {"rows" [{"kind", "magnitude", "runs", "bound", "revealed", "anchor_misses", detector:
+    share}], "text" (a markdown table)}."""
     rows = judge(runs, cals, [budget], warmup, merge_gap, min_duration, by_magnitude=True)
     table: dict[tuple[str, float], dict] = {}
     for r in rows:
@@ -340,8 +341,8 @@ def by_magnitude(runs: list[Run], cals: dict[str, list[dict]], budget: float, bo
         limit = O.DEADLINE_S.get(kind, math.inf)
         entry["bound"] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60 <= limit
                                         for d in these])) if these else None
-        entry["revealed"] = (entry["bound"] is None or entry["bound"] >= 1) and \
-            (anchor is None or entry.get(anchor, 1) >= 1)
+        entry["revealed"] = entry["bound"] is None or entry["bound"] >= 1
+        entry["anchor_misses"] = anchor is not None and entry.get(anchor, 1) < 1
     kinds = kinds_of([{"kind": k} for k, _ in table])  # abrupt faults first
     ordered = [table[key] for key in sorted(table, key=lambda km: (kinds.index(km[0]), km[1]))]
     dets = list(cals)
@@ -350,6 +351,8 @@ def by_magnitude(runs: list[Run], cals: dict[str, list[dict]], budget: float, bo
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}"  # noqa: E731
     for e in ordered:
         lines.append("| " + " | ".join([e["kind"], f"{e['magnitude']:g}", str(e["runs"]), pct(e["bound"]),
-                                        *(pct(e.get(d)) for d in dets), "" if e["revealed"] else "not revealed"])
+                                        *(pct(e.get(d)) for d in dets),
+                                        "; ".join(([] if e["revealed"] else ["not revealed"])
+                                                  + ([f"{anchor} misses"] if e["anchor_misses"] else []))])
                      + " |")
     return {"rows": ordered, "text": "\n".join(lines)}
