@@ -184,9 +184,10 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
     campaign.run_campaign(fault_cfg, tmp_path / "fault", runs=2, seed=5)
     out = tmp_path / "mon"
     args = ("monitor", ckpt, tmp_path / "fault", "--out", out, "--quiet", "--warmup", "20")
-    # (without the innovation term: its per-reading CUSUMs count no episode in this hour, which is "enough")
+    # (without the innovation term and the margin: its per-reading CUSUMs, or a threshold below the target, count
+    # no episode in this hour, which is "enough")
     short = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "1", "--terms", "kl", "nll",
-                       "shift")
+                       "shift", "--held-out-confidence", "0")
     assert short.returncode == 1 and "--calibration-hours 4 or more" in short.stderr, short.stderr
     assert len(short.stderr.strip().splitlines()) == 1 and "monitor" not in checkpoint.load(ckpt)
     res = worldmodel(*args, "--false-alarms-per-day", "48", "--calibration-hours", "5")
@@ -232,7 +233,12 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
     assert fa["calibrated_per_day"] == pytest.approx(E.margin_rate(48, 0.8, fa["hours"], 5))
     assert fa["episodes"] <= fa["calibrated_per_day"] * fa["hours"] / 24 < 48 * fa["hours"] / 24
     assert stored["config"]["terms"] == ["kl", "nll", "shift", "innovation"] and stored["cusum"] is not None
-    assert stored["threshold"] >= plain["threshold"]  # the same runs (seeded), a lower rate: no lower threshold
+    assert plain["false_alarms"]["confidence"] == 0.8  # the default margin, for 200 / 48 new hours
+    assert plain["false_alarms"]["calibrated_per_day"] == pytest.approx(
+        E.margin_rate(48, 0.8, plain["false_alarms"]["hours"], 200 / 48))
+    refused = worldmodel(*args, "--calibration-hours", "5", "--overwrite", "--false-alarm-rate", "0.01",
+                         "--held-out-confidence", "0.8")
+    assert refused.returncode == 2 and "per-day target" in refused.stderr, refused.stderr
     report = json.loads((out / "alarms.json").read_text())
     assert all("cusum_contributions" in a for run in report["runs"] for a in run["alarms"])
 

@@ -26,6 +26,7 @@ _FLAGS = {"samples": "samples", "floor": "floor", "terms": "terms", "combine": "
           "warmup": "warmup", "merge_gap": "merge_gap", "min_duration": "min_duration", "seed": "seed"}
 _rate = checked(float, lambda v: 0 < v < 1, "a rate within (0, 1), e.g. 0.01")
 _alpha = checked(float, lambda v: 0 < v <= 1, "a weight within (0, 1]")
+_confidence = checked(float, lambda v: 0 <= v < 1, "a probability within [0, 1), e.g. 0.8 (0: no margin)")
 
 
 def add_monitor(sub) -> None:
@@ -73,9 +74,10 @@ def add_monitor(sub) -> None:
                         help="target alarm episodes per day of normal operation (default 1)")
     target.add_argument("--false-alarm-rate", type=_rate, default=None,
                         help="instead: target share of normal samples flagged, e.g. 0.01")
-    p.add_argument("--held-out-confidence", type=_rate, default=None, metavar="P",
-                   help="with --false-alarms-per-day R: calibrate below R so that new normal operation (--held-out-"
-                        "hours) stays within R a day with probability P (stated in the output and the checkpoint)")
+    p.add_argument("--held-out-confidence", type=_confidence, default=None, metavar="P",
+                   help="with a per-day target R: calibrate below R so that new normal operation (--held-out-hours) "
+                        "stays within R a day with probability P, stated in the output and the checkpoint (default "
+                        "0.8; 0: no margin)")
     p.add_argument("--held-out-hours", type=positive_float, default=None, metavar="H",
                    help="the new normal operation --held-out-confidence is for, hours (200/R)")
     p.add_argument("--smoothing", choices=("ewma", "cusum", "none"), default=None, help="default ewma")
@@ -128,6 +130,9 @@ def _calibration(args, ckpt: Path, model, state: dict, files):
     from worldmodel import checkpoint
     from worldmodel.monitoring import calibration as C
 
+    if args.held_out_confidence and args.false_alarm_rate is not None:
+        raise _usage("--held-out-confidence is a margin below a per-day target: give --false-alarms-per-day, or "
+                     "leave it out with --false-alarm-rate")
     try:  # the flags given, else the stored calibration's settings, else the defaults
         cfg = C.monitor_config(C.stored_entry(state), {name: getattr(args, f, None) for f, name in _FLAGS.items()})
     except (TypeError, ValueError) as exc:

@@ -274,14 +274,17 @@ def obtain(model, state: dict, ckpt: Path, cfg: MonitorConfig, request: Request,
     for w in warnings:
         say("warning", w)
     progress = (bar or _no_bar)(len(episodes), "calibrate", "run")
-    try:
-        cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device, progress.update)
-    except E.MarginError as exc:
-        raise DataError(f"{ckpt}: {exc}; the calibration was not stored") from None
+    cal, kl_threshold, _ = calibrate_model(model, state, episodes, cfg, device, progress.update)
     progress.close()
-    if cal.false_alarms is not None and cal.false_alarms.enough is False:
+    fa = cal.false_alarms
+    if fa is not None and fa.enough is False:
         if not request.allow_short:
             raise DataError(f"{short_message(cal, ckpt)}; the calibration was not stored")
         say("warning", short_message(cal, ckpt, used=True))
+    if fa is not None and cfg.held_out_confidence is not None and fa.confidence is None:
+        say("warning", f"{ckpt}: {fa.hours:.3g} h of calibration cannot promise {cfg.margin_hours():.4g} new hours "
+                       f"within {cfg.false_alarms_per_day:g} false alarm(s) a day with probability "
+                       f"{cfg.held_out_confidence:g}: calibrated at {cfg.false_alarms_per_day:g} a day itself, no "
+                       f"margin (calibrate on more hours, or --held-out-confidence 0 to say so)")
     store_calibration(ckpt, state, cal, versions, {"kl_threshold": kl_threshold})
     return Obtained(cal, source)

@@ -40,6 +40,10 @@ TERMS = ("kl", "nll", "shift", "innovation")
 COMBINE = ("max", "sum")
 DEFAULT_PER_DAY = 1.0
 """The monitor's default target: one false alarm episode a day of normal operation."""
+DEFAULT_CONFIDENCE = 0.8
+"""The default margin's held-out confidence (``MonitorConfig.held_out_confidence``): on three training seeds of the
+fault-detection study it lowered the held-out false alarms of the default terms on two (0.60 to 0.36 and 1.91 to
+1.3 a day) and left every fault kind's detection share as it was (docs/results.md, "Fault detection")."""
 
 
 @dataclass(frozen=True)
@@ -80,9 +84,11 @@ class MonitorConfig:
     """Target alarm episodes (``episodes``) per day of normal operation: the threshold is the lowest above which
     the calibration runs' episodes never occur more often. The default target (1 a day) where neither it nor
     ``false_alarm_rate`` is given; None where ``false_alarm_rate`` is."""
-    held_out_confidence: float | None = None
+    held_out_confidence: float | None = DEFAULT_CONFIDENCE
     """With a per-day target R: calibrate at the lower rate R' (``episodes.margin_rate``) at which ``held_out_hours``
-    of new normal operation hold at most R a day with this probability; None: calibrate at R itself."""
+    of new normal operation hold at most R a day with this probability; None (or 0): calibrate at R itself, as also
+    where the calibration runs are too short for any R' to promise it (said in the calibration's false alarms: no
+    confidence) and for a per-sample target."""
     held_out_hours: float | None = None
     """The held-out operation the margin is for, hours; None: 200 / R (as the calibration's default)."""
     false_alarm_rate: float | None = None
@@ -125,10 +131,10 @@ class MonitorConfig:
         if self.false_alarms_per_day is not None and not (0 < self.false_alarms_per_day < math.inf):
             raise ValueError(f"false alarms per day must be a positive number, got {self.false_alarms_per_day}")
         if self.held_out_confidence is not None:
-            if not 0 < self.held_out_confidence < 1:
-                raise ValueError(f"the held-out confidence must be within (0, 1), got {self.held_out_confidence}")
-            if self.false_alarms_per_day is None:
-                raise ValueError("a held-out confidence needs a target in false alarms per day")
+            if not 0 <= self.held_out_confidence < 1:
+                raise ValueError(f"the held-out confidence must be within [0, 1), got {self.held_out_confidence}")
+            if self.held_out_confidence == 0 or self.false_alarms_per_day is None:  # off; a per-day margin only
+                object.__setattr__(self, "held_out_confidence", None)
         if self.held_out_hours is not None and not (0 < self.held_out_hours < math.inf):
             raise ValueError(f"held-out hours must be a positive number, got {self.held_out_hours}")
         if self.min_duration < 1:

@@ -330,8 +330,11 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     if cfg.per_day:
         rate = cfg.false_alarms_per_day
         if cfg.held_out_confidence is not None:
-            rate = E.margin_rate(rate, cfg.held_out_confidence, total, cfg.margin_hours())
-            margin = (rate, cfg.held_out_confidence, cfg.margin_hours())
+            try:
+                rate = E.margin_rate(rate, cfg.held_out_confidence, total, cfg.margin_hours())
+                margin = (rate, cfg.held_out_confidence, cfg.margin_hours())
+            except E.MarginError:  # too few calibration hours to promise it: at the target itself, no confidence
+                pass
         thresholds = E.calibrate_level(stats, total, rate, w, cfg.merge_gap, cfg.min_duration)["thresholds"]
     else:
         q = _joint_rate(pooled, cfg.false_alarm_rate) if len(stats) > 1 else cfg.false_alarm_rate
