@@ -64,7 +64,7 @@ from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCH
                                RunConfig, TrainConfig)
 from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitoring import episodes as E, innovation, outcomes, shift as S
+from worldmodel.monitoring import episodes as E, innovation, shift as S
 from worldmodel.monitoring.study import detection, detectors as B, tradeoff
 from worldmodel.monitoring.study.ekf import ReactorEKF
 from worldmodel.checkpoint import VERSIONS
@@ -144,8 +144,7 @@ def targets_at(budgets: list[float], at: float, rows, cals, judged, day_bound: d
     reachable = {}
     for kind in {d["kind"] for d in day_bound.values()}:
         these = [d for d in day_bound.values() if d["kind"] == kind]
-        reachable[kind] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60
-                                         <= outcomes.DEADLINE_S.get(kind, math.inf) for d in these]))
+        reachable[kind] = float(np.mean([tradeoff.in_time(d) for d in these]))
     return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable, goal,
                                 [c for c in CLASSICAL if c != "ekf_cusum"]) for d in WM}
 

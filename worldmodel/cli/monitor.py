@@ -85,8 +85,8 @@ def add_monitor(sub) -> None:
     p.add_argument("--cusum-k", type=nonneg_float, default=None,
                    help="--smoothing cusum: its allowance, standard deviations (0.5)")
     p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift", "innovation"), default=None,
-                   help="surprise terms (default kl nll shift): KL, predictive likelihood, the residuals' running "
-                        "mean, each reading's one-step innovation tested by a CUSUM")
+                   help="surprise terms (default all four): KL, predictive likelihood, the residuals' running mean, "
+                        "each reading's one-step innovation tested by a CUSUM")
     p.add_argument("--innovation-k", type=nonneg_float, default=None,
                    help="the innovation term's CUSUM allowance, standard deviations of the innovation (0.5)")
     p.add_argument("--shift-lambda", type=_alpha, default=None,

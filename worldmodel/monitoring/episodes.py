@@ -99,8 +99,8 @@ def margin_rate(per_day: float, confidence: float, hours: float, held_out_hours:
     (about R' hours / 24 of them: its posterior is Gamma(R' hours / 24 + 1/2, hours / 24), Jeffreys' prior), and the
     held-out count is Poisson at that rate. Together the count N is negative binomial, and R' solves
     P(N <= floor(per_day x held_out_hours / 24)) = confidence. On 200 h each at 1 a day: 0.64 for 0.8, 0.48 for
-    0.9. ValueError where no rate gives that confidence (too few held-out hours for the target to allow one
-    episode)."""
+    0.9. MarginError where no rate gives that confidence (too few calibration hours to pin the rate down, or too
+    few held-out hours for the target to allow one episode)."""
     if not 0 < confidence < 1:
         raise ValueError(f"the held-out confidence must be within (0, 1), got {confidence}")
     if not (hours > 0 and held_out_hours > 0):

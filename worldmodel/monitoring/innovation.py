@@ -136,12 +136,8 @@ def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOW
     ok = np.isfinite(body).all(1)
     if ok.sum() < 10:
         raise ValueError("the innovation CUSUM needs at least 10 complete calibration steps")
-    signal = None
-    if signals is not None:
-        signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
-        signal = signal[np.isfinite(signal).all(1)]
-        signal = signal if len(signal) >= 10 else None
-    basis, owner = S.feature_basis(body[ok] - body[ok].mean(0), signal, fields, components)
+    basis, owner = S.feature_basis(body[ok] - body[ok].mean(0), S.pooled_signal(signals, warmup), fields,
+                                   components)
     center, scale = robust_center_scale(body[ok] @ basis)
     return CusumModel(float(k), basis, center, scale, owner, float(clip))
 

@@ -42,7 +42,7 @@ class OnlineMonitor:
         Returns {"t_s", "kl" (n,), "score" (n,) standardised raw score, "smoothed" (n,) the reported score (see
         ``monitor_score.merged``), "shift" (n,) the shift statistic g (NaN without it), "shift_z" (n, F) the fields'
         parts of it, "cusum" (n,) the innovation CUSUM c (NaN without it), "cusum_z" (n, F) each field's largest
-        CUSUM, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
+        CUSUM over its threshold, "flag" (n,) bool, "z" (n, F + 1) standardised terms, "pred" (n, O) predicted
         observations (physical)}.
         """
         t0 = self.filter.t
@@ -75,4 +75,4 @@ class OnlineMonitor:
         return alarms(self.series("flag"), self.series("smoothed"), self.series("z"), self.names,
                       self.series("t_s"), c.merge_gap, top, open_end,
                       None if self.shift is None else self.series("shift_z"), c.min_duration, self.minutes,
-                      None if self.cusum is None else self.series("cusum_z") / self.cal.cusum_threshold)
+                      None if self.cusum is None else self.series("cusum_z"))

@@ -157,6 +157,16 @@ def _whitening(m: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
     return center, whiten
 
 
+def pooled_signal(signals: list[np.ndarray] | None, warmup: int) -> np.ndarray | None:
+    """The complete rows (N', O) of runs' signals [(T_i, O)] after their warm-ups, pooled; None without signals or
+    with fewer than 10 such rows (``feature_basis`` then takes a wide field's directions from its residuals)."""
+    if signals is None:
+        return None
+    signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
+    signal = signal[np.isfinite(signal).all(1)]
+    return signal if len(signal) >= 10 else None
+
+
 def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, components: int,
         warmup: int, signals: list[np.ndarray] | None = None) -> ShiftModel:
     """The shift model of normal runs' residuals [(T_i, O)] (their steps after the warm-up); a wide field's
@@ -167,12 +177,7 @@ def fit(resids: list[np.ndarray], fields: list[tuple[str, slice]], lam: float, c
     if ok.sum() < 10:
         raise ValueError("the shift statistic needs at least 10 complete calibration steps")
     mean = body[ok].mean(0)
-    signal = None
-    if signals is not None:
-        signal = np.concatenate([np.asarray(x, np.float64)[warmup:] for x in signals])
-        signal = signal[np.isfinite(signal).all(1)]
-        signal = signal if len(signal) >= 10 else None
-    basis, owner = feature_basis(body[ok] - mean, signal, fields, components)
+    basis, owner = feature_basis(body[ok] - mean, pooled_signal(signals, warmup), fields, components)
     d = basis.shape[1]
     model = ShiftModel(lam, mean, basis, np.zeros(d), np.eye(d), owner)
     states = np.concatenate([ShiftTracker(model, warmup).states(r)[warmup:] for r in resids])

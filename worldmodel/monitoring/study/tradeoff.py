@@ -321,6 +321,12 @@ def write_png(path: Path, rows: list[dict], title: str = "") -> None:
     plt.close(fig)
 
 
+def in_time(bound_run: dict) -> bool:
+    """Whether a run's detectability bound (``detection.detectability``) reaches 1/2 within its kind's deadline."""
+    d = bound_run["delay_min"]
+    return d is not None and d * 60 <= O.DEADLINE_S.get(bound_run["kind"], math.inf)
+
+
 def by_magnitude(runs: list[Run], cals: dict[str, list[dict]], budget: float, bound: dict[str, dict], warmup: int,
                  merge_gap: int, min_duration: int = 1, anchor: str | None = None) -> dict:
     """Per fault kind and magnitude at one ``budget``: the share of runs each detector of ``cals`` (one
@@ -338,9 +344,7 @@ def by_magnitude(runs: list[Run], cals: dict[str, list[dict]], budget: float, bo
         entry[r["detector"]] = r["within_deadline"]
     for (kind, mag), entry in table.items():
         these = [d for d in bound.values() if d["kind"] == kind and float(d["magnitude"]) == mag]
-        limit = O.DEADLINE_S.get(kind, math.inf)
-        entry["bound"] = float(np.mean([d["delay_min"] is not None and d["delay_min"] * 60 <= limit
-                                        for d in these])) if these else None
+        entry["bound"] = float(np.mean([in_time(d) for d in these])) if these else None
         entry["revealed"] = entry["bound"] is None or entry["bound"] >= 1
         entry["anchor_misses"] = anchor is not None and entry.get(anchor, 1) < 1
     kinds = kinds_of([{"kind": k} for k, _ in table])  # abrupt faults first
