@@ -64,7 +64,7 @@ from worldmodel.config import (LR_SCHEDULES, OBS_LOSSES, RECON_WEIGHTINGS, STOCH
                                RunConfig, TrainConfig)
 from worldmodel.data.loader import load
 from worldmodel.errors import CheckpointError, DataError, TrainError
-from worldmodel.monitoring import episodes as E, innovation, shift as S
+from worldmodel.monitoring import episodes as E, innovation, parity as Par, shift as S
 from worldmodel.monitoring.study import detection, detectors as B, tradeoff
 from worldmodel.monitoring.study.ekf import ReactorEKF
 from worldmodel.checkpoint import VERSIONS
@@ -91,9 +91,10 @@ def model_config(args) -> RunConfig:
                                  validate_every=max(1, args.train_steps // 4), checkpoint_every=250, context=16))
 
 
-WM = ("wm_surprise", "wm_cusum", "wm_combined")
-"""The world model's candidates: today's monitor (its smoothed surprise and shift statistic), the CUSUM of its
-normalised one-step innovations (``monitoring.innovation``), and both (every statistic at one quantile level)."""
+WM = ("wm_surprise", "wm_cusum", "wm_combined", "wm_parity")
+"""The world model's candidates: the monitor's surprise terms (its smoothed surprise and shift statistic), the
+CUSUM of its normalised one-step innovations (``monitoring.innovation``), both (every statistic at one quantile
+level), and both with the CUSUMs of the parity residuals among the readings (``monitoring.parity``)."""
 CLASSICAL = ("ekf_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe")
 """The classical detectors of the trade-off curve: the same CUSUM on the innovations of an extended Kalman filter
 on the reactor's equations (``study.ekf``: nominal physics, the disturbances' statistics) and on an ARX's one-step
@@ -200,7 +201,7 @@ def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judge
     for kind in tradeoff.kinds_of(rows):
         ours = "".join(f" {d} {tradeoff._cell(tradeoff.best(rows, at, kind, [d])):>12}" for d in WM)
         ref = tradeoff.best(rows, at, kind, list(CLASSICAL))
-        text.append(f"  {kind:<16}{ours}   {ref['detector']:<9} {tradeoff._cell(ref):>12}")
+        text.append(f"  {kind:<16}{ours}   {ref['detector'] if ref else '-':<9} {tradeoff._cell(ref):>12}")
     goals = targets_at(budgets, at, rows, cals, judged, day_bound, w, mcfg)
     for d in WM:
         text += [f"targets at {at:g} false alarm(s) per day ({d}); bound: the share of runs in which a detector "
@@ -352,6 +353,12 @@ def main() -> None:
                               mcfg.shift_components, args.warmup, [t.pred for t in val_traces], args.cusum_clip)
     arx_cusum = innovation.fit([arx.innovations(e.obs, e.action) for e in val], fields, args.cusum_k,
                                mcfg.shift_components, args.warmup, [e.obs for e in val], args.cusum_clip)
+    par = Par.fit([e.obs for e in val], fields, args.warmup)
+    par_cusum = innovation.with_features(None, [par.residuals(e.obs) for e in val], par.field, 0, args.cusum_k,
+                                         args.warmup)
+    print("parity relations: " + (", ".join(f"{fields[f][0]} from the other scalar readings (residual "
+                                            f"{r:.3f} of its scale)" for f, r in zip(par.field, par.ratio))
+                                  or "none"))
     ekf = ReactorEKF(read(paths["normal-test"][0]).metadata, columns)  # the campaign's physics, nominal
     val_ekf = ekf.run_innovations([(e.obs, e.action) for e in progress.bar(val, desc="ekf")])
     ekf_cusum = innovation.fit(val_ekf, fields, args.cusum_k, mcfg.shift_components, args.warmup,
@@ -359,6 +366,8 @@ def main() -> None:
     cusums = {"wm_cusum": (wm_cusum, [innovations(t, cal) for t in val_traces]),
               "arx_cusum": (arx_cusum, [arx.innovations(e.obs, e.action) for e in val]),
               "ekf_cusum": (ekf_cusum, val_ekf)}
+    if len(par):  # the parity residuals' CUSUM alone in the per-sample table; wm_parity in the curve
+        cusums["parity_cusum"] = (par_cusum, [par.residuals(e.obs) for e in val])
     for model_, nus in cusums.values():  # the per-sample table's h_j: each feature's own quantile
         feats = [innovation.feature_statistics(model_, nu, args.warmup) for nu in nus]
         model_.threshold = np.array([max(threshold([f[j] for f in feats], args.false_alarm_rate, args.warmup), 1e-9)
@@ -367,7 +376,8 @@ def main() -> None:
     def statistics(obs, act, trace, ekf_nu) -> dict[str, np.ndarray]:
         """Every detector's statistic (T,) of one run; under "_features" the CUSUM detectors' per-feature
         statistics, which the curve calibrates at one quantile level."""
-        nus = {"wm_cusum": innovations(trace, cal), "arx_cusum": arx.innovations(obs, act), "ekf_cusum": ekf_nu}
+        nus = {"wm_cusum": innovations(trace, cal), "arx_cusum": arx.innovations(obs, act), "ekf_cusum": ekf_nu,
+               **({"parity_cusum": par.residuals(obs)} if len(par) else {})}
         stats = {"wm_surprise": score_run(trace, cal, fields)["smoothed"],
                  "wm_residual": B.residual_statistic(corrected(trace, cal.gain), wm_scale),
                  "arx_residual": arx.statistics(obs, act)["residual"],
@@ -383,7 +393,8 @@ def main() -> None:
         feats = stats["_features"] if args.cusum_thresholds == "features" else \
             {d: [stats[d]] for d in stats["_features"]}
         return {"wm_surprise": surprise, "wm_combined": surprise + feats["wm_cusum"],
-                **{d: feats.get(d, [stats.get(d)]) for d in CURVE if d not in ("wm_surprise", "wm_combined")}}
+                "wm_parity": surprise + feats["wm_cusum"] + feats.get("parity_cusum", []),
+                **{d: feats.get(d, [stats.get(d)]) for d in CURVE if d not in WM[:1] + WM[2:]}}
 
     val_stats = [statistics(e.obs, e.action, t, nu) for e, t, nu in zip(val, val_traces, val_ekf)]
     cal_stats = [] if args.no_curve else [stats_of(s, t) for s, t in zip(val_stats, val_traces)]

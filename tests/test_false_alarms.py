@@ -195,7 +195,7 @@ def test_reactor_monitor_calibrates_on_simulated_fault_free_runs_and_scores_hone
     assert "fresh fault-free runs simulated from" in res.stdout
     stored = checkpoint.load(ckpt)["monitor"]
     fa = stored["false_alarms"]
-    assert stored["version"] == 3 and len(stored["runs"]) == math.ceil(5 / (130 * 6 / 3600))
+    assert stored["version"] == MS.CALIBRATION_VERSION and len(stored["runs"]) == math.ceil(5 / (130 * 6 / 3600))
     assert fa["hours"] >= 5 and fa["episodes"] <= 48 * fa["hours"] / 24 and fa["enough"]
     assert fa["per_day_ci"][0] <= fa["per_day"] <= fa["per_day_ci"][1]
     report = json.loads((out / "alarms.json").read_text())

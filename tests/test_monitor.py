@@ -263,7 +263,7 @@ def test_monitor_cli_calibrates_detects_and_survives_bad_readings(trained, tmp_p
     stored = checkpoint.load(trained["ckpt"])["monitor"]
     report = json.loads((out / "alarms.json").read_text())
     assert stored["threshold"] == report["threshold"] and stored["config"]["false_alarm_rate"] == 0.01
-    assert stored["config"]["false_alarms_per_day"] is None and stored["version"] == 3
+    assert stored["config"]["false_alarms_per_day"] is None and stored["version"] == MS.CALIBRATION_VERSION
     assert stored["false_alarms"]["hours"] == pytest.approx(2 * (STEPS - 30) * 6 / 3600)
     assert sorted(Path(r).name for r in stored["runs"]) == sorted(Path(e.name).name for e in trained["data"].val)
     fault, g, c = report["runs"]

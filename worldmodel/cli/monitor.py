@@ -84,9 +84,10 @@ def add_monitor(sub) -> None:
     p.add_argument("--alpha", type=_alpha, default=None, help="EWMA weight of the newest step (0.2)")
     p.add_argument("--cusum-k", type=nonneg_float, default=None,
                    help="--smoothing cusum: its allowance, standard deviations (0.5)")
-    p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift", "innovation"), default=None,
-                   help="surprise terms (default all four): KL, predictive likelihood, the residuals' running mean, "
-                        "each reading's one-step innovation tested by a CUSUM")
+    p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift", "innovation", "parity"), default=None,
+                   help="surprise terms (default all but parity): KL, predictive likelihood, the residuals' running mean, "
+                        "each reading's one-step innovation tested by a CUSUM, and the same CUSUM on the residuals "
+                        "of the relations between readings (found on the calibration runs)")
     p.add_argument("--innovation-k", type=nonneg_float, default=None,
                    help="the innovation term's CUSUM allowance, standard deviations of the innovation (0.5)")
     p.add_argument("--shift-lambda", type=_alpha, default=None,

@@ -4,6 +4,7 @@
 - ``score``: scores and alarms
 - ``shift``: the residuals' mean-shift term
 - ``innovation``: the normalised one-step innovations' CUSUM per reading
+- ``parity``: the relations between readings at an instant, and their residuals
 - ``robust``: robust centre and scale
 - ``threshold``: alarm thresholds from normal runs
 - ``episodes``: alarm episodes, their rate per day of normal operation, calibration to a target rate

@@ -70,7 +70,8 @@ def _trace_batch(model, obs: np.ndarray, action: np.ndarray, cfg: MonitorConfig,
     pred = (mean * m.obs_std + m.obs_mean).double().cpu().numpy()
     recon = (normed - m.norm_obs(res["pred"])).double().cpu().numpy()
     kl, spread = res["kl"].double().cpu().numpy(), var.double().cpu().numpy()
-    return [Trace(kl[b], resid[b], spread[b], pred[b], innovation[b], recon[b]) for b in range(len(o))]
+    obs = np.asarray(obs, np.float64)
+    return [Trace(kl[b], resid[b], spread[b], pred[b], innovation[b], recon[b], obs[b]) for b in range(len(o))]
 
 
 def trace_runs(model, runs, cfg: MonitorConfig, device: str = "cpu", batch: int = BATCH,

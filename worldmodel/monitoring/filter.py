@@ -36,7 +36,7 @@ from plants.recording import Columns
 from worldmodel.model import latent
 
 SMOOTHING = ("ewma", "cusum", "none")
-TERMS = ("kl", "nll", "shift", "innovation")
+TERMS = ("kl", "nll", "shift", "innovation", "parity")
 COMBINE = ("max", "sum")
 DEFAULT_PER_DAY = 1.0
 """The monitor's default target: one false alarm episode a day of normal operation."""
@@ -57,11 +57,12 @@ class MonitorConfig:
     the residual scale left unexplained by the samples' spread on normal runs."""
     terms: tuple[str, ...] = ("kl", "nll", "shift", "innovation")
     """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood), 'shift' (the
-    residuals' multivariate EWMA) and 'innovation' (each reading's normalised one-step innovation, Page's two-sided
-    CUSUM per reading: ``innovation``); 'shift' and 'innovation' have thresholds of their own, all at one joint
-    rate; any non-empty subset. The default, all four, was the trade-off curve's best on the tuning seed
-    (docs/results.md, "Fault detection"): at 1 false alarm a day it matched or beat the three without
-    'innovation' on every fault kind, with half their held-out false alarms."""
+    residuals' multivariate EWMA), 'innovation' (each reading's normalised one-step innovation, Page's two-sided
+    CUSUM per reading: ``innovation``) and 'parity' (the same CUSUM on the residuals of the relations that tie
+    readings to each other at every instant, learned on the calibration runs: ``parity``); 'shift' and the CUSUMs
+    have thresholds of their own, all at one joint rate; any non-empty subset. The default, the first four, was
+    the trade-off curve's best on the tuning seed (docs/results.md, "Fault detection"): at 1 false alarm a day it
+    matched or beat the three without 'innovation' on every fault kind, with half their held-out false alarms."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
@@ -183,14 +184,18 @@ class Trace:
     recon: np.ndarray
     """(T, O) normalised observation minus its reconstruction from the posterior (after seeing o_t): how far o_t
     lies from what the model can represent at all (NaN where the observation was missing)."""
+    obs: np.ndarray | None = None
+    """(T, O) the readings themselves, physical units (NaN where missing): what the 'parity' term checks against
+    each other (``parity``); None where a trace was made without them."""
 
     def __len__(self) -> int:
         return len(self.kl)
 
     @staticmethod
     def cat(traces: list["Trace"]) -> "Trace":
+        obs = None if any(t.obs is None for t in traces) else np.concatenate([t.obs for t in traces])
         return Trace(*(np.concatenate([getattr(t, k) for t in traces])
-                       for k in ("kl", "resid", "spread", "pred", "innovation", "recon")))
+                       for k in ("kl", "resid", "spread", "pred", "innovation", "recon")), obs)
 
 
 class SurpriseFilter:
@@ -226,7 +231,8 @@ class SurpriseFilter:
                 out += [self._fill_and_observe(obs[k], action[k], ok[k]) for k in range(i, j)]
             i = j
         return Trace.cat(out) if out else Trace(np.zeros(0), *(np.zeros((0, obs.shape[1])),) * 3,
-                                                np.zeros((0, np.shape(action)[1])), np.zeros((0, obs.shape[1])))
+                                                np.zeros((0, np.shape(action)[1])), np.zeros((0, obs.shape[1])),
+                                                np.zeros((0, obs.shape[1])))
 
     def _observe(self, obs: np.ndarray, action: np.ndarray, given: tuple | None = None) -> Trace:
         m = self.model
@@ -248,7 +254,8 @@ class SurpriseFilter:
         resid = (m.norm_obs(o[0]) - mean).double().cpu().numpy()
         pred = (mean * m.obs_std + m.obs_mean).double().cpu().numpy()
         recon = (m.norm_obs(o[0]) - m.norm_obs(res["pred"][0])).double().cpu().numpy()
-        return Trace(res["kl"][0].double().cpu().numpy(), resid, var.double().cpu().numpy(), pred, innovation, recon)
+        return Trace(res["kl"][0].double().cpu().numpy(), resid, var.double().cpu().numpy(), pred, innovation, recon,
+                     np.array(obs, np.float64))
 
     def _fill_and_observe(self, obs: np.ndarray, action: np.ndarray, ok: np.ndarray) -> Trace:
         """One step with some readings missing: predict o_t from the prior, fill the gaps, then observe."""
@@ -268,6 +275,7 @@ class SurpriseFilter:
         tr = self._observe(filled[None], action[None], given)
         tr.resid[0, ~ok] = np.nan
         tr.recon[0, ~ok] = np.nan
+        tr.obs[0, ~ok] = np.nan
         return tr
 
 

@@ -142,6 +142,23 @@ def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOW
     return CusumModel(float(k), basis, center, scale, owner, float(clip))
 
 
+def with_features(model: CusumModel | None, extra: list[np.ndarray], owner: np.ndarray, columns: int,
+                  k: float = ALLOWANCE, warmup: int = 0) -> CusumModel:
+    """The CUSUM model over ``columns`` innovation columns and m more, already standardised residuals behind them
+    (the parity residuals: ``parity``), each a feature of its own owned by ``owner`` (m,), centred and scaled again
+    on the normal runs ``extra`` [(T_i, m)]; model None: those m features alone (the innovations' columns are
+    read but weigh nothing)."""
+    m = len(owner)
+    base = model or CusumModel(float(k), np.zeros((columns, 0)), np.zeros(0), np.ones(0), np.zeros(0, np.int64))
+    body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in extra])
+    center, scale = robust_center_scale(np.nan_to_num(body))
+    basis = np.zeros((columns + m, base.basis.shape[1] + m))
+    basis[:columns, :base.basis.shape[1]] = base.basis
+    basis[columns:, base.basis.shape[1]:] = np.eye(m)
+    return CusumModel(base.k, basis, np.concatenate([base.center, center]), np.concatenate([base.scale, scale]),
+                      np.concatenate([base.feature_field, np.asarray(owner, np.int64)]), base.clip)
+
+
 def statistic(model: CusumModel, nu: np.ndarray, warmup: int) -> np.ndarray:
     """c (T,) of one whole run's innovations (T, O): what ``CusumTracker`` gives step by step."""
     return CusumTracker(model, warmup).update(nu)

@@ -16,7 +16,8 @@ steps (gaps of up to ``merge_gap`` steps joined) that spans at least ``min_durat
 
 Two targets: false alarms per day (the default), where the thresholds' common quantile level is the lowest at which
 the calibration runs' alarm episodes, per hour of their operation, never exceed the target
-(``episodes.calibrate_level``); or a per-sample false-alarm rate, where it is the share of steps flagged.
+(``episodes.calibrate_level``); or a per-sample false-alarm rate, where it is the share of steps flagged. A fifth term, 'parity', runs the innovation term's CUSUM on the residuals of the
+relations between the readings at an instant (``parity``), features of the same CUSUM model.
 
 Shapes: T steps, O observation columns, F fields, A actions.
 """
@@ -30,12 +31,13 @@ import numpy as np
 
 from . import episodes as E
 from . import innovation as I
+from . import parity as Par
 from . import shift as S
 from .filter import MonitorConfig, Trace, fields_of
 from .robust import robust_center_scale
 from .threshold import threshold
 
-CALIBRATION_VERSION = 3
+CALIBRATION_VERSION = 4
 """Stored with every calibration; another version is not used (the monitor calibrates again)."""
 
 
@@ -69,7 +71,11 @@ class Calibration:
     shift_gain: float = 1.0
     """k: g_t's excess over its threshold times k lifts the reported score (robust scale ratio)."""
     cusum: I.CusumModel | None = None
-    """The 'innovation' term's CUSUM model (None without that term)."""
+    """The CUSUM model of the 'innovation' and 'parity' terms (None without both): its features are the
+    innovations' (``innovation``), then the parity residuals' (``parity``)."""
+    parity: Par.ParityModel | None = None
+    """The 'parity' term's relations among the readings (None without that term; of length 0 where the normal
+    runs show none)."""
     cusum_threshold: float = math.inf
     """Threshold of its statistic c_t."""
     cusum_gain: float = 1.0
@@ -92,6 +98,7 @@ class Calibration:
                 "cusum": None if self.cusum is None else self.cusum.to_dict(),
                 "cusum_threshold": None if self.cusum is None else self.cusum_threshold,
                 "cusum_gain": self.cusum_gain,
+                "parity": None if self.parity is None else self.parity.to_dict(),
                 "false_alarms": {} if self.false_alarms is None else self.false_alarms.to_dict()}
 
     @classmethod
@@ -111,6 +118,7 @@ class Calibration:
                    cusum=None if d.get("cusum") is None else I.CusumModel.from_dict(d["cusum"]),
                    cusum_threshold=math.inf if d.get("cusum_threshold") is None else float(d["cusum_threshold"]),
                    cusum_gain=float(d.get("cusum_gain", 1.0)),
+                   parity=None if d.get("parity") is None else Par.ParityModel.from_dict(d["parity"]),
                    false_alarms=E.FalseAlarms.from_dict(d.get("false_alarms")))
 
 
@@ -199,8 +207,15 @@ def merged(smoothed: np.ndarray, g: np.ndarray | None, cal: Calibration, c: np.n
 
 
 def innovations(trace: Trace, cal: Calibration) -> np.ndarray:
-    """(T, O) each column's normalised one-step innovation: the corrected residual over sqrt(spread + floor^2)."""
-    return I.normalised(corrected(trace, cal.gain), trace.spread, cal.floor)
+    """(T, O) each column's normalised one-step innovation: the corrected residual over sqrt(spread + floor^2);
+    with the 'parity' term (T, O + m), the m standardised parity residuals of the trace's readings after them: the
+    input of the CUSUM model."""
+    nu = I.normalised(corrected(trace, cal.gain), trace.spread, cal.floor)
+    if cal.parity is None or not len(cal.parity):
+        return nu
+    if trace.obs is None:
+        raise ValueError("the 'parity' term needs the readings in the trace (Trace.obs)")
+    return np.concatenate([nu, cal.parity.residuals(trace.obs)], 1)
 
 
 def cusum_terms(states: np.ndarray | None, cal: Calibration, n: int) -> tuple[np.ndarray | None, np.ndarray]:
@@ -274,11 +289,12 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     median spread_c) with sigma_c the robust scale of the corrected residual;
     every term and the combined score are standardised by their median and robust scale. With the 'shift' term,
     its model is fitted on the same steps' corrected residuals; with the 'innovation' term, its CUSUM model on their
-    normalised innovations (``innovations``). The thresholds (of the smoothed score, of the shift statistic, of the
-    innovation CUSUM, each where its terms are used) are at one quantile level of their statistics over all steps
-    after the warm-up: for a target in false alarms per day the lowest level at which the runs' alarm episodes per
-    hour of normal operation never exceed it (``episodes.calibrate_level``); for a per-sample rate, the level at
-    which the share of steps over any is that rate (``_joint_rate``). hours: each run's hours of normal operation
+    normalised innovations (``innovations``); with the 'parity' term, the relations among the runs' readings
+    (``parity.fit``), their residuals more features of the CUSUM model. The thresholds (of the smoothed score, of
+    the shift statistic, of each CUSUM feature, each where its terms are used) are at one quantile level of their
+    statistics over all steps after the warm-up: for a target in false alarms per day the lowest level at which the
+    runs' alarm episodes per hour of normal operation never exceed it (``episodes.calibrate_level``); for a
+    per-sample rate, the level at which the share of steps over any is that rate (``_joint_rate``). hours: each run's hours of normal operation
     after the warm-up (``episodes.operation_hours``); required for a per-day target.
     """
     fields = fields_of(columns)
@@ -317,8 +333,17 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
         cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
         g_runs = [S.statistic(cal.shift, r, w) for r in resids]
     if "innovation" in cfg.terms:
+        cal.cusum = I.fit([innovations(t, cal) for t in body], fields, cfg.innovation_k, cfg.shift_components, w,
+                          [t.pred for t in body])
+    if "parity" in cfg.terms:
+        if any(t.obs is None for t in body):
+            raise ValueError("the 'parity' term needs the readings in the traces (Trace.obs)")
+        cal.parity = Par.fit([t.obs for t in body], fields, w)
+        if len(cal.parity):
+            extra = [cal.parity.residuals(t.obs) for t in body]
+            cal.cusum = I.with_features(cal.cusum, extra, cal.parity.field, len(floor), cfg.innovation_k, w)
+    if cal.cusum is not None:
         nus = [innovations(t, cal) for t in body]
-        cal.cusum = I.fit(nus, fields, cfg.innovation_k, cfg.shift_components, w, [t.pred for t in body])
         per_run = [I.feature_statistics(cal.cusum, nu, w) for nu in nus]
         c_feats = [[f[j] for f in per_run] for j in range(len(cal.cusum.center))]  # per feature, per run
     seq = ([g_runs] if g_runs is not None else []) + c_feats  # the statistics with thresholds of their own
