@@ -5,6 +5,7 @@
 - ``shift``: the residuals' mean-shift term
 - ``innovation``: the normalised one-step innovations' CUSUM per reading
 - ``parity``: the relations between readings at an instant, and their residuals
+- ``tail``: thresholds for rare alarms from the tail of each statistic's hourly maxima
 - ``robust``: robust centre and scale
 - ``threshold``: alarm thresholds from normal runs
 - ``episodes``: alarm episodes, their rate per day of normal operation, calibration to a target rate

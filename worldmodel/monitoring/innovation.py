@@ -15,8 +15,9 @@ given in-control run length, Lorden 1971), run on each feature in both direction
     S-_t = max(0, S-_{t-1} - x_t - k)                   the downward one
     c_t  = max_j max(S+_j,t, S-_j,t) / h_j              the statistic; its field: the one whose feature holds it
 
-Every feature has its own threshold h_j, all at one quantile level of their values on normal runs, set with the
-monitor's other statistics (``episodes.calibrate_level``): so c_t > 1 exactly where some feature's CUSUM passes
+Every feature has its own threshold h_j, set with the monitor's other statistics (``tail.calibrate_tail``: from
+the tail of its hourly maxima on normal runs, or at one quantile level with them): so c_t > 1 exactly where some
+feature's CUSUM passes
 its own. One threshold over all readings would be set by the reading whose normal excursions are largest (on the
 reactor, the pressure in a runaway, hundreds of its standard deviations) and bury a coolant reading's fault.
 Before calibration h_j = 1. A missing reading (NaN) counts as no evidence (x = 0). Shapes: T steps, O columns, d

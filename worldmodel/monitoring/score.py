@@ -14,9 +14,11 @@ their robust scales, so that one threshold line stands for all. An alarm is a st
 steps (gaps of up to ``merge_gap`` steps joined) that spans at least ``min_duration`` steps: an alarm episode
 (``episodes``); the fields whose standardised surprise is highest over it are the channels that contribute most.
 
-Two targets: false alarms per day (the default), where the thresholds' common quantile level is the lowest at which
-the calibration runs' alarm episodes, per hour of their operation, never exceed the target
-(``episodes.calibrate_level``); or a per-sample false-alarm rate, where it is the share of steps flagged. A fifth term, 'parity', runs the innovation term's CUSUM on the residuals of the
+Two targets: false alarms per day (the default), where each of the d statistics gets a d-th of the target, its
+threshold from the exponential tail of its hourly maxima on the calibration runs, or, for a target too large to
+need a tail, the thresholds' common quantile level is the lowest at which the calibration runs' alarm episodes,
+per hour of their operation, never exceed it (``tail.calibrate_tail``); or a per-sample false-alarm rate, where it
+is the share of steps flagged. A fifth term, 'parity', runs the innovation term's CUSUM on the residuals of the
 relations between the readings at an instant (``parity``), features of the same CUSUM model.
 
 Shapes: T steps, O observation columns, F fields, A actions.
@@ -33,6 +35,7 @@ from . import episodes as E
 from . import innovation as I
 from . import parity as Par
 from . import shift as S
+from . import tail as Tail
 from .filter import MonitorConfig, Trace, fields_of
 from .robust import robust_center_scale
 from .threshold import threshold
@@ -291,10 +294,9 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     its model is fitted on the same steps' corrected residuals; with the 'innovation' term, its CUSUM model on their
     normalised innovations (``innovations``); with the 'parity' term, the relations among the runs' readings
     (``parity.fit``), their residuals more features of the CUSUM model. The thresholds (of the smoothed score, of
-    the shift statistic, of each CUSUM feature, each where its terms are used) are at one quantile level of their
-    statistics over all steps after the warm-up: for a target in false alarms per day the lowest level at which the
-    runs' alarm episodes per hour of normal operation never exceed it (``episodes.calibrate_level``); for a
-    per-sample rate, the level at which the share of steps over any is that rate (``_joint_rate``). hours: each run's hours of normal operation
+    the shift statistic, of each CUSUM feature, each where its terms are used): for a target in false alarms per
+    day ``tail.calibrate_tail``; for a per-sample rate, at the one quantile level at which the share of steps over
+    any is that rate (``_joint_rate``). hours: each run's hours of normal operation
     after the warm-up (``episodes.operation_hours``); required for a per-day target.
     """
     fields = fields_of(columns)
@@ -360,7 +362,7 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
                 margin = (rate, cfg.held_out_confidence, cfg.margin_hours())
             except E.MarginError:  # too few calibration hours to promise it: at the target itself, no confidence
                 pass
-        thresholds = E.calibrate_level(stats, total, rate, w, cfg.merge_gap, cfg.min_duration)["thresholds"]
+        thresholds = Tail.calibrate_tail(stats, total, rate, w, cfg.merge_gap, cfg.min_duration)["thresholds"]
     else:
         q = _joint_rate(pooled, cfg.false_alarm_rate) if len(stats) > 1 else cfg.false_alarm_rate
         thresholds = [threshold([x], q) for x in pooled]

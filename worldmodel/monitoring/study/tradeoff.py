@@ -2,20 +2,21 @@
 are statistics over thresholds (the world model's monitor, PCA T^2 and SPE, dynamic PCA).
 
 For every false-alarm budget R (alarm episodes per day of normal operation) every detector's thresholds are
-calibrated on the same normal runs to R, as the monitor calibrates its own (``episodes.calibrate_level``: the same
-episodes, merge gap and minimum duration, hours on the recording's clock). A detector is one or more statistics
-(the monitor: its smoothed score and its shift statistic, their thresholds at one quantile level); a step is
-flagged where any is over its threshold. The fault runs and the held-out normal runs are then judged honestly
-(``outcomes.score_episodes``: an episode that starts before the onset is a false alarm; ``summarise_episodes``):
-per fault kind the share of runs detected within the kind's deadline and the median delay (a miss counting as
-infinitely late), and per day of held-out normal operation (fault-free runs, and fault runs before their onset)
-the false alarm episodes with their 95 % interval.
+calibrated on the same normal runs to R, as the monitor calibrates its own (``tail.calibrate_tail``: each
+statistic's threshold from the exponential tail of its hourly maxima, a d-th of the budget each, where the budget
+is too small to be counted; else ``episodes.calibrate_level``, with the same episodes, merge gap and minimum
+duration, hours on the recording's clock). A detector is one or more statistics (the monitor: its smoothed score,
+its shift statistic, each CUSUM feature); a step is flagged where any is over its threshold. The fault runs and
+the held-out normal runs are then judged honestly (``outcomes.score_episodes``: an episode that starts before
+the onset is a false alarm; ``summarise_episodes``): per fault kind the share of runs detected within the kind's
+deadline and the median delay (a miss counting as infinitely late), and per day of held-out normal operation
+(fault-free runs, and fault runs before their onset) the false alarm episodes with their 95 % interval.
 
 A point rests on too little normal operation ("enough" false) where the upper bound of its rate's interval is
-over twice the budget (``episodes.enough_data``), on the calibration runs or on the held-out ones. A detector is
-*saturated* at a budget where its calibration runs' episodes (plus one) stay under half of it at every threshold: lower
-thresholds merge its alarms into fewer, longer episodes (at the lowest, one per run), so it cannot alarm that often
-as separate episodes; such points are marked and left out of the picture.
+over twice the budget (``episodes.enough_data``), on the calibration runs or on the held-out ones. A detector
+calibrated by counting is *saturated* at a budget where its calibration runs' episodes (plus one) stay under half of
+it at every threshold: lower thresholds merge its alarms into fewer, longer episodes (at the lowest, one per run),
+so it cannot alarm that often as separate episodes; such points are marked and left out of the picture.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from plants.files import write_atomic, write_text_atomic
 
 from .. import episodes as E
 from .. import outcomes as O
+from .. import tail as Tail
 from . import detection as D
 
 BUDGETS = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
@@ -61,9 +63,10 @@ class Run:
 
 def calibrate_detectors(cal_stats: dict[str, list[list[np.ndarray]]], hours: float, budgets, warmup: int,
                         merge_gap: int, min_duration: int = 1) -> dict[str, list[dict]]:
-    """Per detector, per budget, ``episodes.calibrate_level`` on the calibration runs: cal_stats[detector] is per
-    statistic the values of every calibration run [(T_i,)]; hours: their normal operation after the warm-up."""
-    return {det: [E.calibrate_level(stats, hours, r, warmup, merge_gap, min_duration) for r in budgets]
+    """Per detector, per budget, ``tail.calibrate_tail`` on the calibration runs (as the monitor calibrates):
+    cal_stats[detector] is per statistic the values of every calibration run [(T_i,)]; hours: their normal
+    operation after the warm-up."""
+    return {det: [Tail.calibrate_tail(stats, hours, r, warmup, merge_gap, min_duration) for r in budgets]
             for det, stats in cal_stats.items()}
 
 
@@ -95,7 +98,8 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
             fa = summary["false_alarms"]
             head = {"detector": det, "budget_per_day": float(r), "cal_hours": cal["hours"],
                     "cal_episodes": cal["episodes"], "cal_per_day": cal["per_day"], "cal_enough": cal["enough"],
-                    "saturated": cal["episodes"] + 1 <= 0.5 * r * cal["hours"] / 24,
+                    "saturated": cal.get("method", "count") == "count"
+                    and cal["episodes"] + 1 <= 0.5 * r * cal["hours"] / 24,
                     "thresholds": [float(t) for t in cal["thresholds"]],
                     "heldout_hours": fa["hours"], "heldout_episodes": fa["episodes"], "heldout_per_day": fa["per_day"],
                     "heldout_ci_low": fa["per_day_ci"][0], "heldout_ci_high": fa["per_day_ci"][1],
@@ -214,7 +218,10 @@ def write_csv(path: Path, rows: list[dict]) -> None:
     write_text_atomic(Path(path), to_csv(rows))
 
 
-def _cell(r: dict) -> str:
+def _cell(r: dict | None) -> str:
+    """'share % / median delay min' of a row; 'saturated' where there is none (``best`` leaves those out)."""
+    if r is None:
+        return "saturated"
     delay = "-" if r["median_delay_s"] is None else f"{r['median_delay_s'] / 60:.1f}"
     return f"{100 * r['within_deadline']:.0f} / {delay}"
 
