@@ -85,7 +85,7 @@ def add_monitor(sub) -> None:
     p.add_argument("--cusum-k", type=nonneg_float, default=None,
                    help="--smoothing cusum: its allowance, standard deviations (0.5)")
     p.add_argument("--terms", nargs="+", choices=("kl", "nll", "shift", "innovation", "parity"), default=None,
-                   help="surprise terms (default all but parity): KL, predictive likelihood, the residuals' running mean, "
+                   help="surprise terms (default all five): KL, predictive likelihood, the residuals' running mean, "
                         "each reading's one-step innovation tested by a CUSUM, and the same CUSUM on the residuals "
                         "of the relations between readings (found on the calibration runs)")
     p.add_argument("--innovation-k", type=nonneg_float, default=None,

@@ -55,14 +55,15 @@ class MonitorConfig:
     floor: float = 0.02
     """Smallest predictive standard deviation per column, normalised units; calibration raises it per column to
     the residual scale left unexplained by the samples' spread on normal runs."""
-    terms: tuple[str, ...] = ("kl", "nll", "shift", "innovation")
+    terms: tuple[str, ...] = ("kl", "nll", "shift", "innovation", "parity")
     """Surprise terms: 'kl' (KL(posterior || prior)), 'nll' (predictive -log likelihood), 'shift' (the
     residuals' multivariate EWMA), 'innovation' (each reading's normalised one-step innovation, Page's two-sided
     CUSUM per reading: ``innovation``) and 'parity' (the same CUSUM on the residuals of the relations that tie
     readings to each other at every instant, learned on the calibration runs: ``parity``); 'shift' and the CUSUMs
-    have thresholds of their own, all at one joint rate; any non-empty subset. The default, the first four, was
-    the trade-off curve's best on the tuning seed (docs/results.md, "Fault detection"): at 1 false alarm a day it
-    matched or beat the three without 'innovation' on every fault kind, with half their held-out false alarms."""
+    have thresholds of their own, set together; any non-empty subset. The default, all five, was the trade-off
+    curve's best on the tuning seed (docs/results.md, "Fault detection"): 'innovation' matched or beat the three
+    before it on every fault kind with half their held-out false alarms, and 'parity' then found every 1 K
+    thermocouple bias within 2 minutes (88 % without it), the other kinds unchanged."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""
