@@ -41,6 +41,8 @@ def test_the_pressure_temperature_relation_is_found_once(campaigns):
     par = Par.fit(normal[:6], fields, warmup=20)
     names = [fields[f][0] for f in par.field]
     assert len(par) == 1 and names[0].split("/")[-1] in ("T_K", "P_kPa"), names  # one relation, seen from one end
+    inputs = [fields[f][0].split("/")[-1] for f in par.input_fields()[0]]
+    assert inputs == [{"T_K": "P_kPa", "P_kPa": "T_K"}[names[0].split("/")[-1]]], inputs  # from the other alone
     assert par.ratio[0] < 0.1
     r = np.concatenate([par.residuals(o)[20:, 0] for o in normal[6:]])  # runs it was not fitted on
     robust = 1.4826 * np.median(np.abs(r - np.median(r)))
@@ -96,5 +98,5 @@ def test_the_monitor_carries_the_relation_into_its_cusum(campaigns):
         onset = int(np.searchsorted(rec.channel("/cstr/sensors").t_ns / 60e9, 15.0))
         over = np.flatnonzero(out["cusum"][onset:] > again.cusum_threshold)
         assert len(over) and over[0] <= 20, over[:3]  # within 2 min (20 steps of 0.1 min)
-        relation = [n for n, _ in fields].index(fields[cal.parity.field[0]][0])
-        assert np.nanmax(out["cusum_z"][onset:onset + 20, relation]) >= 1.0
+        for f in [cal.parity.field[0], *cal.parity.input_fields()[0]]:  # both readings of the relation named
+            assert np.nanmax(out["cusum_z"][onset:onset + 20, f]) >= 1.0, fields[f][0]

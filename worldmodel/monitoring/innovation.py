@@ -63,6 +63,9 @@ class CusumModel:
     transient of normal operation adds at most clip - k."""
     threshold: np.ndarray | None = None
     """(d,) h_j, each feature's threshold (None: 1, before calibration)."""
+    shared: dict[int, list[int]] | None = None
+    """Features that implicate more fields than their own: feature -> those fields (a parity relation: the readings
+    it is computed from, as suspect as its own)."""
 
     @property
     def h(self) -> np.ndarray:
@@ -80,6 +83,8 @@ class CusumModel:
         out = np.zeros((len(states), fields))
         for f in range(fields):
             cols = self.feature_field == f
+            for j, more in (self.shared or {}).items():
+                cols[j] |= f in more
             if cols.any():
                 out[:, f] = ratio[:, cols].max(1)
         return out
@@ -88,7 +93,8 @@ class CusumModel:
         return {"k": self.k, "basis": self.basis.tolist(), "center": self.center.tolist(),
                 "scale": self.scale.tolist(), "feature_field": self.feature_field.tolist(),
                 "clip": None if not math.isfinite(self.clip) else self.clip,
-                "threshold": None if self.threshold is None else self.threshold.tolist()}
+                "threshold": None if self.threshold is None else self.threshold.tolist(),
+                "shared": None if not self.shared else {str(j): list(v) for j, v in self.shared.items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "CusumModel":
@@ -96,7 +102,8 @@ class CusumModel:
         return cls(float(d["k"]), np.asarray(d["basis"], np.float64).reshape(-1, len(center)), center,
                    np.asarray(d["scale"], np.float64), np.asarray(d["feature_field"], np.int64),
                    math.inf if d.get("clip") is None else float(d["clip"]),
-                   None if d.get("threshold") is None else np.asarray(d["threshold"], np.float64))
+                   None if d.get("threshold") is None else np.asarray(d["threshold"], np.float64),
+                   {int(j): [int(f) for f in v] for j, v in d["shared"].items()} if d.get("shared") else None)
 
 
 class CusumTracker:
@@ -144,11 +151,11 @@ def fit(nus: list[np.ndarray], fields: list[tuple[str, slice]], k: float = ALLOW
 
 
 def with_features(model: CusumModel | None, extra: list[np.ndarray], owner: np.ndarray, columns: int,
-                  k: float = ALLOWANCE, warmup: int = 0) -> CusumModel:
+                  k: float = ALLOWANCE, warmup: int = 0, shared: list[list[int]] | None = None) -> CusumModel:
     """The CUSUM model over ``columns`` innovation columns and m more, already standardised residuals behind them
-    (the parity residuals: ``parity``), each a feature of its own owned by ``owner`` (m,), centred and scaled again
-    on the normal runs ``extra`` [(T_i, m)]; model None: those m features alone (the innovations' columns are
-    read but weigh nothing)."""
+    (the parity residuals: ``parity``), each a feature of its own owned by ``owner`` (m,) and implicating the fields
+    ``shared`` [m lists] too, centred and scaled again on the normal runs ``extra`` [(T_i, m)]; model None: those
+    m features alone (the innovations' columns are read but weigh nothing)."""
     m = len(owner)
     base = model or CusumModel(float(k), np.zeros((columns, 0)), np.zeros(0), np.ones(0), np.zeros(0, np.int64))
     body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in extra])
@@ -156,8 +163,11 @@ def with_features(model: CusumModel | None, extra: list[np.ndarray], owner: np.n
     basis = np.zeros((columns + m, base.basis.shape[1] + m))
     basis[:columns, :base.basis.shape[1]] = base.basis
     basis[columns:, base.basis.shape[1]:] = np.eye(m)
+    d0 = base.basis.shape[1]
+    more = {**(base.shared or {}), **{d0 + j: list(v) for j, v in enumerate(shared or []) if v}}
     return CusumModel(base.k, basis, np.concatenate([base.center, center]), np.concatenate([base.scale, scale]),
-                      np.concatenate([base.feature_field, np.asarray(owner, np.int64)]), base.clip)
+                      np.concatenate([base.feature_field, np.asarray(owner, np.int64)]), base.clip,
+                      shared=more or None)
 
 
 def statistic(model: CusumModel, nu: np.ndarray, warmup: int) -> np.ndarray:

@@ -343,7 +343,8 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
         cal.parity = Par.fit([t.obs for t in body], fields, w)
         if len(cal.parity):
             extra = [cal.parity.residuals(t.obs) for t in body]
-            cal.cusum = I.with_features(cal.cusum, extra, cal.parity.field, len(floor), cfg.innovation_k, w)
+            cal.cusum = I.with_features(cal.cusum, extra, cal.parity.field, len(floor), cfg.innovation_k, w,
+                                        cal.parity.input_fields())
     if cal.cusum is not None:
         nus = [innovations(t, cal) for t in body]
         per_run = [I.feature_statistics(cal.cusum, nu, w) for nu in nus]
