@@ -30,8 +30,9 @@ excursions. What each of these choices measured, and the detection tables (``--r
    bound (``detection.detectability``): from each fault run and its twin, the share of post-onset samples that
    even a detector knowing the fault-free readings could flag at the same false-alarm rate.
 4. The trade-off (``monitoring.study.tradeoff``, the ARL curve; ``--no-curve`` skips it): the world model's monitor,
-   PCA T^2 / SPE and dynamic PCA T^2 / SPE, each calibrated in alarm episodes per day (the monitor's episodes:
-   merge gap, minimum duration, hours on the recordings' clock) to every budget of ``--budgets`` on the
+   the EKF and ARX CUSUMs, PCA T^2 / SPE and dynamic PCA T^2 / SPE, each calibrated in alarm episodes per day as
+   the monitor calibrates (``monitoring.tail``; the monitor's episodes: merge gap, minimum duration, hours on the
+   recordings' clock) to every budget of ``--budgets`` on the
    calibration runs and enough more fault-free runs (OUT/normal-curve) for ``--curve-hours`` of normal operation,
    then judged honestly on the fault runs (share detected within 2 min, abrupt, or 20 min, slow; median delay)
    and on held-out normal operation (the normal test runs, the fault runs before onset, and OUT/normal-heldout up
@@ -140,14 +141,14 @@ def targets_at(budgets: list[float], at: float, rows, cals, judged, day_bound: d
     sv = [r for r in judged if r.name in day_bound and r.kind == "stuck_valve"
           and day_bound[r.name]["post_flagged"] >= 0.5 * max(1, day_bound[r.name]["post_samples"])]
     k = list(budgets).index(at)
-    detectable = {d: tradeoff.judge(sv, {d: [cals[d][k]]}, [at], warmup, mcfg.merge_gap, mcfg.min_duration)
-                  if sv else [] for d in WM}
+    detectable = {d: tradeoff.judge(sv, {d: [cals[d][k]], "ekf_cusum": [cals["ekf_cusum"][k]]}, [at], warmup,
+                                    mcfg.merge_gap, mcfg.min_duration) if sv else [] for d in WM}
     reachable = {}
     for kind in {d["kind"] for d in day_bound.values()}:
         these = [d for d in day_bound.values() if d["kind"] == kind]
         reachable[kind] = float(np.mean([tradeoff.in_time(d) for d in these]))
     return {d: tradeoff.targets(rows, at, d, list(CLASSICAL), 200.0, detectable[d], reachable, goal,
-                                [c for c in CLASSICAL if c != "ekf_cusum"]) for d in WM}
+                                [c for c in CLASSICAL if c != "ekf_cusum"], anchor="ekf_cusum") for d in WM}
 
 
 def trade_off(args, out: Path, model, ekf, mcfg, describe, val, cal_stats, judged, statistics, stats_of,
@@ -274,7 +275,7 @@ def main() -> None:
                     help="EWMA weight of the newest residual in the monitor's shift term")
     ap.add_argument("--terms", nargs="+", default=["kl", "nll", "shift"], choices=TERMS,
                     help="wm_surprise's terms (kl nll shift: the monitor before the innovation term; wm_combined "
-                         "adds it, the monitor's default)")
+                         "adds it, wm_parity the parity term too: the monitor's default)")
     ap.add_argument("--cusum-k", type=float, default=innovation.ALLOWANCE,
                     help="the innovation CUSUMs' allowance, standard deviations (0.5: quickest for 1-sigma shifts)")
     ap.add_argument("--cusum-thresholds", choices=("features", "scaled"), default="features",
@@ -355,9 +356,10 @@ def main() -> None:
                                mcfg.shift_components, args.warmup, [e.obs for e in val], args.cusum_clip)
     par = Par.fit([e.obs for e in val], fields, args.warmup)
     par_cusum = innovation.with_features(None, [par.residuals(e.obs) for e in val], par.field, 0, args.cusum_k,
-                                         args.warmup)
-    print("parity relations: " + (", ".join(f"{fields[f][0]} from the other scalar readings (residual "
-                                            f"{r:.3f} of its scale)" for f, r in zip(par.field, par.ratio))
+                                         args.warmup, par.input_fields())
+    print("parity relations: " + (", ".join(f"{fields[f][0]} from {', '.join(fields[g][0] for g in inputs)} "
+                                            f"(residual {r:.3f} of its scale)"
+                                            for f, inputs, r in zip(par.field, par.input_fields(), par.ratio))
                                   or "none"))
     ekf = ReactorEKF(read(paths["normal-test"][0]).metadata, columns)  # the campaign's physics, nominal
     val_ekf = ekf.run_innovations([(e.obs, e.action) for e in progress.bar(val, desc="ekf")])

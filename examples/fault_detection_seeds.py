@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("outs", nargs="+", type=Path, help="fault_detection.py output folders, one per seed")
     ap.add_argument("--detector", default="wm_surprise",
                     help="whose targets: a world-model detector of fault_detection.py (wm_surprise, wm_cusum, "
-                         "wm_combined)")
+                         "wm_combined, wm_parity: the monitor's default terms)")
     ap.add_argument("--tuning-seed", type=int, default=None, metavar="N",
                     help="the seed the design was tuned on: marked so in its column")
     ap.add_argument("--held-out-confidence", type=float, default=None, metavar="P",
@@ -91,7 +91,9 @@ def main() -> None:
                 f"missed); a median-delay ratio is '-' where the best classical detector (named beside it) misses "
                 f"more than half the runs "
                 f"(met where the monitor does not). Each seed's tables are in its fault-detection sections.\n\n" + text)
-        print(f"wrote section fault-detection-seeds of {write_section('fault-detection-seeds', body, args.results)}")
+        name = "fault-detection-seeds" + ("" if args.held_out_confidence is None else
+                                          f"-margin-{args.held_out_confidence:g}")
+        print(f"wrote section {name} of {write_section(name, body, args.results)}")
 
 
 if __name__ == "__main__":

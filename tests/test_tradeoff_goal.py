@@ -33,3 +33,20 @@ def test_the_delay_is_also_compared_with_the_best_detector_that_learns_from_data
     data = got["sensor_bias: median delay / best data-driven classical's"]
     assert physics["reference"] == "ekf" and physics["value"] == 1.5 and not physics["met"]
     assert data["reference"] == "pca" and data["value"] == 0.3 and data["met"]
+
+
+def test_rows_the_bound_misses_are_scored_against_it():
+    rows = []
+    for det, within, delay in (("wm", 0.75, 50.0), ("ekf", 0.62, 48.0), ("pca", 0.1, None)):
+        rows += [_row(1.0, 0.5, 1.2, detector=det), _row(1.0, 0.5, 1.2, "stuck_valve", within, delay, detector=det),
+                 _row(1.0, 0.5, 1.2, "sensor_bias", 1.0, {"wm": 6.0, "ekf": 36.0, "pca": None}[det], detector=det)]
+    got = {t["name"]: t for t in tradeoff.targets(rows, 1.0, "wm", ["ekf", "pca"], anchor="ekf")}
+    assert not got["stuck_valve: within 2 min"]["met"]  # 0.75 against 0.95
+    against = got["stuck_valve: within 2 min, against ekf (it misses 0.95)"]
+    assert against["met"] and against["target"] == ">= 0.62"
+    assert "sensor_bias: within 2 min, against ekf (it misses 0.95)" not in got  # the EKF meets that row
+    slow = got["stuck_valve: median delay / ekf's (the bound)"]
+    assert not slow["met"] and abs(slow["value"] - 50 / 48) < 1e-9
+    assert got["sensor_bias: median delay / ekf's (the bound)"]["met"]
+    assert "stuck_valve: median delay / ekf's (the bound)" not in {
+        t["name"] for t in tradeoff.targets(rows, 1.0, "wm", ["ekf", "pca"])}  # no anchor, no such rows

@@ -144,7 +144,8 @@ def _row(rows: list[dict], detector: str, budget: float, kind: str | None = None
 
 def targets(rows: list[dict], budget: float, detector: str, among: list[str], min_hours: float = 200.0,
             detectable: list[dict] | None = None, reachable: dict[str, float] | None = None,
-            goal: float | None = None, data_driven: list[str] | None = None) -> list[dict]:
+            goal: float | None = None, data_driven: list[str] | None = None,
+            anchor: str | None = None) -> list[dict]:
     """The targets at one budget for ``detector``: on at least ``min_hours`` of held-out normal operation at most
     ``budget`` false alarm episodes a day, the upper 95 % bound at most twice that; per fault kind a share within
     the deadline of at least ``detection.TARGET_FDR`` (the stuck valve's over the rows ``detectable``: ``judge`` on
@@ -154,7 +155,10 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
     the false alarms a day the held-out rate is judged against, where the thresholds were calibrated below it at
     ``budget`` (a margin, ``episodes.margin_rate``); None: the budget itself. data_driven: the detectors of
     ``among`` that learn from data alone (not the plant's equations): the median delay is also compared with the
-    best of them (a reference row, "met" as the other).
+    best of them (a reference row, "met" as the other). anchor: the causal detectability bound among ``among``
+    (the EKF on the plant's equations); where it misses a share row itself, that row is also scored against it
+    (at least its share); and since it cannot be half as fast as the best classical detector when it is one of
+    them, every kind's median delay is also scored against it (at most its own).
 
     Returns [{"name", "value", "target", "met", "bound"}] (bound: the ``reachable`` share, or None; a delay target
     also has "reference", the best classical detector)."""
@@ -179,6 +183,13 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
         share = None if row is None else row["within_deadline"]
         out.append({"name": name, "value": share, "target": f">= {goal:g}", "met": share is None or share >= goal,
                     "bound": reachable.get(kind)})
+        theirs_row = None if anchor is None else _row(detectable if kind == "stuck_valve" and detectable is not None
+                                                      else rows, anchor, budget, kind)
+        if theirs_row is not None and theirs_row["within_deadline"] < goal:
+            bound_share = theirs_row["within_deadline"]
+            out.append({"name": f"{name}, against {anchor} (it misses {goal:g})", "value": share,
+                        "target": f">= {bound_share:.3g}", "met": share is not None and share >= bound_share,
+                        "bound": None, "reference": anchor})
         mine = _row(rows, detector, budget, kind)["median_delay_s"]
         for label, group in (("classical", among), ("data-driven classical", data_driven)):
             if group is None:
@@ -189,6 +200,12 @@ def targets(rows: list[dict], budget: float, detector: str, among: list[str], mi
             met = mine is not None and (theirs is None or ratio <= 0.5)
             out.append({"name": f"{kind}: median delay / best {label}'s", "value": ratio, "target": "<= 0.5",
                         "met": met, "bound": None, "reference": None if ref is None else ref["detector"]})
+        if theirs_row is not None:
+            theirs = _row(rows, anchor, budget, kind)["median_delay_s"]
+            ratio = None if mine is None or theirs is None else mine / max(theirs, 1e-9)
+            out.append({"name": f"{kind}: median delay / {anchor}'s (the bound)", "value": ratio, "target": "<= 1",
+                        "met": mine is not None and (theirs is None or ratio <= 1.0), "bound": None,
+                        "reference": anchor})
     return out
 
 
