@@ -44,22 +44,32 @@ def load(out: Path, detector: str = "wm_surprise", confidence: float | None = No
 
 
 def summary(runs: list[dict], tuning: int | None = None) -> str:
-    """A markdown table: one row per target, a column per seed, then mean [min, max] and whether all meet it."""
-    names = list(runs[0]["targets"])
+    """A markdown table: one row per target, a column per seed, then mean [min, max] and whether all meet it. A
+    row scored against the EKF bound (where the bound misses the goal) exists only for the seeds where it does;
+    a seed without it is judged by the row's plain goal."""
+    names: list[str] = []
+    for r in runs:  # every seed's targets, in order: a seed's rows against the bound after their plain row
+        for n in r["targets"]:
+            if n not in names:
+                plain = n.split(", against ")[0]
+                names.insert(names.index(plain) + 1 if plain in names and plain != n else len(names), n)
     head = ["target", "goal"] + [f"seed {r['seed']} ({r['steps']} steps{', tuning' if r['seed'] == tuning else ''})"
-                                 for r in runs] + ["mean [min, max]",
-                                                                                           "met by every seed"]
+                                 for r in runs] + ["mean [min, max]", "met by every seed"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for n in names:
+        against = ", against " in n
         ts = [r["targets"].get(n) for r in runs]
         vals = [None if t is None or t["value"] is None else float(t["value"]) for t in ts]
         cells = ["-" if t is None else ("-" if v is None else f"{v:.3g}") + ("" if t["met"] else " ✗")
-                 + (f" ({t['reference']})" if t.get("reference") else "") for t, v in zip(ts, vals)]
+                 + (f" ({t['target']})" if against else f" ({t['reference']})" if t.get("reference") else "")
+                 for t, v in zip(ts, vals)]
         known = [v for v in vals if v is not None]
         spread = f"{np.mean(known):.3g} [{min(known):.3g}, {max(known):.3g}]" if known else "-"
-        every = all(t is not None and t["met"] for t in ts)
-        out.append("| " + " | ".join([n, ts[0]["target"] if ts[0] else "-", *cells, spread,
-                                      "yes" if every else "no"]) + " |")
+        plain = [r["targets"].get(n.split(", against ")[0]) for r in runs]
+        every = all(t["met"] if t is not None else (against and p is not None and p["met"])
+                    for t, p in zip(ts, plain))
+        goal = "the EKF's share" if against else next(t["target"] for t in ts if t is not None)
+        out.append("| " + " | ".join([n, goal, *cells, spread, "yes" if every else "no"]) + " |")
     return "\n".join(out)
 
 
@@ -92,7 +102,7 @@ def main() -> None:
                 f"more than half the runs "
                 f"(met where the monitor does not). Each seed's tables are in its fault-detection sections.\n\n" + text)
         name = "fault-detection-seeds" + ("" if args.held_out_confidence is None else
-                                          f"-margin-{args.held_out_confidence:g}")
+                                          f"-margin-{round(100 * args.held_out_confidence)}")
         print(f"wrote section {name} of {write_section(name, body, args.results)}")
 
 
