@@ -88,7 +88,7 @@ def test_the_monitor_innovation_term_is_calibrated_with_the_others_and_names_the
     share at the target, and per day the episodes."""
     import json
 
-    from worldmodel.monitoring import filter as M, score as MS
+    from worldmodel.monitoring import attribution as A, filter as M, score as MS
 
     rng = np.random.default_rng(4)
     cols = [("/a", "x", 1), ("/a", "y", 1), ("/b", "spectrum", 12)]
@@ -121,9 +121,9 @@ def test_the_monitor_innovation_term_is_calibrated_with_the_others_and_names_the
             np.testing.assert_array_equal(MS.score_run(faulty[0], back, fields)["smoothed"],
                                           MS.score_run(faulty[0], cal, fields)["smoothed"])
             scored = MS.score_run(faulty[0], cal, fields)
-            found = MS.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"],
-                              [n for n, _ in fields], np.arange(600) * 0.1, merge_gap=20,
-                              cusum_ratio=scored["cusum_z"] / cal.cusum_threshold)
+            found = A.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"],
+                             [n for n, _ in fields], np.arange(600) * 0.1, merge_gap=20,
+                             cusum_ratio=scored["cusum_z"] / cal.cusum_threshold)
             late = [a for a in found if a["start_step"] >= 300]
             assert late and late[0]["channels"][0] == "/a/y" and late[0]["cusum_contributions"]["/a/y"] >= 1, late
     # on white residuals the shift term's running mean is as quick (both are mean-shift tests): no term is lost

@@ -20,7 +20,7 @@ from plants.recording import RecordingWriter, read
 from worldmodel import checkpoint
 from worldmodel.data import loader as D
 from worldmodel.training import trainer as T
-from worldmodel.monitoring import filter as M, score as MS, shift as S
+from worldmodel.monitoring import attribution as A, filter as M, score as MS, shift as S
 from worldmodel.monitoring.align import Aligner
 from worldmodel.config import DataConfig, ModelConfig, RunConfig, TrainConfig
 
@@ -143,12 +143,12 @@ def test_smoothing_calibration_and_alarms():
     flags[[3, 4, 5, 8, 20, 21]] = True
     z = np.zeros((30, 3))
     z[3:9, 1], z[20:22, 0] = 5.0, 3.0
-    got = MS.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
+    got = A.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 0.1, merge_gap=2)
     assert [(a["start_step"], a["end_step"]) for a in got] == [(3, 8), (20, 21)]
     assert got[0]["channels"] == ["/a/y", "/a/x"] and got[1]["channels"][0] == "/a/x"
     assert got[0]["score"] == 8.0 and got[1]["start_s"] == pytest.approx(2.0) and "start_min" not in got[1]
-    mins = MS.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 6.0, merge_gap=2, minutes=True,
-                     min_duration=3)  # a plant whose clock counts minutes; the lone 2-step stretch is no episode
+    mins = A.alarms(flags, np.arange(30.0), z, ["/a/x", "/a/y"], np.arange(30) * 6.0, merge_gap=2, minutes=True,
+                    min_duration=3)  # a plant whose clock counts minutes; the lone 2-step stretch is no episode
     assert [(a["start_step"], a["raised_step"], a["start_min"]) for a in mins] == [(3, 5, pytest.approx(0.3))]
 
 
@@ -184,8 +184,8 @@ def test_shift_term_finds_a_small_persistent_offset_that_each_step_hides():
     np.testing.assert_array_equal(MS.score_run(faulty, back, fields)["smoothed"],
                                   MS.score_run(faulty, cal, fields)["smoothed"])
     scored = MS.score_run(faulty, cal, fields)  # the alarm names the reading whose running mean moved
-    found = MS.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"], [n for n, _ in fields],
-                      np.arange(600) * 0.1, merge_gap=20, shift_z=scored["shift_z"])
+    found = A.alarms(scored["smoothed"] > cal.threshold, scored["smoothed"], scored["z"], [n for n, _ in fields],
+                     np.arange(600) * 0.1, merge_gap=20, shift_z=scored["shift_z"])
     late = [a for a in found if a["end_step"] > 330]
     assert late and late[-1]["channels"][0] == "/a/x", late
     assert late[-1]["shift_contributions"]["/a/x"] > 3 * late[-1]["shift_contributions"]["/a/y"]

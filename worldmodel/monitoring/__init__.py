@@ -1,7 +1,8 @@
 """Online fault monitoring with the world model, and the classical detectors it is compared with.
 
 - ``filter``: the surprise filter
-- ``score``: scores and alarms
+- ``score``: scores, their calibration on normal runs
+- ``attribution``: an alarm episode's record and the readings that raised it
 - ``shift``: the residuals' mean-shift term
 - ``innovation``: the normalised one-step innovations' CUSUM per reading
 - ``parity``: the relations between readings at an instant, and their residuals

@@ -9,8 +9,8 @@ import numpy as np
 from worldmodel.model.world_model import WorldModel
 from .filter import SurpriseFilter, fields_of
 from .innovation import CusumTracker
-from .score import (Calibration, Smoother, alarms, corrected, cusum_terms, innovations, merged, shift_terms,
-                    standardised)
+from .attribution import alarms
+from .score import Calibration, Smoother, corrected, cusum_terms, innovations, merged, shift_terms, standardised
 from .shift import ShiftTracker
 
 

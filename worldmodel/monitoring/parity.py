@@ -114,7 +114,8 @@ class ParityModel:
         return [[int(self.column_field[j]) for j in inputs] for inputs in self.inputs]
 
     def to_dict(self) -> dict:
-        return {"columns": self.columns.tolist(), "column_field": self.column_field.tolist(), "in_center": self.in_center.tolist(),
+        return {"columns": self.columns.tolist(), "column_field": self.column_field.tolist(),
+                "in_center": self.in_center.tolist(),
                 "in_scale": self.in_scale.tolist(), "target": self.target.tolist(),
                 "inputs": [j.tolist() for j in self.inputs], "coef": [c.tolist() for c in self.coef],
                 "center": self.center.tolist(), "scale": self.scale.tolist(), "ratio": self.ratio.tolist(),
@@ -160,8 +161,8 @@ def fit(obs_runs: list[np.ndarray], fields: list[tuple[str, slice]], warmup: int
     body = [np.asarray(o, np.float64)[warmup:] for o in obs_runs]
     cols = np.asarray([c for _, c in scalar], np.int64)
     owners = np.asarray([f for f, _ in scalar], np.int64)
-    empty = ParityModel(cols, owners, np.zeros(len(cols)), np.ones(len(cols)), np.zeros(0, np.int64), [], [], np.zeros(0),
-                        np.ones(0), np.zeros(0), np.zeros(0, np.int64))
+    empty = ParityModel(cols, owners, np.zeros(len(cols)), np.ones(len(cols)), np.zeros(0, np.int64), [], [],
+                        np.zeros(0), np.ones(0), np.zeros(0), np.zeros(0, np.int64))
     if len(cols) < 2 or not body:
         return empty
     x = np.concatenate([b[:, cols] for b in body])
