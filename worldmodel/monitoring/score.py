@@ -78,8 +78,8 @@ class Calibration:
     """The CUSUM model of the 'innovation' and 'parity' terms (None without both): its features are the
     innovations' (``innovation``), then the parity residuals' (``parity``)."""
     parity: Par.ParityModel | None = None
-    """The 'parity' term's relations among the readings (None without that term; of length 0 where the normal
-    runs show none)."""
+    """The 'parity' term's relations among the readings (None without that term or where the traces lack their
+    readings; of length 0 where the normal runs show none)."""
     cusum_threshold: float = math.inf
     """Threshold of its statistic c_t."""
     cusum_gain: float = 1.0
@@ -294,7 +294,8 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     every term and the combined score are standardised by their median and robust scale. With the 'shift' term,
     its model is fitted on the same steps' corrected residuals; with the 'innovation' term, its CUSUM model on their
     normalised innovations (``innovations``); with the 'parity' term, the relations among the runs' readings
-    (``parity.fit``), their residuals more features of the CUSUM model. The thresholds (of the smoothed score, of
+    (``parity.fit``; none where the traces were made without them), their residuals more features of the CUSUM
+    model. The thresholds (of the smoothed score, of
     the shift statistic, of each CUSUM feature, each where its terms are used): for a target in false alarms per
     day ``tail.calibrate_tail``; for a per-sample rate, at the one quantile level at which the share of steps over
     any is that rate (``_joint_rate``). hours: each run's hours of normal operation
@@ -338,9 +339,7 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
     if "innovation" in cfg.terms:
         cal.cusum = I.fit([innovations(t, cal) for t in body], fields, cfg.innovation_k, cfg.shift_components, w,
                           [t.pred for t in body])
-    if "parity" in cfg.terms:
-        if any(t.obs is None for t in body):
-            raise ValueError("the 'parity' term needs the readings in the traces (Trace.obs)")
+    if "parity" in cfg.terms and all(t.obs is not None for t in body):  # traces made without their readings: off
         cal.parity = Par.fit([t.obs for t in body], fields, w)
         if len(cal.parity):
             extra = [cal.parity.residuals(t.obs) for t in body]
