@@ -34,7 +34,8 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert (out / "fault_curve.png").stat().st_size > 10_000
     with open(out / "fault_curve.csv") as f:
         rows = list(csv.DictReader(f))
-    dets = ["wm_surprise", "wm_cusum", "wm_combined", "ekf_cusum", "arx_cusum", "pca_t2", "pca_spe", "dpca_t2", "dpca_spe"]
+    dets = ["wm_surprise", "wm_cusum", "wm_combined", "wm_parity", "ekf_cusum", "arx_cusum", "pca_t2", "pca_spe",
+            "dpca_t2", "dpca_spe"]
     budgets = [0.1, 0.3, 1, 3, 10, 30, 100]
     curve = json.loads((out / "fault_curve.json").read_text())
     assert sorted((r["detector"], float(r["budget_per_day"]), r["kind"]) for r in rows) == sorted(
@@ -45,12 +46,12 @@ def test_fault_detection_example_runs_and_reports(tmp_path):
     assert all(0 <= r["bound"] <= 1 and {"wm_surprise", "ekf_cusum"} <= set(r) for r in curve["by_magnitude"])
     assert "no margin for held-out confidence 0.8" in res.stdout
     assert curve["calibration_hours"] >= 3 and curve["heldout_hours"] >= 2
-    assert set(curve["targets"]) == {"wm_surprise", "wm_cusum", "wm_combined"}  # each world-model candidate's
+    assert set(curve["targets"]) == {"wm_surprise", "wm_cusum", "wm_combined", "wm_parity"}  # each candidate's
     goals = {t["name"]: t for t in curve["targets"]["wm_cusum"]}  # at 1 a day, on 2 held-out hours: short of 200
     assert not goals["held-out normal hours"]["met"] and "targets at 1 false alarm(s) per day" in res.stdout
     assert 0 <= goals["cooling_failure: within 2 min"]["bound"] <= 1
     seeds = subprocess.run([sys.executable, str(EXAMPLES / "fault_detection_seeds.py"), str(out), str(out),
-                            "--detector", "wm_combined"], capture_output=True, text=True, timeout=120)
+                            "--detector", "wm_parity"], capture_output=True, text=True, timeout=120)
     assert seeds.returncode == 0, seeds.stderr
     (line,) = [x for x in seeds.stdout.splitlines() if x.startswith("| held-out normal hours |")]
     assert line.endswith("| no |")  # 2 hours held out, short of the 200 asked, by both "seeds"

@@ -68,3 +68,17 @@ def test_a_large_budget_is_counted():
     assert got["thresholds"] == E.calibrate_level([list(s) for s in cal], 60.0, 24.0, WARMUP, GAP)["thresholds"]
     few = Tl.calibrate_tail([list(s[:8]) for s in cal], 8.0, 0.5, WARMUP, GAP)  # 8 blocks: too few for a tail
     assert few["method"] == "count"
+
+
+def test_a_calibration_never_holds_more_alarms_than_its_budget():
+    rng = np.random.default_rng(3)
+    runs = []
+    for _ in range(200):  # an hour's one event passes a level in 5 bursts: its maximum says it passes once
+        x = np.zeros(STEPS)
+        x[WARMUP + 100:WARMUP + 200:20] = rng.exponential(1.0)
+        runs.append(x)
+    got = Tl.calibrate_tail([runs], 200.0, 1.0, WARMUP, GAP)
+    assert got["method"] == "tail" and got["tail_scale"] < 1.0
+    assert got["episodes"] <= 1.0 * 200.0 / 24.0
+    plain = Tl.tail_threshold(Tl.block_maxima(runs, WARMUP, 600), 1.0 * 1 / 24, 20)
+    assert got["thresholds"][0] > plain  # raised above the tail's own

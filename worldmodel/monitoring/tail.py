@@ -21,6 +21,10 @@ p = R x block hours / 24 / d,
 
     t = u + top b ((top / (n p))^(1 / top) - 1)     (the empirical (1 - p) quantile of the maxima where n p >= top)
 
+The tail is an estimate, the calibration runs' own episodes a count: where those thresholds leave more episodes on
+the calibration runs than the budget allows, p is shrunk (for all d alike) until they fit, so that a calibration
+never holds more alarms than it was set for.
+
 Where the budget allows many alarms per statistic (n p >= top, at 200 hours over ~2.5 a day for 9 statistics) or
 there are too few blocks for a tail (under ``2 MIN_TOP``), the count decides as before: a block maximum cannot say
 how many alarms an hour holds.
@@ -39,6 +43,8 @@ TOP_FRACTION = 0.1
 """The share of the block maxima, the highest, that the tail is fitted on."""
 MIN_TOP = 5
 """Fewest maxima the tail is fitted on."""
+SEARCH_STEPS = 16
+"""Halvings (in log p) of the search for the p at which the calibration runs' own episodes fit the budget."""
 
 
 def block_maxima(runs: Sequence[np.ndarray], warmup: int, block: int) -> np.ndarray:
@@ -72,8 +78,9 @@ def tail_threshold(maxima: np.ndarray, p: float, top: int) -> float:
 def calibrate_tail(stats: Sequence[Sequence[np.ndarray]], hours: float, per_day: float, warmup: int,
                    merge_gap: int, min_duration: int = 1) -> dict:
     """Thresholds for ``per_day`` episodes a day, as ``episodes.calibrate_level`` returns them (its arguments;
-    "episodes", "per_day" and the rest are the calibration runs' own at these thresholds), with "method": "tail"
-    where every statistic's threshold is its tail's (above), "count" where ``calibrate_level`` set them."""
+    "episodes", "per_day" and the rest are the calibration runs' own at these thresholds, never above the budget),
+    with "method": "tail" where every statistic's threshold is its tail's (above; "tail_scale": the factor p was
+    shrunk by, 1 where the runs fit at once), "count" where ``calibrate_level`` set them."""
     if hours <= 0:
         raise ValueError("calibration needs normal operation after the warm-up (0 hours)")
     steps = sum(max(0, len(r) - warmup) for r in stats[0])
@@ -84,12 +91,25 @@ def calibrate_tail(stats: Sequence[Sequence[np.ndarray]], hours: float, per_day:
     p = per_day * (hours / max(n, 1)) / 24.0 / len(stats)
     if n < 2 * MIN_TOP or n * p >= top:
         return {**E.calibrate_level(stats, hours, per_day, warmup, merge_gap, min_duration), "method": "count"}
-    thresholds = [tail_threshold(m, p, top) for m in maxima]
-    count = 0
-    for i in range(len(stats[0])):
-        flags = E.flagged(stats[0][i], thresholds[0], warmup)
-        for s, t in zip(stats[1:], thresholds[1:]):
-            flags |= E.flagged(s[i], t, warmup)
-        count += len(E.episodes(flags, merge_gap, min_duration))
-    return {"thresholds": thresholds, **E.rate_summary(count, hours), "target_per_day": float(per_day),
-            "enough": E.enough_data(count, hours, per_day), "method": "tail"}
+    def count(thresholds: list[float]) -> int:
+        total = 0
+        for i in range(len(stats[0])):
+            flags = E.flagged(stats[0][i], thresholds[0], warmup)
+            for s, t in zip(stats[1:], thresholds[1:]):
+                flags |= E.flagged(s[i], t, warmup)
+            total += len(E.episodes(flags, merge_gap, min_duration))
+        return total
+
+    allowed = per_day * hours / 24.0
+    scale, thresholds = 1.0, [tail_threshold(m, p, top) for m in maxima]
+    got = count(thresholds)
+    if got > allowed:  # the tail promises fewer than the calibration runs hold: p shrunk until they fit
+        lo, hi = 1e-6, 1.0
+        for _ in range(SEARCH_STEPS):
+            mid = math.sqrt(lo * hi)
+            fits = count([tail_threshold(m, p * mid, top) for m in maxima]) <= allowed
+            lo, hi = (mid, hi) if fits else (lo, mid)
+        scale, thresholds = lo, [tail_threshold(m, p * lo, top) for m in maxima]
+        got = count(thresholds)
+    return {"thresholds": thresholds, **E.rate_summary(got, hours), "target_per_day": float(per_day),
+            "enough": E.enough_data(got, hours, per_day), "method": "tail", "tail_scale": scale}
