@@ -6,7 +6,7 @@ function: the monitor's smoothed score and shift statistic (``score.fit_calibrat
 calibration
 (``calibration.calibrate_model``), the classical detectors of ``detection`` and the KL line of a Rerun rollout
 (``worldmodel.rerun.rollout.kl_threshold``). The monitor's default target, false alarms per day, sets its
-thresholds by counting alarm episodes instead (``episodes.calibrate_level``).
+thresholds from the tail of each statistic's hourly maxima, or by counting alarm episodes (``tail.calibrate_tail``).
 """
 
 from __future__ import annotations
