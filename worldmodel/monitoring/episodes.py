@@ -59,6 +59,14 @@ def flagged(stat: np.ndarray, threshold: float, warmup: int) -> np.ndarray:
     return out
 
 
+def flagged_any(stats: Sequence[np.ndarray], thresholds: Sequence[float], warmup: int) -> np.ndarray:
+    """(T,) bool: any of one run's statistics [(T,)] over its own threshold (``flagged``)."""
+    out = flagged(stats[0], thresholds[0], warmup)
+    for s, t in zip(stats[1:], thresholds[1:]):
+        out |= flagged(s, t, warmup)
+    return out
+
+
 def operation_hours(steps: int, sample_period_s: float, warmup: int = 0, t_ns=None) -> float:
     """Hours of normal operation a run of ``steps`` samples holds after its warm-up: from the stamp of its first
     step after the warm-up to its last stamp plus one sample period (``t_ns`` (T,) int64; without it, steps on the

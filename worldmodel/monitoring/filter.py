@@ -62,8 +62,8 @@ class MonitorConfig:
     readings to each other at every instant, learned on the calibration runs: ``parity``); 'shift' and the CUSUMs
     have thresholds of their own, set together; any non-empty subset. The default, all five, was the trade-off
     curve's best on the tuning seed (docs/results.md, "Fault detection"): 'innovation' matched or beat the three
-    before it on every fault kind with half their held-out false alarms, and 'parity' then found every 1 K
-    thermocouple bias within 2 minutes (88 % without it), the other kinds unchanged."""
+    before it on every fault kind with half their held-out false alarms, and 'parity' then found every
+    thermocouple bias within 2 minutes (62 % without it, calibrated alike, at 1 a day), the other kinds unchanged."""
     combine: str = "max"
     """How the standardised terms make one score: 'max' (the most surprising field: a fault in one channel is not
     diluted by the others) or 'sum' (their sum over sqrt(n): for faults spread thinly over many channels)."""

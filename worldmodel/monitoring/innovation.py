@@ -160,10 +160,10 @@ def with_features(model: CusumModel | None, extra: list[np.ndarray], owner: np.n
     base = model or CusumModel(float(k), np.zeros((columns, 0)), np.zeros(0), np.ones(0), np.zeros(0, np.int64))
     body = np.concatenate([np.asarray(r, np.float64)[warmup:] for r in extra])
     center, scale = robust_center_scale(np.nan_to_num(body))
-    basis = np.zeros((columns + m, base.basis.shape[1] + m))
-    basis[:columns, :base.basis.shape[1]] = base.basis
-    basis[columns:, base.basis.shape[1]:] = np.eye(m)
     d0 = base.basis.shape[1]
+    basis = np.zeros((columns + m, d0 + m))
+    basis[:columns, :d0] = base.basis
+    basis[columns:, d0:] = np.eye(m)
     more = {**(base.shared or {}), **{d0 + j: list(v) for j, v in enumerate(shared or []) if v}}
     return CusumModel(base.k, basis, np.concatenate([base.center, center]), np.concatenate([base.scale, scale]),
                       np.concatenate([base.feature_field, np.asarray(owner, np.int64)]), base.clip,

@@ -336,17 +336,18 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
         resids = [corrected(t, gain) for t in body]
         cal.shift = S.fit(resids, fields, cfg.shift_lambda, cfg.shift_components, w, [t.pred for t in body])
         g_runs = [S.statistic(cal.shift, r, w) for r in resids]
+    cusum_used = {"innovation", "parity"} & set(cfg.terms)
+    nus = [innovations(t, cal) for t in body] if cusum_used else []  # the CUSUM's input, before parity
     if "innovation" in cfg.terms:
-        cal.cusum = I.fit([innovations(t, cal) for t in body], fields, cfg.innovation_k, cfg.shift_components, w,
-                          [t.pred for t in body])
+        cal.cusum = I.fit(nus, fields, cfg.innovation_k, cfg.shift_components, w, [t.pred for t in body])
     if "parity" in cfg.terms and all(t.obs is not None for t in body):  # traces made without their readings: off
         cal.parity = Par.fit([t.obs for t in body], fields, w)
         if len(cal.parity):
             extra = [cal.parity.residuals(t.obs) for t in body]
             cal.cusum = I.with_features(cal.cusum, extra, cal.parity.field, len(floor), cfg.innovation_k, w,
                                         cal.parity.input_fields())
+            nus = [np.concatenate([nu, r], 1) for nu, r in zip(nus, extra)]  # what ``innovations`` now gives
     if cal.cusum is not None:
-        nus = [innovations(t, cal) for t in body]
         per_run = [I.feature_statistics(cal.cusum, nu, w) for nu in nus]
         c_feats = [[f[j] for f in per_run] for j in range(len(cal.cusum.center))]  # per feature, per run
     seq = ([g_runs] if g_runs is not None else []) + c_feats  # the statistics with thresholds of their own
@@ -388,8 +389,7 @@ def fit_calibration(traces: list[Trace], columns, cfg: MonitorConfig, runs: list
         cal.shift_gain = float(scale / robust_center_scale(g_pooled)[1])
     if c_feats:
         cal.cusum_gain = float(scale / robust_center_scale(c_pooled)[1])
-    flags = [E.flagged(r, t, w) for st, t in zip(stats, thresholds) for r in st]
-    flags = [np.logical_or.reduce(flags[i::len(body)]) for i in range(len(body))]
+    flags = [E.flagged_any([st[i] for st in stats], thresholds, w) for i in range(len(body))]
     cal.achieved_rate = float(np.concatenate([f[w:] for f in flags]).mean())
     if total is not None:
         count = sum(len(E.episodes(f, cfg.merge_gap, cfg.min_duration)) for f in flags)

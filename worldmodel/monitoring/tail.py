@@ -92,13 +92,8 @@ def calibrate_tail(stats: Sequence[Sequence[np.ndarray]], hours: float, per_day:
     if n < 2 * MIN_TOP or n * p >= top:
         return {**E.calibrate_level(stats, hours, per_day, warmup, merge_gap, min_duration), "method": "count"}
     def count(thresholds: list[float]) -> int:
-        total = 0
-        for i in range(len(stats[0])):
-            flags = E.flagged(stats[0][i], thresholds[0], warmup)
-            for s, t in zip(stats[1:], thresholds[1:]):
-                flags |= E.flagged(s[i], t, warmup)
-            total += len(E.episodes(flags, merge_gap, min_duration))
-        return total
+        return sum(len(E.episodes(E.flagged_any([s[i] for s in stats], thresholds, warmup), merge_gap,
+                                  min_duration)) for i in range(len(stats[0])))
 
     allowed = per_day * hours / 24.0
     scale, thresholds = 1.0, [tail_threshold(m, p, top) for m in maxima]

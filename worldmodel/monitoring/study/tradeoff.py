@@ -70,14 +70,6 @@ def calibrate_detectors(cal_stats: dict[str, list[list[np.ndarray]]], hours: flo
             for det, stats in cal_stats.items()}
 
 
-def flags(stats: list[np.ndarray], thresholds: list[float], warmup: int) -> np.ndarray:
-    """(T,) bool: any statistic over its threshold (``episodes.flagged``)."""
-    out = E.flagged(stats[0], thresholds[0], warmup)
-    for s, t in zip(stats[1:], thresholds[1:]):
-        out |= E.flagged(s, t, warmup)
-    return out
-
-
 def alarms(flag: np.ndarray, t_s: np.ndarray, merge_gap: int, min_duration: int = 1) -> list[dict]:
     """The alarm episodes of flags (T,) on the clock t_s (T,): {"start_step", "start_s", "raised_s"}."""
     return [{"start_step": a, "start_s": float(t_s[a]), "raised_s": float(t_s[a + min_duration - 1])}
@@ -92,8 +84,8 @@ def judge(runs: list[Run], cals: dict[str, list[dict]], budgets, warmup: int, me
     for det, per_budget in cals.items():
         for r, cal in zip(budgets, per_budget):
             scored = [O.score_episodes(run.name, run.kind, run.magnitude, run.onset_s, run.t_s, run.sample_period_s,
-                                       alarms(flags(run.stats[det], cal["thresholds"], warmup), run.t_s, merge_gap,
-                                              min_duration), warmup) for run in runs]
+                                       alarms(E.flagged_any(run.stats[det], cal["thresholds"], warmup), run.t_s,
+                                              merge_gap, min_duration), warmup) for run in runs]
             summary = O.summarise_episodes(scored, deadlines)
             fa = summary["false_alarms"]
             head = {"detector": det, "budget_per_day": float(r), "cal_hours": cal["hours"],
